@@ -1,0 +1,280 @@
+"""Image -> Bézier control points, one view at a time (the paper's "Shape Encoding", DESIGN.md §4).
+
+Pipeline per view:
+1. Binarize. The paper thresholds a grayscale image; we threshold the HSV value (max of R, G, B)
+   instead, so that the red obstacle (dark in plain grayscale) is never taken for the dark robot,
+   and exclude strongly red pixels explicitly.
+2. Keep the largest connected component (the robot), close it morphologically.
+3. Thin it to a one-pixel skeleton (scikit-image's skeletonize).
+4. Order the skeleton from the base: start at the skeleton pixel nearest the fixed base point p0,
+   follow the geodesically farthest path (this drops the short spurs thinning leaves at disks).
+5. Smooth the ordered pixel path slightly (sub-pixel centre line), prepend p0, and fit the
+   three-segment quadratic Bézier curve with `bezier.fit`.
+
+The encoder never raises on bad images; it returns an `Encoding` whose `ok` is False with a
+`reason` (no robot, robot split into pieces, too short a skeleton). Obstacle detection (red blob
+centre and radius) is part of the same pass.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from skimage.morphology import skeletonize
+
+from continuum_bench.selfmodel import bezier
+
+
+@dataclass(frozen=True, kw_only=True)
+class EncoderConfig:
+    value_threshold: int = 100  # robot pixels: max(R,G,B) below this
+    red_excess_threshold: int = 60  # obstacle pixels: R - max(G, B) above this
+    closing_kernel_px: int = 3
+    min_robot_pixels: int = 20
+    min_skeleton_length_px: float = 8.0
+    # A second dark blob larger than this fraction of the largest means the robot is broken up.
+    split_fraction: float = 0.15
+    smoothing_sigma_px: float = 1.0
+    # Centre line: skeleton pixels move to the silhouette centroid in a (2r+1)² window.
+    centroid_window_radius_px: int = 3
+    # The last skeleton points are replaced by the reconstructed cap centre (see _centre_line).
+    tip_trim_px: int = 4
+    min_obstacle_pixels: int = 4
+
+
+@dataclass(frozen=True)
+class ObstacleDetection:
+    center_px: np.ndarray  # (2,) u, v
+    radius_px: float
+    n_pixels: int
+
+
+@dataclass(frozen=True)
+class Encoding:
+    """Result of encoding one view."""
+
+    ok: bool
+    reason: str  # "" when ok
+    control_points: np.ndarray | None  # (7, 2) p0..p6 in pixels, None when no curve could be fitted
+    curve: np.ndarray | None  # (K, 2) points of the fitted curve
+    skeleton: np.ndarray | None  # (N, 2) ordered skeleton (u, v), base to tip
+    obstacle: ObstacleDetection | None
+    occluded: bool = False  # obstacle pixels touch the robot's silhouette
+    n_robot_pixels: int = 0
+    extra: dict = field(default_factory=dict)
+
+    def diagnostics(self) -> dict:
+        """JSON-friendly summary for env info."""
+        return {
+            "ok": self.ok,
+            "reason": self.reason,
+            "occluded": self.occluded,
+            "n_robot_pixels": self.n_robot_pixels,
+            "skeleton_length_px": float(bezier.arc_length(self.skeleton)[-1]) if self.skeleton is not None and len(self.skeleton) > 1 else 0.0,
+            "obstacle_px": None if self.obstacle is None else self.obstacle.center_px.tolist(),
+            "obstacle_radius_px": None if self.obstacle is None else self.obstacle.radius_px,
+        }
+
+
+_NEIGHBOURS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+
+
+def _ordered_path(skel: np.ndarray, start_rc: tuple[int, int]) -> np.ndarray:
+    """Longest geodesic path on an 8-connected skeleton from start; (N, 2) rows/cols."""
+    h, w = skel.shape
+    dist = np.full(skel.shape, -1, dtype=np.int32)
+    parent = {}
+    queue = deque([start_rc])
+    dist[start_rc] = 0
+    far = start_rc
+    while queue:
+        r, c = queue.popleft()
+        d = dist[r, c]
+        if d > dist[far]:
+            far = (r, c)
+        for dr, dc in _NEIGHBOURS:
+            rr, cc = r + dr, c + dc
+            if 0 <= rr < h and 0 <= cc < w and skel[rr, cc] and dist[rr, cc] < 0:
+                dist[rr, cc] = d + 1
+                parent[(rr, cc)] = (r, c)
+                queue.append((rr, cc))
+    path = [far]
+    while path[-1] != start_rc:
+        path.append(parent[path[-1]])
+    return np.array(path[::-1], dtype=np.float64)
+
+
+def _smooth(points: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian smoothing along an ordered path, odd reflection at both ends (keeps end points)."""
+    if sigma <= 0 or len(points) < 3:
+        return points
+    radius = int(np.ceil(3 * sigma))
+    k = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
+    k /= k.sum()
+    pad = min(radius, len(points) - 1)
+    head = 2 * points[0] - points[pad:0:-1]
+    tail = 2 * points[-1] - points[-2 : -pad - 2 : -1]
+    ext = np.concatenate([head, points, tail], axis=0)
+    out = np.stack([np.convolve(ext[:, i], k, mode="same") for i in range(2)], axis=1)
+    return out[pad : pad + len(points)]
+
+
+class ShapeEncoder:
+    """Encodes the images of K views, each with its fixed base pixel p0."""
+
+    def __init__(self, base_px: dict[str, np.ndarray], config: EncoderConfig = EncoderConfig()):
+        self.base_px = {k: np.asarray(v, dtype=np.float64) for k, v in base_px.items()}
+        self.config = config
+        self._kernel = cv2.getStructuringElement(
+            cv2.MORPH_ELLIPSE, (config.closing_kernel_px, config.closing_kernel_px)
+        )
+
+    # -- masks ------------------------------------------------------------------------------
+    def masks(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(robot candidate mask, obstacle mask), both uint8 0/1."""
+        img = np.asarray(image)
+        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+            raise ValueError(f"expected an (H, W, 3) uint8 RGB image, got {img.shape} {img.dtype}")
+        r = img[..., 0].astype(np.int16)
+        gb = np.maximum(img[..., 1], img[..., 2]).astype(np.int16)
+        value = np.maximum(r, gb)
+        red = (r - gb) > self.config.red_excess_threshold
+        robot = (value < self.config.value_threshold) & ~red
+        return robot.astype(np.uint8), red.astype(np.uint8)
+
+    def detect_obstacle(self, red_mask: np.ndarray) -> ObstacleDetection | None:
+        n, labels, stats, centroids = cv2.connectedComponentsWithStats(red_mask, connectivity=8)
+        if n <= 1:
+            return None
+        best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        area = int(stats[best, cv2.CC_STAT_AREA])
+        if area < self.config.min_obstacle_pixels:
+            return None
+        return ObstacleDetection(
+            center_px=np.asarray(centroids[best], dtype=np.float64),
+            radius_px=float(np.sqrt(area / np.pi)),
+            n_pixels=area,
+        )
+
+
+    def _centre_line(self, comp: np.ndarray, path_rc: np.ndarray) -> np.ndarray:
+        """Sub-pixel centre line (u, v) in crop coordinates from the ordered skeleton pixels.
+
+        Each skeleton pixel moves to the centroid of the silhouette inside a small window around
+        it (on a straight tube this is exactly the axis, whatever the tube's pixel parity); then the
+        last few points, where the window is cut by the rounded end and thinning bends sideways,
+        are replaced by the cap centre: the silhouette's end along the tangent, less half its width.
+        """
+        cfg = self.config
+        r = cfg.centroid_window_radius_px
+        k = 2 * r + 1
+        maskf = comp.astype(np.float32)
+        hh, ww = comp.shape
+        xs = np.arange(ww, dtype=np.float32)[None, :] * maskf
+        ys = np.arange(hh, dtype=np.float32)[:, None] * maskf
+        box = lambda a: cv2.boxFilter(a, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        s0, sx, sy = box(maskf), box(xs), box(ys)
+        rr, cc = path_rc[:, 0].astype(int), path_rc[:, 1].astype(int)
+        n0 = np.maximum(s0[rr, cc], 1e-6)
+        pts = np.stack([sx[rr, cc] / n0, sy[rr, cc] / n0], axis=1).astype(np.float64)
+        pts = _smooth(pts, cfg.smoothing_sigma_px)
+        trim = cfg.tip_trim_px
+        if len(pts) <= trim + 4:
+            return pts
+        body = pts[: len(pts) - trim]
+        tangent = body[-1] - body[-5]
+        norm = np.linalg.norm(tangent)
+        if norm == 0:
+            return pts
+        tangent /= norm
+        normal = np.array([-tangent[1], tangent[0]])
+        start = body[-1]
+        step = 0.25
+        steps = np.arange(0.0, 4.0 * (trim + 4), step)
+
+        def extent(direction: np.ndarray) -> float:
+            q = start[None, :] + steps[:, None] * direction[None, :]
+            val = cv2.remap(maskf, q[:, 0:1].astype(np.float32), q[:, 1:2].astype(np.float32),
+                            cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)[:, 0]
+            outside = np.nonzero(val < 0.5)[0]
+            if len(outside) == 0:
+                return float(steps[-1])
+            i = int(outside[0])
+            if i == 0:
+                return 0.0
+            # linear interpolation of the 0.5 crossing between samples i-1 and i
+            v0, v1 = val[i - 1], val[i]
+            return float(steps[i - 1] + step * (v0 - 0.5) / max(v0 - v1, 1e-6))
+
+        half_width = 0.5 * (extent(normal) + extent(-normal))
+        reach = extent(tangent) - half_width
+        if reach <= 0:
+            return body
+        tip = start + tangent * reach
+        return np.concatenate([body, tip[None, :]], axis=0)
+
+    # -- encoding ---------------------------------------------------------------------------
+    def encode(self, view: str, image: np.ndarray) -> Encoding:
+        cfg = self.config
+        base = self.base_px[view]
+        robot, red = self.masks(image)
+        obstacle = self.detect_obstacle(red)
+
+        def fail(reason: str, n_pix: int = 0, occluded: bool = False) -> Encoding:
+            return Encoding(ok=False, reason=reason, control_points=None, curve=None, skeleton=None,
+                            obstacle=obstacle, occluded=occluded, n_robot_pixels=n_pix)
+
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(robot, connectivity=8)
+        if n <= 1:
+            return fail("no robot pixels in the image")
+        areas = stats[1:, cv2.CC_STAT_AREA]
+        order = np.argsort(areas)[::-1]
+        best = 1 + int(order[0])
+        area = int(areas[order[0]])
+        if area < cfg.min_robot_pixels:
+            return fail(f"largest dark blob has only {area} px (< {cfg.min_robot_pixels})", area)
+        x, y, w, h = (int(v) for v in stats[best, :4])
+        m = 2  # margin so closing and thinning see a border
+        y0, x0 = max(y - m, 0), max(x - m, 0)
+        y1, x1 = min(y + h + m, robot.shape[0]), min(x + w + m, robot.shape[1])
+        comp = (labels[y0:y1, x0:x1] == best).astype(np.uint8)
+        occluded = False
+        if obstacle is not None:
+            near = cv2.dilate(red[y0:y1, x0:x1], np.ones((3, 3), np.uint8))
+            occluded = bool((near & comp).any())
+        if len(order) > 1 and areas[order[1]] > cfg.split_fraction * area:
+            second = int(areas[order[1]])
+            return fail(
+                f"robot silhouette is split into pieces ({area} px and {second} px); "
+                + ("the obstacle occludes it" if obstacle is not None else "occlusion or a foreign dark object"),
+                area, occluded,
+            )
+        comp = cv2.morphologyEx(comp, cv2.MORPH_CLOSE, self._kernel)
+        skel = skeletonize(comp.astype(bool))
+        rows, cols = np.nonzero(skel)
+        if len(rows) < 2:
+            return fail("skeleton has fewer than two pixels", area, occluded)
+        d2 = (cols + x0 - base[0]) ** 2 + (rows + y0 - base[1]) ** 2
+        start = int(np.argmin(d2))
+        path_rc = _ordered_path(skel, (int(rows[start]), int(cols[start])))
+        path = self._centre_line(comp, path_rc)
+        path[:, 0] += x0
+        path[:, 1] += y0
+        if np.linalg.norm(path[0] - base) > 0.5:
+            path = np.concatenate([base[None], path], axis=0)
+        else:
+            path = np.concatenate([base[None], path[1:]], axis=0)
+        length = bezier.arc_length(path)[-1]
+        if length < cfg.min_skeleton_length_px:
+            return fail(f"skeleton is only {length:.1f} px long", area, occluded)
+        cp = bezier.fit(path)
+        return Encoding(
+            ok=True, reason="", control_points=cp, curve=bezier.evaluate(cp), skeleton=path,
+            obstacle=obstacle, occluded=occluded, n_robot_pixels=area,
+        )
+
+    def encode_views(self, images: dict[str, np.ndarray]) -> dict[str, Encoding]:
+        return {view: self.encode(view, img) for view, img in images.items()}
