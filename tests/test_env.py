@@ -1,0 +1,153 @@
+"""Gymnasium env contract: checkers, determinism, bad actions, obs-mode agreement, ground truth."""
+
+import json
+import subprocess
+import sys
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from continuum_bench.envs.backend import SimulationError
+from continuum_bench.envs.env import TendonRobotEnv
+from continuum_bench.envs.projection import projected_control_points
+from continuum_bench.selfmodel import bezier
+
+IDS = ["ContinuumBench/TendonRobot-v0", "ContinuumBench/TendonRobotGoal-v0"]
+
+
+@pytest.fixture(scope="module")
+def image_env():
+    env = TendonRobotEnv(obs_mode="image", render_mode="rgb_array")
+    yield env
+    env.close()
+
+
+@pytest.mark.parametrize("obs_mode", ["image", "projected"])
+@pytest.mark.parametrize("env_id", IDS)
+def test_gymnasium_and_sb3_checkers_pass_without_warnings(env_id, obs_mode):
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = gym.make(env_id, obs_mode=obs_mode, render_mode="rgb_array")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+        sb3_check_env(env.unwrapped, warn=True)
+    env.close()
+    assert [str(w.message) for w in caught] == []
+
+
+def test_nan_inf_and_bad_shape_raise_before_physics_and_env_keeps_working(image_env):
+    image_env.reset(seed=1)
+    image_env.step(np.full(6, 0.3))
+    state = image_env.backend.data.qpos.copy()
+    time_before = image_env.backend.data.time
+    for bad in (np.array([np.nan, 0, 0, 0, 0, 0]), np.array([0, 0, np.inf, 0, 0, 0]), np.zeros(5),
+                np.zeros((2, 6)), "abc"):
+        with pytest.raises(ValueError):
+            image_env.step(bad)
+        assert image_env.backend.data.time == time_before
+        assert np.array_equal(image_env.backend.data.qpos, state)
+    obs, _, _, _, info = image_env.step(np.zeros(6))
+    assert np.isfinite(obs["shape"]).all() and info["action_clipped"] is False
+
+
+def test_out_of_range_action_is_clipped_and_reported(image_env):
+    image_env.reset(seed=2)
+    obs, _, _, _, info = image_env.step(np.array([3.0, -2.0, 0, 0, 0, 0]))
+    assert info["action_clipped"] is True
+    assert obs["u"] == pytest.approx(np.array([1.0, -1.0, 0, 0, 0, 0]))
+
+
+def test_mujoco_warning_raises_clear_error_and_reset_recovers(image_env):
+    image_env.reset(seed=3)
+    image_env.backend.data.qvel[:] = 1e12  # blow the physics up
+    with pytest.raises(SimulationError, match="reset"):
+        image_env.step(np.zeros(6))
+    with pytest.raises(SimulationError):
+        image_env.step(np.zeros(6))
+    image_env.reset(seed=3)
+    obs, *_ = image_env.step(np.zeros(6))
+    assert np.isfinite(obs["shape"]).all()
+
+
+def test_info_carries_ground_truth_and_encoder_diagnostics(image_env):
+    _, info = image_env.reset(seed=4)
+    gt = info["ground_truth"]
+    assert gt["backbone_m"].shape[1] == 3 and gt["backbone_m"].shape[0] >= 25
+    assert set(gt["camera_matrix"]) == {"view1", "view2"}
+    assert all(P.shape == (3, 4) for P in gt["camera_matrix"].values())
+    assert gt["tip_m"] == pytest.approx(gt["backbone_m"][-1])
+    assert gt["contact"] is False
+    for view in ("view1", "view2"):
+        assert info["encoder"][view]["ok"] is True
+
+
+def test_image_and_projected_modes_agree_within_1px_mean(image_env):
+    rng = np.random.default_rng(5)
+    errs = []
+    for _ in range(10):
+        image_env.reset(seed=int(rng.integers(1000)))
+        u = rng.uniform(-1, 1, 6)
+        for _ in range(20):
+            obs, _, _, _, info = image_env.step(u)
+        gt = info["ground_truth"]
+        projected = bezier.shape_vector(
+            [projected_control_points(gt["backbone_m"], gt["camera_matrix"][v]) for v in ("view1", "view2")]
+        )
+        from continuum_bench.envs.env import shape_errors_px
+
+        errs.append(shape_errors_px(obs["shape"], projected))
+    assert np.mean(errs) <= 1.0
+
+
+def test_render_shows_both_views_side_by_side(image_env):
+    image_env.reset(seed=6)
+    frame = image_env.render()
+    assert frame.shape == (256, 512, 3) and frame.dtype == np.uint8
+
+
+DETERMINISM_SCRIPT = """
+import hashlib, json, numpy as np, gymnasium as gym, continuum_bench
+env = gym.make("ContinuumBench/TendonRobot-v0", obs_mode="image")
+obs, _ = env.reset(seed=123)
+h = hashlib.sha256()
+rng = np.random.default_rng(7)
+for _ in range(15):
+    obs, *_ = env.step(rng.uniform(-1, 1, 6))
+    for k in sorted(obs):
+        h.update(np.ascontiguousarray(obs[k]).tobytes())
+print(json.dumps(h.hexdigest()))
+"""
+
+
+def test_same_seed_and_actions_are_bit_identical_across_processes():
+    outs = [
+        subprocess.run([sys.executable, "-c", DETERMINISM_SCRIPT], capture_output=True, text=True, check=True).stdout
+        for _ in range(2)
+    ]
+    assert json.loads(outs[0].strip().splitlines()[-1]) == json.loads(outs[1].strip().splitlines()[-1])
+
+
+def test_goal_env_reward_is_vectorized_for_her():
+    env = gym.make("ContinuumBench/TendonRobotGoal-v0", obs_mode="projected").unwrapped
+    obs, info = env.reset(seed=0)
+    assert "reward_terms" in info and "is_success" in info
+    obs2, reward, _, _, info2 = env.step(np.zeros(6))
+    assert reward == pytest.approx(float(env.compute_reward(obs2["achieved_goal"], obs2["desired_goal"], info2)))
+    batch_a = np.stack([obs["achieved_goal"], obs2["achieved_goal"], obs2["desired_goal"]])
+    batch_d = np.stack([obs2["desired_goal"]] * 3)
+    r = env.compute_reward(batch_a, batch_d, [info, info2, info2])
+    assert r.shape == (3,) and r[2] == pytest.approx(0.0) and (r[:2] < 0).all()
+    env.close()
+
+
+def test_goal_env_goal_is_reachable_by_its_recorded_command():
+    env = gym.make("ContinuumBench/TendonRobotGoal-v0", obs_mode="projected").unwrapped
+    env.reset(seed=11)
+    for _ in range(40):
+        obs, _, _, _, info = env.step(env._goal_u)
+    assert info["reward_terms"]["shape_err_px_mean"] < 2.0
+    env.close()
