@@ -104,10 +104,16 @@ class TendonRobotEnv(gym.Env):
         obs, info = self._observe()
         return obs, info
 
+    def _prime(self) -> None:
+        """Encode the unobstructed start pose so a later untrusted view has something to hold."""
+        self._last_cp = {}
+        self._observe()
+
     def _apply_options(self, options: dict) -> None:
         unknown = set(options) - {"obstacle_m", "initial_u", "settle_steps"}
         if unknown:
             raise ValueError(f"unknown reset options {sorted(unknown)}; known: obstacle_m, initial_u, settle_steps")
+        self._prime()
         if options.get("initial_u") is not None:
             u0 = self._validate_action(options["initial_u"])[0]
             for _ in range(int(options.get("settle_steps", 30))):

@@ -151,3 +151,31 @@ def test_goal_env_goal_is_reachable_by_its_recorded_command():
         obs, _, _, _, info = env.step(env._goal_u)
     assert info["reward_terms"]["shape_err_px_mean"] < 2.0
     env.close()
+
+
+def test_view_occluded_by_obstacle_holds_last_good_encoding_and_says_so(image_env):
+    # in front of the straight robot as view1 sees it (between camera and backbone), clear of it
+    # in 3D and off to the side in view2
+    obs0, info0 = image_env.reset(seed=8)
+    obs, info = image_env.reset(seed=8, options={"obstacle_m": [0.0, -0.08, 0.3]})
+    assert info["encoder"]["view1"]["ok"] is False and info["encoder"]["view1"]["held"] is True
+    assert "split" in info["encoder"]["view1"]["reason"]
+    assert info["encoder"]["view2"]["ok"] is True
+    assert info["ground_truth"]["contact"] is False
+    # the held view-1 values are the last trustworthy ones (the unobstructed start pose)
+    view1_u = slice(0, 6)
+    assert np.abs(obs["shape"][view1_u] - obs0["shape"][view1_u]).max() < 1.0
+
+
+def test_no_gl_backend_gives_an_error_that_names_the_fix(monkeypatch):
+    import mujoco
+
+    from continuum_bench.envs import gl
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no EGL display")
+
+    monkeypatch.setattr(mujoco, "Renderer", broken)
+    with pytest.raises(gl.RenderingUnavailableError, match="MUJOCO_GL") as exc:
+        gl.make_renderer(None, 256, 256)
+    assert "projected" in str(exc.value)
