@@ -22,14 +22,16 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_bench_env(args: argparse.Namespace) -> int:
     from continuum_bench.harness.bench import bench_env
 
-    res = bench_env(n_steps=args.steps, seed=args.seed)
+    res = bench_env(n_steps=args.steps, seed=args.seed, repeats=args.repeats)
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
     for mode in ("image", "projected"):
         r = res[mode]
         print(f"{mode:9s}: {r['steps_per_s']:7.1f} control steps/s, real-time factor "
-              f"{r['real_time_factor']:5.2f}x ({r['ms_per_step']:.2f} ms/step, control_dt_s={r['control_dt_s']})")
+              f"{r['real_time_factor']:5.2f}x (range {r['real_time_factor_range'][0]:.2f}-"
+              f"{r['real_time_factor_range'][1]:.2f} over {r['repeats']} runs; {r['ms_per_step']:.2f} ms/step, "
+              f"control_dt_s={r['control_dt_s']})")
     e = res["encoder_ms_per_view"]
     print(f"encoder  : {e['median']:.2f} ms per view (median), {e['p95']:.2f} ms (95th percentile)")
     return 0
@@ -61,6 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(simulated seconds per wall second) and the encoder's time per view.")
     b.add_argument("--steps", type=int, default=200, help="timed control steps per mode (default 200)")
     b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--repeats", type=int, default=5, help="timed runs per mode; the median is reported (default 5)")
     b.add_argument("--json", action="store_true", help="print the results as JSON")
     b.set_defaults(func=_cmd_bench_env)
     return parser
