@@ -75,14 +75,11 @@ class MujocoBackend:
                 self._cable_sign[k] = 1.0 if name in "ab" else -1.0  # a/b shorten for u > 0
         self._renderer = make_renderer(m, self.image_size_px, self.image_size_px) if config.render else None
         self._rng = np.random.default_rng()
-        self._broken = False
-        self.reset(None)
-        self._straight_lengths = self.data.ten_length[
-            [int(m.actuator_trnid[k, 0]) for k in range(m.nu)]
-        ].copy()
+        mujoco.mj_forward(m, self.data)  # straight pose: cable lengths and camera poses
+        self._straight_lengths = self.data.ten_length[m.actuator_trnid[:, 0]].copy()
         self._cameras = {v: camera_matrix(m, self.data, v, self.image_size_px, self.image_size_px) for v in self.views}
         self._base_px = {v: project(P, m.body("base").pos[None, :])[0] for v, P in self._cameras.items()}
-        self._set_ctrl()
+        self.reset(None)
 
     # -- lifecycle -------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> None:
@@ -93,8 +90,7 @@ class MujocoBackend:
         self.data.mocap_pos[self._obstacle_mocap] = OBSTACLE_PARKED_M
         self._obstacle_present = False
         self._broken = False
-        if hasattr(self, "_straight_lengths"):
-            self._set_ctrl()
+        self._set_ctrl()
         mujoco.mj_forward(self.model, self.data)
         self._warnings_seen = self._warning_count()
 

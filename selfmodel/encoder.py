@@ -19,7 +19,7 @@ centre and radius) is part of the same pass.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -64,7 +64,6 @@ class Encoding:
     obstacle: ObstacleDetection | None
     occluded: bool = False  # obstacle pixels touch the robot's silhouette
     n_robot_pixels: int = 0
-    extra: dict = field(default_factory=dict)
 
     def diagnostics(self) -> dict:
         """JSON-friendly summary for env info."""
