@@ -97,23 +97,24 @@ class TendonRobotEnv(gym.Env):
         super().reset(seed=seed)
         options = options or {}
         backend_seed = int(self.np_random.integers(2**31 - 1))
-        self.backend.reset(backend_seed)
-        self._u = np.zeros(N_INPUTS)
-        self._last_cp = {}
+        self._reset_backend(backend_seed)
         self._apply_options(options)
         obs, info = self._observe()
         return obs, info
 
-    def _prime(self) -> None:
-        """Encode the unobstructed start pose so a later untrusted view has something to hold."""
+    def _reset_backend(self, seed: int) -> None:
+        """Straight, zero-command pose; forget earlier encodings."""
+        self.backend.reset(seed)
+        self._u = np.zeros(N_INPUTS)
         self._last_cp = {}
-        self._observe()
 
     def _apply_options(self, options: dict) -> None:
         unknown = set(options) - {"obstacle_m", "initial_u", "settle_steps"}
         if unknown:
             raise ValueError(f"unknown reset options {sorted(unknown)}; known: obstacle_m, initial_u, settle_steps")
-        self._prime()
+        if options.get("obstacle_m") is not None:
+            # Encode the unobstructed pose first, so a view the obstacle occludes has values to hold.
+            self._observe()
         if options.get("initial_u") is not None:
             u0 = self._validate_action(options["initial_u"])[0]
             for _ in range(int(options.get("settle_steps", 30))):
@@ -259,9 +260,7 @@ class TendonRobotGoalEnv(TendonRobotEnv):
         options = dict(options or {})
         goal_u = options.pop("goal_u", None)
         backend_seed = int(self.np_random.integers(2**31 - 1))
-        self.backend.reset(backend_seed)
-        self._u = np.zeros(N_INPUTS)
-        self._last_cp = {}
+        self._reset_backend(backend_seed)
         if goal_u is None:
             goal_u = self.np_random.uniform(-1.0, 1.0, N_INPUTS)
         goal_u = self._validate_action(goal_u)[0]
@@ -272,9 +271,7 @@ class TendonRobotGoalEnv(TendonRobotEnv):
         self._desired = goal_vector(goal_obs["shape"], goal_obs["tip"])
         self._goal_cp = self.control_points()
         self._goal_u = goal_u
-        self.backend.reset(backend_seed + 1)
-        self._u = np.zeros(N_INPUTS)
-        self._last_cp = {}
+        self._reset_backend(backend_seed + 1)
         self._apply_options(options)
         obs, info = self._observe()
         return self._goal_obs(obs), self._goal_info(obs, info)
