@@ -46,8 +46,11 @@ class RobotParams:
     sleeve_outer_diameter_m: float = 10e-3  # what the cameras see and what collides
     sleeve_inner_diameter_m: float = 9e-3
     sleeve_density_kg_m3: float = 1200.0  # thin braided PET sleeve; its bending stiffness is neglected
-    # Internal (material + sleeve) damping per joint, N·m·s/rad.
-    joint_damping_nms_rad: float = 0.004
+    # Internal (material + sleeve + cable friction) damping per joint, N·m·s/rad. Chosen so that a
+    # command step settles within about two control periods instead of ringing at ~10 Hz: the
+    # one-period response the self-models learn is then a function of (shape, command), not of
+    # hidden velocities (measured: residual after 2 periods 4 % of the step, 37 % at 0.004).
+    joint_damping_nms_rad: float = 0.04
     # Rotor-like inertia added to every backbone joint (kg·m²) so the 2.5 ms explicit spring
     # integration is stable; small against the chain's own inertia about the base.
     joint_armature_kgm2: float = 5e-5

@@ -194,6 +194,18 @@ class TendonRobotEnv(gym.Env):
             info["ground_truth"] = gt
         return obs, info
 
+    def set_obstacle(self, position_m) -> None:
+        """Move the obstacle to a world position (m), or remove it with None (takes effect at once)."""
+        self.backend.set_obstacle(None if position_m is None else np.asarray(position_m, dtype=np.float64))
+
+    def set_reference_curves(self, control_points: dict[str, np.ndarray] | None) -> None:
+        """Reference (7, 2) control points per view that render() draws in red (None: none)."""
+        self._goal_cp = None if control_points is None else {k: np.asarray(v) for k, v in control_points.items()}
+
+    def last_images(self) -> dict[str, np.ndarray] | None:
+        """The camera images of the latest observation (image mode), else None."""
+        return self._last_images
+
     def control_points(self) -> dict[str, np.ndarray]:
         """Current (7, 2) control points per view, p0 included."""
         return {k: v.copy() for k, v in self._last_cp.items()}

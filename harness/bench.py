@@ -50,3 +50,51 @@ def bench_env(n_steps: int = 200, seed: int = 0, repeats: int = 5, warmup_s: flo
             }
         env.close()
     return results
+
+
+def bench_control(checkpoint: str | None = None, steps: int = 300, seed: int = 0, warmup_steps: int = 30) -> dict:
+    """Median and 95th-percentile wall time of one node-controller step per Jacobian mode.
+
+    One step = both self-model Jacobians, the damped pseudo-inverses, the obstacle terms of both
+    views and the integration to the next command. States are drawn from a short random episode
+    of the projected-mode env (render-free), with an obstacle in view.
+    """
+    import torch
+
+    from continuum_bench.control.hybrid import HybridConfig
+    from continuum_bench.control.jacobians import MODES
+    from continuum_bench.control.obstacle import ObstacleAwareController
+    from continuum_bench.selfmodel import node as N
+    from continuum_bench.selfmodel.bezier import SHAPE_DIM
+
+    torch.set_num_threads(1)
+    if checkpoint:
+        models = N.load_selfmodels(checkpoint)
+    else:
+        cfg = N.NodeConfig()
+        models = N.SelfModels(N.NodeModel(SHAPE_DIM, cfg).eval(), N.NodeModel(3, cfg).eval(), {"control_dt_s": 0.05})
+    env = TendonRobotEnv(obs_mode="projected")
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    states = []
+    for _ in range(50):
+        obs, *_ = env.step(rng.uniform(-1, 1, 6))
+        states.append(obs)
+    base = env.backend.base_pixels()
+    base_px = np.stack([base[v] for v in env.views])
+    env.close()
+    ref = states[0]
+    out = {"modes": {}, "steps": steps, "checkpoint": checkpoint, "torch_threads": 1}
+    for mode in MODES:
+        ctl = ObstacleAwareController(models, base_px, HybridConfig(jacobian=mode))
+        times = []
+        for k in range(warmup_steps + steps):
+            o = dict(states[k % len(states)], shape_ref=ref["shape"], tip_ref=ref["tip"],
+                     obstacle_px=base_px + 60.0)
+            t0 = time.perf_counter()
+            ctl.predict(o)
+            if k >= warmup_steps:
+                times.append(time.perf_counter() - t0)
+        ms = np.array(times) * 1e3
+        out["modes"][mode] = {"median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95))}
+    return out

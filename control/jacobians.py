@@ -1,0 +1,54 @@
+"""Jacobians of the learned one-period prediction x̂(t+) = ODES(f, x(t), u, [t, t+]) with respect to u.
+
+The paper estimates column j by central differences, Ĵ^(j) = (x⁺ − x⁻) / (2Δu). The Jacobian is
+of the one-period prediction, so its size is how far the robot moves within one control period
+per unit of command (px or m per unit u), not the static shape-to-command sensitivity.
+
+Modes (`mode=`):
+- "fd": the paper's central differences, all 2m perturbed solves batched into one solve.
+- "exact": the exact derivative of the same discrete solve by forward sensitivities (the
+  sensitivity ∂x/∂u integrated with x by the same RK4 steps; see selfmodel/node.py).
+- "func": the exact derivative by torch.func.jacrev through the torchdiffeq solve (generic, the
+  slowest on a CPU; the reference the tests compare the other two with).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from continuum_bench.selfmodel.node import NodeModel, SelfModels
+
+MODES = ("fd", "exact", "func")
+
+
+def model_jacobian(model: NodeModel, x: np.ndarray, u: np.ndarray, mode: str = "fd",
+                   delta_u: float = 1e-2) -> tuple[np.ndarray, np.ndarray]:
+    """(x̂(t+), J) for one state, as float64 arrays: J has shape (n_x, 6)."""
+    xt = torch.as_tensor(np.asarray(x, dtype=np.float32))
+    ut = torch.as_tensor(np.asarray(u, dtype=np.float32))
+    if mode == "fd":
+        pred, jac = model.jacobian_fd(xt, ut, delta_u)
+    elif mode == "exact":
+        pred, jac = model.jacobian_forward(xt, ut)
+    elif mode == "func":
+        pred, jac = model.jacobian_func(xt, ut)
+    else:
+        raise ValueError(f"unknown Jacobian mode {mode!r}; use one of {MODES}")
+    return pred.numpy().astype(np.float64), jac.numpy().astype(np.float64)
+
+
+def selfmodel_jacobians(models: SelfModels, shape: np.ndarray, tip: np.ndarray, u: np.ndarray,
+                        mode: str = "fd", delta_u: float = 1e-2) -> tuple[np.ndarray, np.ndarray]:
+    """Shape Jacobian Ĵ_s (24, 6) and tip Jacobian Ĵ_p (3, 6) at the current state."""
+    _, js = model_jacobian(models.shape, shape, u, mode, delta_u)
+    _, jp = model_jacobian(models.tip, tip, u, mode, delta_u)
+    return js, jp
+
+
+def damped_pinv(jac: np.ndarray, damping: float) -> np.ndarray:
+    """J^T (J J^T + μ² I)^-1 (= (J^T J + μ² I)^-1 J^T): the pseudo-inverse, kept bounded near singularities."""
+    m, n = jac.shape
+    if m >= n:
+        return np.linalg.solve(jac.T @ jac + damping**2 * np.eye(n), jac.T)
+    return jac.T @ np.linalg.solve(jac @ jac.T + damping**2 * np.eye(m), np.eye(m))

@@ -1,0 +1,264 @@
+"""The four tasks of the paper as concrete, seeded episodes with references recorded from the robot.
+
+Every reference is something the robot itself did, recorded through the same env (so a reference
+shape is reachable and is what the encoder reports for that pose):
+1. regulation: the robot is driven to a random command, left to settle, and its shape and tip are
+   averaged over a few frames; the episode starts from the straight pose. 10 s.
+2. tracking: a command path whose tip traces an ∞ (lobes along x) or an 8 (lobes along y) in the
+   horizontal plane (a 1:2 Lissajous figure on the two bending pairs of all segments) is driven
+   once and the shapes and tips are recorded every control period; the episode starts on the
+   reference. 30 s.
+3. obstacle: a regulation reference whose straight command interpolation from the start would
+   hit a static obstacle: the obstacle is placed on the body of that naive path half-way, and the
+   draw is kept only if the obstacle is well clear of the start and reference poses (3D and, in
+   at least one view, beyond the warning distance), so the reference is reached only by passing it.
+4. self_motion: the robot starts on a reference pose, holds its tip, and the obstacle moves
+   horizontally toward the middle of its body, ending where the body was.
+References carry `*_ref[k]`, the value expected at the end of control period k, and rates by
+central differences.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from continuum_bench.envs.camera import project
+from continuum_bench.selfmodel import bezier
+
+TASKS = ("regulation", "tracking", "obstacle", "self_motion")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TaskConfig:
+    regulation_duration_s: float = 10.0
+    reference_u_max: float = 0.8  # reference commands are drawn in [-u_max, u_max]^6
+    settle_steps: int = 40  # control periods to settle before recording a static reference
+    average_frames: int = 5  # frames averaged into a static reference (less encoder noise)
+    tracking_duration_s: float = 30.0
+    tracking_loops: int = 2
+    tracking_amplitude_u: tuple[float, float, float] = (0.45, 0.45, 0.45)  # per segment
+    obstacle_duration_s: float = 15.0
+    obstacle_clear_m: float = 0.03  # obstacle centre to start/reference backbone, at least
+    warning_distance_px: float = 16.0  # d_w, also used to keep the reference reachable
+    self_motion_duration_s: float = 10.0
+    self_motion_approach_m: float = 0.07  # obstacle start distance from the body
+    self_motion_speed_m_s: float = 0.01
+    max_draws: int = 200  # rejection-sampling attempts for an obstacle episode
+
+
+@dataclass
+class TaskInstance:
+    task: str
+    name: str
+    n_steps: int
+    shape_ref: np.ndarray  # (T, 24) px
+    shape_ref_rate: np.ndarray  # (T, 24) px/s
+    tip_ref: np.ndarray  # (T, 3) m
+    tip_ref_rate: np.ndarray  # (T, 3) m/s
+    backbone_ref: np.ndarray  # (N, 3) or (T, N, 3) m
+    initial_u: np.ndarray | None  # command the robot settles at before the episode (None: straight)
+    obstacle_path_m: np.ndarray | None = None  # (T, 3) obstacle position during period k
+    reference_u: np.ndarray | None = None  # (6,) or (T, 6): the command that produced the reference
+    goal_images: dict | None = None  # view -> (H, W, 3) image of a static reference pose
+    info: dict = field(default_factory=dict)
+
+    def observation_at(self, k: int) -> dict:
+        return {
+            "shape_ref": self.shape_ref[k],
+            "shape_ref_rate": self.shape_ref_rate[k],
+            "tip_ref": self.tip_ref[k],
+            "tip_ref_rate": self.tip_ref_rate[k],
+        }
+
+
+def _static_reference(env, u: np.ndarray, seed: int, cfg: TaskConfig) -> dict:
+    obs, info = env.reset(seed=seed, options={"initial_u": u, "settle_steps": cfg.settle_steps})
+    shapes, tips = [], []
+    for _ in range(cfg.average_frames):
+        obs, _, _, _, info = env.step(u)
+        shapes.append(obs["shape"])
+        tips.append(obs["tip"])
+    gt = info.get("ground_truth") or {}
+    images = env.last_images()
+    return {
+        "shape": np.mean(shapes, axis=0).astype(np.float64),
+        "tip": np.mean(tips, axis=0).astype(np.float64),
+        "backbone": np.asarray(gt.get("backbone_m")) if gt else None,
+        "images": None if images is None else {k: v.copy() for k, v in images.items()},
+    }
+
+
+def _constant(inst_kwargs: dict, ref: dict, n: int) -> dict:
+    inst_kwargs.update(
+        shape_ref=np.repeat(ref["shape"][None], n, axis=0),
+        shape_ref_rate=np.zeros((n, bezier.SHAPE_DIM)),
+        tip_ref=np.repeat(ref["tip"][None], n, axis=0),
+        tip_ref_rate=np.zeros((n, 3)),
+        backbone_ref=ref["backbone"],
+        goal_images=ref["images"],
+    )
+    return inst_kwargs
+
+
+def regulation_tasks(env, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
+    n_steps = int(round(cfg.regulation_duration_s / env.backend.control_dt_s))
+    out = []
+    for i in range(n):
+        u = rng.uniform(-cfg.reference_u_max, cfg.reference_u_max, 6)
+        ref = _static_reference(env, u, int(rng.integers(2**31 - 1)), cfg)
+        out.append(TaskInstance(**_constant(dict(task="regulation", name=f"regulation_{i:02d}", n_steps=n_steps,
+                                                 initial_u=None, reference_u=u), ref, n_steps)))
+    return out
+
+
+def tracking_command(kind: str, t_s: np.ndarray, cfg: TaskConfig = TaskConfig()) -> np.ndarray:
+    """(T, 6) commands: a 1:2 Lissajous on the (a/c, b/d) pairs of every segment."""
+    w = 2 * np.pi * cfg.tracking_loops / cfg.tracking_duration_s
+    slow, fast = np.sin(w * t_s), 0.5 * np.sin(2 * w * t_s)
+    if kind == "infinity":
+        ac, bd = slow, fast
+    elif kind == "eight":
+        ac, bd = fast, slow
+    else:
+        raise ValueError(f"unknown tracking path {kind!r}; use 'infinity' or 'eight'")
+    u = np.zeros((len(t_s), 6))
+    for s, amp in enumerate(cfg.tracking_amplitude_u):
+        u[:, 2 * s] = amp * ac
+        u[:, 2 * s + 1] = amp * bd
+    return u
+
+
+def tracking_tasks(env, rng: np.random.Generator, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
+    dt = env.backend.control_dt_s
+    n_steps = int(round(cfg.tracking_duration_s / dt))
+    out = []
+    for kind in ("infinity", "eight"):
+        t = np.arange(n_steps + 1) * dt
+        cmds = tracking_command(kind, t, cfg)
+        obs, info = env.reset(seed=int(rng.integers(2**31 - 1)),
+                              options={"initial_u": cmds[0], "settle_steps": cfg.settle_steps})
+        shapes, tips, bbs = [], [], []
+        for k in range(1, n_steps + 1):
+            obs, _, _, _, info = env.step(cmds[k])
+            shapes.append(obs["shape"])
+            tips.append(obs["tip"])
+            bbs.append(info["ground_truth"]["backbone_m"] if "ground_truth" in info else np.zeros((1, 3)))
+        shapes, tips = np.asarray(shapes, np.float64), np.asarray(tips, np.float64)
+        out.append(TaskInstance(
+            task="tracking", name=f"tracking_{kind}", n_steps=n_steps,
+            shape_ref=shapes, shape_ref_rate=np.gradient(shapes, dt, axis=0),
+            tip_ref=tips, tip_ref_rate=np.gradient(tips, dt, axis=0),
+            backbone_ref=np.asarray(bbs), initial_u=cmds[0], reference_u=cmds[1:],
+        ))
+    return out
+
+
+def _point_polyline_distance(p: np.ndarray, line: np.ndarray) -> float:
+    a, b = line[:-1], line[1:]
+    ab = b - a
+    t = np.clip(((p - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-12), 0.0, 1.0)
+    return float(np.linalg.norm(a + t[:, None] * ab - p, axis=1).min())
+
+
+def image_distances(backbone: np.ndarray, point: np.ndarray, cams: dict, views) -> list[float]:
+    """Per view: smallest image distance between the projected backbone polyline and the point."""
+    out = []
+    for v in views:
+        line = project(cams[v], backbone)
+        pt = project(cams[v], point[None])[0]
+        out.append(_point_polyline_distance(pt, line))
+    return out
+
+
+def _naive_backbones(planner_env, u0: np.ndarray | None, u1: np.ndarray, n: int, seed: int) -> list[np.ndarray]:
+    opts = {} if u0 is None else {"initial_u": u0}
+    _, info = planner_env.reset(seed=seed, options=opts)
+    start = np.zeros(6) if u0 is None else u0
+    out = []
+    for k in range(1, n + 1):
+        _, _, _, _, info = planner_env.step(start + (u1 - start) * k / n)
+        out.append(info["ground_truth"]["backbone_m"])
+    return out
+
+
+def obstacle_tasks(env, planner_env, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
+    """Regulation past a static obstacle; `planner_env` is a projected-mode env (no rendering)."""
+    dt = env.backend.control_dt_s
+    n_steps = int(round(cfg.obstacle_duration_s / dt))
+    cams = env.backend.camera_matrices()
+    r_obs = env.backend.obstacle_radius_m
+    out = []
+    for i in range(n):
+        for draw in range(cfg.max_draws):
+            u = rng.uniform(-cfg.reference_u_max, cfg.reference_u_max, 6)
+            seed = int(rng.integers(2**31 - 1))
+            path = _naive_backbones(planner_env, None, u, 20, seed)
+            start_bb, end_bb = _straight_backbone(planner_env, seed), path[-1]
+            mid = path[len(path) // 2]
+            j = int(rng.integers(int(0.45 * len(mid)), int(0.85 * len(mid))))
+            p = mid[j]
+            ok = (_point_polyline_distance(p, start_bb) >= cfg.obstacle_clear_m + r_obs
+                  and _point_polyline_distance(p, end_bb) >= cfg.obstacle_clear_m + r_obs)
+            margin = cfg.warning_distance_px + 2.0
+            ok = ok and max(image_distances(start_bb, p, cams, env.views)) > margin
+            ok = ok and max(image_distances(end_bb, p, cams, env.views)) > margin
+            if ok:
+                break
+        else:
+            raise RuntimeError(f"no obstacle placement found in {cfg.max_draws} draws; relax TaskConfig")
+        ref = _static_reference(env, u, seed, cfg)
+        out.append(TaskInstance(**_constant(dict(
+            task="obstacle", name=f"obstacle_{i:02d}", n_steps=n_steps, initial_u=None, reference_u=u,
+            obstacle_path_m=np.repeat(p[None], n_steps, axis=0), info={"draws": draw + 1}), ref, n_steps)))
+    return out
+
+
+def _straight_backbone(planner_env, seed: int) -> np.ndarray:
+    _, info = planner_env.reset(seed=seed)
+    return info["ground_truth"]["backbone_m"]
+
+
+def self_motion_tasks(env, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
+    dt = env.backend.control_dt_s
+    n_steps = int(round(cfg.self_motion_duration_s / dt))
+    out = []
+    for i in range(n):
+        u = rng.uniform(-0.6 * cfg.reference_u_max, 0.6 * cfg.reference_u_max, 6)
+        ref = _static_reference(env, u, int(rng.integers(2**31 - 1)), cfg)
+        bb = ref["backbone"]
+        j = int(rng.integers(int(0.4 * len(bb)), int(0.7 * len(bb))))
+        target = bb[j]
+        tangent = bb[min(j + 1, len(bb) - 1)] - bb[max(j - 1, 0)]
+        heading = rng.uniform(0, 2 * np.pi)
+        d = np.array([np.cos(heading), np.sin(heading), 0.0])
+        d -= tangent * (d @ tangent) / max(tangent @ tangent, 1e-12)  # perpendicular to the body
+        d /= np.linalg.norm(d)
+        travel = np.minimum(np.arange(1, n_steps + 1) * dt * cfg.self_motion_speed_m_s, cfg.self_motion_approach_m)
+        path = target + d * (cfg.self_motion_approach_m - travel)[:, None]
+        out.append(TaskInstance(**_constant(dict(
+            task="self_motion", name=f"self_motion_{i:02d}", n_steps=n_steps, initial_u=u, reference_u=u,
+            obstacle_path_m=path), ref, n_steps)))
+    return out
+
+
+def build_tasks(env, planner_env, tasks: tuple[str, ...], rng: np.random.Generator, episodes: dict,
+                cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
+    """All requested task instances. `episodes` maps task -> count (tracking always has its two paths)."""
+    unknown = set(tasks) - set(TASKS)
+    if unknown:
+        raise ValueError(f"unknown tasks {sorted(unknown)}; choose from {TASKS}")
+    out: list[TaskInstance] = []
+    for t in TASKS:
+        if t not in tasks:
+            continue
+        if t == "regulation":
+            out += regulation_tasks(env, rng, episodes.get(t, 4), cfg)
+        elif t == "tracking":
+            out += tracking_tasks(env, rng, cfg)
+        elif t == "obstacle":
+            out += obstacle_tasks(env, planner_env, rng, episodes.get(t, 1), cfg)
+        elif t == "self_motion":
+            out += self_motion_tasks(env, rng, episodes.get(t, 1), cfg)
+    return out

@@ -1,0 +1,165 @@
+"""`continuum-bench eval`: data and self-models (cached), the four tasks, metrics, report, videos."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from continuum_bench.envs.tasks import TASKS, TaskConfig, build_tasks
+from continuum_bench.harness.metrics import BARS, episode_metrics
+from continuum_bench.harness.runner import run_episode
+
+RESULTS_SCHEMA_VERSION = 1
+CONTROLLERS = ("node",)
+
+
+@dataclass(frozen=True, kw_only=True)
+class EvalConfig:
+    controller: str = "node"
+    tasks: tuple[str, ...] = TASKS
+    seed: int = 0
+    episodes: dict = field(default_factory=lambda: {"regulation": 4, "obstacle": 1, "self_motion": 1})
+    out_dir: str = "results/eval"
+    cache_dir: str = "results/cache"
+    n_samples: int = 1000  # exploration samples when no dataset is cached
+    node_epochs: int | None = None  # None: NodeConfig's default
+    jacobian: str = "fd"
+    video: bool = True
+    task_config: TaskConfig = TaskConfig()
+
+
+def ensure_selfmodels(cfg: EvalConfig, log=print):
+    """Load the cached dataset and checkpoint for this seed, or make them (and cache them)."""
+    from continuum_bench.selfmodel import dataset as D
+    from continuum_bench.selfmodel import node as N
+
+    cache = Path(cfg.cache_dir)
+    data_path = cache / f"dataset_n{cfg.n_samples}_seed{cfg.seed}.npz"
+    ckpt_path = cache / f"selfmodel_n{cfg.n_samples}_seed{cfg.seed}.pt"
+    if ckpt_path.exists():
+        try:
+            models = N.load_selfmodels(ckpt_path)
+            log(f"self-models: loaded {ckpt_path}")
+            return models, ckpt_path
+        except N.CheckpointError as exc:
+            log(f"self-models: {exc}; training again")
+    if data_path.exists():
+        try:
+            ds = D.load(data_path)
+            log(f"dataset: loaded {data_path} ({len(ds)} samples)")
+        except D.DatasetError as exc:
+            log(f"dataset: {exc}; collecting again")
+            ds = None
+    else:
+        ds = None
+    if ds is None:
+        ds = D.collect(D.CollectConfig(n_samples=cfg.n_samples, seed=cfg.seed))
+        D.save(ds, data_path)
+        log(f"dataset: collected {len(ds)} samples -> {data_path}")
+    node_cfg = N.NodeConfig(seed=cfg.seed) if cfg.node_epochs is None else N.NodeConfig(seed=cfg.seed, epochs=cfg.node_epochs)
+    models, report = N.train_selfmodels(ds, node_cfg)
+    N.save_selfmodels(models, ckpt_path)
+    log(f"self-models: trained in {report['train_s_total']:.0f} s -> {ckpt_path}")
+    log(format_training_report(report))
+    return models, ckpt_path
+
+
+def format_training_report(rep: dict) -> str:
+    s, p = rep["shape"], rep["tip"]
+    return (f"held-out one-step error: shape {s['one_step_mean_px']:.2f} px mean (hold-still baseline "
+            f"{s['hold_baseline_mean_px']:.2f} px), tip {p['one_step_mean_mm']:.2f} mm mean (baseline "
+            f"{p['hold_baseline_mean_mm']:.2f} mm); 20-step open-loop rollout: shape "
+            f"{s['rollout20_mean_px'] or float('nan'):.2f} px, tip {p['rollout20_mean_mm'] or float('nan'):.2f} mm "
+            f"({s['rollout_windows']} windows)")
+
+
+def make_controller(name: str, models, env, jacobian: str = "fd"):
+    from continuum_bench.control.hybrid import HybridConfig
+    from continuum_bench.control.obstacle import ObstacleAwareController
+
+    if name != "node":
+        raise ValueError(f"unknown controller {name!r}; available: {CONTROLLERS}")
+    base = env.backend.base_pixels()
+    return ObstacleAwareController(models, np.stack([base[v] for v in env.views]), HybridConfig(jacobian=jacobian),
+                                   control_dt_s=env.backend.control_dt_s)
+
+
+def summarize(episodes: list[dict]) -> dict:
+    out = {}
+    for task in TASKS:
+        eps = [e for e in episodes if e["task"] == task]
+        if not eps:
+            continue
+        out[task] = {
+            "episodes": len(eps),
+            "passed": sum(e["success"] for e in eps),
+            "worst_final_shape_px": max(max(e["shape_err_px"]["final_max"]) for e in eps),
+            "worst_max_shape_px": max(max(e["shape_err_px"]["max"]) for e in eps),
+            "worst_final_tip_mm": 1e3 * max(e["tip_err_m"]["final"] for e in eps),
+            "worst_mean_tip_mm": 1e3 * max(e["tip_err_m"]["mean"] for e in eps),
+            "worst_max_tip_mm": 1e3 * max(e["tip_err_m"]["max"] for e in eps),
+            "any_contact": any(e["contact"] for e in eps),
+        }
+    return out
+
+
+def run_eval(cfg: EvalConfig, log=print) -> dict:
+    from continuum_bench.envs.env import TendonRobotEnv
+    from continuum_bench.harness.report import write_report
+
+    t_start = time.perf_counter()
+    out = Path(cfg.out_dir)
+    (out / "episodes").mkdir(parents=True, exist_ok=True)
+    models, ckpt = ensure_selfmodels(cfg, log)
+    env = TendonRobotEnv(obs_mode="image", render_mode="rgb_array" if cfg.video else None)
+    planner = TendonRobotEnv(obs_mode="projected")
+    try:
+        rng = np.random.default_rng(cfg.seed)
+        log("recording the task references on the robot ...")
+        instances = build_tasks(env, planner, tuple(cfg.tasks), rng, dict(cfg.episodes), cfg.task_config)
+        controller = make_controller(cfg.controller, models, env, cfg.jacobian)
+        records, metrics = [], []
+        for i, inst in enumerate(instances):
+            video = out / "videos" / f"{inst.name}.mp4" if cfg.video else None
+            rec = run_episode(env, controller, inst, seed=cfg.seed * 1000 + i, controller_name=cfg.controller,
+                              video_path=video)
+            rec.save(out / "episodes" / f"{inst.name}.npz")
+            m = episode_metrics(rec)
+            records.append(rec)
+            metrics.append(m)
+            log(f"{inst.name:22s} final shape {max(m['shape_err_px']['final_max']):5.2f} px  max {max(m['shape_err_px']['max']):5.2f} px  "
+                f"tip final {m['tip_err_m']['final'] * 1e3:5.2f} mm mean {m['tip_err_m']['mean'] * 1e3:5.2f} mm  "
+                f"contact {m['contact']}  {'PASS' if m['success'] else 'FAIL'}  ({rec.wall_s:.0f} s)")
+    finally:
+        env.close()
+        planner.close()
+    results = {
+        "schema_version": RESULTS_SCHEMA_VERSION,
+        "controller": cfg.controller,
+        "seed": cfg.seed,
+        "config": _jsonable(asdict(cfg)),
+        "selfmodel": {"checkpoint": str(ckpt), **models.meta.get("report", {})},
+        "bars": BARS,
+        "episodes": metrics,
+        "summary": summarize(metrics),
+        "wall_s": time.perf_counter() - t_start,
+    }
+    (out / "metrics.json").write_text(json.dumps(_jsonable(results), indent=2))
+    write_report(out, results, records)
+    return results
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x

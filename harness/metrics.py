@@ -1,0 +1,107 @@
+"""Episode metrics (DESIGN.md §5) and the bars of the evaluation issue.
+
+- Shape error of a view at one instant: the largest Euclidean distance between corresponding
+  control points p1..p6 of actual and reference (the paper's "maximum shape error"), px.
+- Tip error: Euclidean distance between the tracker's tip and the reference, m.
+- 3D backbone error: mean distance between actual and reference backbone points at equal arc
+  length (the backbone has fixed length and the same discretization), mm.
+- Obstacle: any robot-obstacle contact, smallest 3D clearance, smallest image distance per view.
+- Self-motion: tip drift, the largest distance of the true tip from where it was at the first
+  step of the episode (the obstacle starts moving with the episode).
+Regulation is read at the end of the episode, tracking over the whole run.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from continuum_bench.harness.records import EpisodeRecord
+from continuum_bench.selfmodel import bezier
+
+ROBOT_LENGTH_M = 0.30
+
+# The bars of the evaluation issue (simulated robot, default non-idealities).
+BARS = {
+    "regulation": {"final_shape_px": 2.0, "final_tip_m": 1.5e-3},
+    "tracking": {"max_shape_px": 2.5, "mean_tip_m": 2.0e-3, "max_tip_m": 4.0e-3},
+    "obstacle": {"final_shape_px": 2.0, "final_tip_m": 1.5e-3},
+    "self_motion": {"tip_drift_m": 3.0e-3},
+}
+
+
+def shape_error_per_view_px(shape: np.ndarray, shape_ref: np.ndarray) -> np.ndarray:
+    """(..., 2) max control-point distance per view."""
+    a = bezier.split_shape_vector(shape)  # (..., 2, 6, 2)
+    r = bezier.split_shape_vector(shape_ref)
+    return np.linalg.norm(a - r, axis=-1).max(-1)
+
+
+def shape_error_mean_per_view_px(shape: np.ndarray, shape_ref: np.ndarray) -> np.ndarray:
+    a = bezier.split_shape_vector(shape)
+    r = bezier.split_shape_vector(shape_ref)
+    return np.linalg.norm(a - r, axis=-1).mean(-1)
+
+
+def backbone_error_mm(backbone: np.ndarray, backbone_ref: np.ndarray) -> np.ndarray:
+    """(T,) mean point distance; backbone (T, N, 3), ref (N, 3) or (T, N, 3)."""
+    return np.linalg.norm(backbone - backbone_ref, axis=-1).mean(-1) * 1e3
+
+
+def episode_metrics(rec: EpisodeRecord) -> dict:
+    if len(rec.t_s) == 0:
+        raise ValueError(f"episode {rec.name!r} has no steps; nothing to measure")
+    se = shape_error_per_view_px(rec.shape, rec.shape_ref)  # (T, 2)
+    se_mean = shape_error_mean_per_view_px(rec.shape, rec.shape_ref)
+    tip_err = np.linalg.norm(rec.tip - rec.tip_ref, axis=-1)
+    bb = backbone_error_mm(rec.backbone, rec.backbone_ref)
+    has_obstacle = bool(np.isfinite(rec.min_clearance_m).any())
+    m = {
+        "task": rec.task,
+        "name": rec.name,
+        "steps": int(len(rec.t_s)),
+        "duration_s": float(rec.t_s[-1]) if len(rec.t_s) else 0.0,
+        "shape_err_px": {
+            "final_max": [float(x) for x in se[-1]],
+            "max": [float(x) for x in se.max(0)],
+            "mean": [float(x) for x in se.mean(0)],
+            "final_mean": [float(x) for x in se_mean[-1]],
+        },
+        "tip_err_m": {
+            "final": float(tip_err[-1]),
+            "mean": float(tip_err.mean()),
+            "max": float(tip_err.max()),
+            "final_pct_length": float(100 * tip_err[-1] / ROBOT_LENGTH_M),
+        },
+        "backbone_err_mm": {"final_mean": float(bb[-1]), "mean": float(bb.mean())},
+        "contact": bool(rec.contact.any()),
+        "contact_steps": int(rec.contact.sum()),
+        "min_clearance_m": float(np.nanmin(rec.min_clearance_m)) if has_obstacle else None,
+        "min_image_dist_px": [float(np.nanmin(rec.image_dist_px[:, v])) if np.isfinite(rec.image_dist_px[:, v]).any()
+                              else None for v in range(2)],
+        "avoid_active_steps": int(rec.avoid_active.sum()),
+        "tip_drift_max_m": None,
+        "wall_s": float(rec.wall_s),
+    }
+    if rec.task == "self_motion":
+        start = rec.tip_true[0]
+        m["tip_drift_max_m"] = float(np.linalg.norm(rec.tip_true - start, axis=-1).max())
+    m["success"], m["bars"] = _judge(rec.task, m)
+    return m
+
+
+def _judge(task: str, m: dict) -> tuple[bool, dict]:
+    """Whether the episode meets the issue's bars, and each check."""
+    b = BARS[task]
+    checks = {}
+    if task in ("regulation", "obstacle"):
+        checks["final_shape_px"] = max(m["shape_err_px"]["final_max"]) <= b["final_shape_px"]
+        checks["final_tip_m"] = m["tip_err_m"]["final"] <= b["final_tip_m"]
+    if task == "tracking":
+        checks["max_shape_px"] = max(m["shape_err_px"]["max"]) <= b["max_shape_px"]
+        checks["mean_tip_m"] = m["tip_err_m"]["mean"] <= b["mean_tip_m"]
+        checks["max_tip_m"] = m["tip_err_m"]["max"] <= b["max_tip_m"]
+    if task in ("obstacle", "self_motion"):
+        checks["no_contact"] = not m["contact"]
+    if task == "self_motion":
+        checks["tip_drift_m"] = m["tip_drift_max_m"] <= b["tip_drift_m"]
+    return all(checks.values()), checks

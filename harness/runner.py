@@ -1,0 +1,128 @@
+"""Run one task episode with any controller that has `predict(obs) -> (action, state)`.
+
+The controller sees arrays only: the env observation (`shape`, `tip`, `u`), the task's references
+for the end of the coming control period (`shape_ref`, `shape_ref_rate`, `tip_ref`,
+`tip_ref_rate`), the obstacle's image centre per view as the encoder found it (`obstacle_px`
+(2, 2), NaN where not seen) and, for controllers with `needs_images = True`, the camera images
+(`images` (2, H, W, 3)) and the reference pose's images (`goal_images`).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from continuum_bench.envs.tasks import TaskInstance, image_distances
+from continuum_bench.harness.records import EpisodeRecord, Snapshot
+from continuum_bench.harness.video import VideoWriter
+from continuum_bench.selfmodel import bezier
+
+SNAPSHOT_FRACTIONS = (0.0, 0.1, 0.3, 1.0)
+
+
+def _obstacle_px(info: dict, views) -> np.ndarray:
+    out = np.full((len(views), 2), np.nan)
+    for i, v in enumerate(views):
+        p = info.get("encoder", {}).get(v, {}).get("obstacle_px")
+        if p is not None:
+            out[i] = p
+    return out
+
+
+def _reference_cps(shape_ref: np.ndarray, base_px: dict, views) -> dict:
+    pts = bezier.split_shape_vector(shape_ref)
+    return {v: bezier.with_base(pts[i], base_px[v]) for i, v in enumerate(views)}
+
+
+def controller_observation(obs: dict, info: dict, inst: TaskInstance, k: int, env, needs_images: bool) -> dict:
+    out = {"shape": obs["shape"], "tip": obs["tip"] if info.get("tip_available", True) else None, "u": obs["u"]}
+    out.update(inst.observation_at(k))
+    out["obstacle_px"] = _obstacle_px(info, env.views)
+    if needs_images:
+        imgs = env.last_images()
+        if imgs is None:
+            raise RuntimeError("this controller needs camera images; run the env with obs_mode='image'")
+        out["images"] = np.stack([imgs[v] for v in env.views])
+        out["goal_images"] = None if inst.goal_images is None else np.stack([inst.goal_images[v] for v in env.views])
+    return out
+
+
+def run_episode(env, controller, inst: TaskInstance, seed: int, controller_name: str = "",
+                video_path: Path | None = None, progress: bool = True, settle_steps: int = 40) -> EpisodeRecord:
+    """Reset the env for the task, run the closed loop for inst.n_steps, return the record."""
+    options: dict = {}
+    if inst.initial_u is not None:
+        options.update(initial_u=inst.initial_u, settle_steps=settle_steps)
+    if inst.obstacle_path_m is not None:
+        options["obstacle_m"] = inst.obstacle_path_m[0]
+    obs, info = env.reset(seed=seed, options=options)
+    if hasattr(controller, "reset"):
+        controller.reset()
+    needs_images = bool(getattr(controller, "needs_images", False))
+    base_px = env.backend.base_pixels()
+    views = env.views
+    dt = env.backend.control_dt_s
+    n = inst.n_steps
+    snap_steps = sorted({min(n - 1, int(round(f * (n - 1)))) for f in SNAPSHOT_FRACTIONS})
+    rows: dict[str, list] = {k: [] for k in ("shape", "tip", "tip_true", "u", "backbone", "contact",
+                                             "clearance", "image_dist", "avoid")}
+    snapshots = []
+    video = None
+    if video_path is not None and env.render_mode == "rgb_array":
+        frame = env.render()
+        video = VideoWriter(video_path, 1.0 / dt, (frame.shape[1], frame.shape[0]))
+    t0 = time.perf_counter()
+    try:
+        for k in tqdm(range(n), desc=f"{controller_name or 'controller'} {inst.name}", unit="step",
+                      disable=not progress, leave=False):
+            if inst.obstacle_path_m is not None and k > 0:
+                env.set_obstacle(inst.obstacle_path_m[k])
+            cobs = controller_observation(obs, info, inst, k, env, needs_images)
+            action, _ = controller.predict(cobs, deterministic=True)
+            obs, _, _, _, info = env.step(action)
+            gt = info.get("ground_truth")
+            if gt is None:
+                raise RuntimeError("the harness measures against simulator ground truth; use the mujoco backend")
+            rows["shape"].append(obs["shape"])
+            rows["tip"].append(obs["tip"])
+            rows["tip_true"].append(gt["tip_m"])
+            rows["u"].append(obs["u"])
+            rows["backbone"].append(gt["backbone_m"])
+            rows["contact"].append(bool(gt["contact"]))
+            obst = gt.get("obstacle_m")
+            if obst is None:
+                rows["clearance"].append(np.nan)
+                rows["image_dist"].append([np.nan] * len(views))
+            else:
+                rows["clearance"].append(gt["min_clearance_m"])
+                rows["image_dist"].append(image_distances(gt["backbone_m"], np.asarray(obst), gt["camera_matrix"], views))
+            rows["avoid"].append(bool(getattr(controller, "last_terms", {}).get("avoid", False)))
+            ref_cp = _reference_cps(inst.shape_ref[k], base_px, views)
+            if k in snap_steps and env.last_images() is not None:
+                cps = env.control_points()
+                imgs = env.last_images()
+                snapshots.append(Snapshot(
+                    t_s=(k + 1) * dt, images=np.stack([imgs[v] for v in views]),
+                    control_points=np.stack([cps[v] for v in views]),
+                    reference_points=np.stack([ref_cp[v] for v in views]),
+                    obstacle_px=_obstacle_px(info, views)))
+            if video is not None:
+                env.set_reference_curves(ref_cp)
+                video.write(env.render())
+    finally:
+        if video is not None:
+            video.close()
+    return EpisodeRecord(
+        task=inst.task, name=inst.name, controller=controller_name, seed=seed, dt_s=dt,
+        t_s=(np.arange(n) + 1) * dt,
+        shape=np.asarray(rows["shape"], np.float64), shape_ref=np.asarray(inst.shape_ref[:n], np.float64),
+        tip=np.asarray(rows["tip"], np.float64), tip_true=np.asarray(rows["tip_true"], np.float64),
+        tip_ref=np.asarray(inst.tip_ref[:n], np.float64), u=np.asarray(rows["u"], np.float64),
+        backbone=np.asarray(rows["backbone"], np.float64), backbone_ref=np.asarray(inst.backbone_ref, np.float64),
+        contact=np.asarray(rows["contact"], bool), min_clearance_m=np.asarray(rows["clearance"], np.float64),
+        image_dist_px=np.asarray(rows["image_dist"], np.float64), avoid_active=np.asarray(rows["avoid"], bool),
+        wall_s=time.perf_counter() - t0, snapshots=snapshots,
+    )

@@ -1,0 +1,84 @@
+"""Controllers: the hybrid law, the obstacle geometry, and bounds."""
+
+import numpy as np
+import pytest
+
+from continuum_bench.control.hybrid import HybridConfig, HybridController
+from continuum_bench.control.obstacle import (ObstacleAwareController, ObstacleConfig, closest_point,
+                                              closest_point_jacobian, curve_weights)
+from continuum_bench.selfmodel import bezier
+from continuum_bench.selfmodel import node as N
+
+
+@pytest.fixture(scope="module")
+def models():
+    cfg = N.NodeConfig(hidden=16)
+    return N.SelfModels(N.NodeModel(24, cfg).eval(), N.NodeModel(3, cfg).eval(), {"control_dt_s": 0.05})
+
+
+def test_closest_point_jacobian_is_the_bernstein_map():
+    rng = np.random.default_rng(0)
+    cps = rng.uniform(20, 200, (2, 6, 2))
+    base = np.array([[128.0, 10.0], [128.0, 10.0]])
+    shape = bezier.shape_vector([bezier.with_base(cps[0], base[0]), bezier.with_base(cps[1], base[1])])
+    w = curve_weights(90)
+    for view in (0, 1):
+        cp = bezier.with_base(cps[view], base[view])
+        j, pc, d = closest_point(cp, np.array([100.0, 100.0]), w)
+        jac = closest_point_jacobian(view, w[j])
+        # p_c moves exactly as the Jacobian says when the shape vector moves
+        dx = rng.normal(size=24)
+        moved = bezier.split_shape_vector(shape + dx)[view]
+        pc_moved = w[j] @ bezier.with_base(moved, base[view])
+        np.testing.assert_allclose(pc_moved - pc, jac @ dx, atol=1e-9)
+        assert np.count_nonzero(jac[:, [k for k in range(24) if (k % 12) // 6 != view]]) == 0
+
+
+def test_hybrid_step_is_bounded_and_rejects_bad_observations(models):
+    ctl = HybridController(models, HybridConfig(max_du_per_step=0.1))
+    obs = {"shape": np.full(24, 100.0), "tip": np.array([0, 0, 0.12]), "u": np.full(6, 0.95),
+           "shape_ref": np.full(24, 300.0), "tip_ref": np.array([0.1, 0, 0.12])}
+    a, _ = ctl.predict(obs)
+    assert a.shape == (6,) and np.all(np.abs(a) <= 1.0)
+    assert np.all(np.abs(a - obs["u"]) <= 0.1 + 1e-6)
+    with pytest.raises(ValueError, match="shape_ref"):
+        ctl.predict(dict(obs, shape_ref=np.full(24, np.nan)))
+    with pytest.raises(ValueError, match="tip tracker"):
+        ctl.predict(dict(obs, tip=None))
+    a2, _ = HybridController(models, HybridConfig(use_tip=False)).predict(dict(obs, tip=None))
+    assert np.isfinite(a2).all()
+
+
+def test_escape_moves_the_closest_point_away(models):
+    """With a self-model whose Jacobian is known, the escape rate pushes p_c away from the obstacle."""
+    base = np.array([[128.0, 20.0], [128.0, 20.0]])
+    ctl = ObstacleAwareController(models, base, HybridConfig(), ObstacleConfig(warning_distance_px=30.0))
+    line = np.stack([np.full(6, 128.0), np.linspace(40, 140, 6)], axis=1)  # a straight robot in both views
+    shape = bezier.shape_vector([bezier.with_base(line, base[0]), bezier.with_base(line, base[1])])
+    rng = np.random.default_rng(1)
+    js = rng.normal(size=(24, 6)) * 20
+    obstacle = np.array([[138.0, 100.0], [118.0, 100.0]])
+    (d1, e1), (d2, e2) = ctl.view_escapes(shape, obstacle, np.linalg.pinv(js))
+    assert d1 == pytest.approx(10.0, abs=0.5) and d2 == pytest.approx(10.0, abs=0.5)
+    for view, e in ((0, e1), (1, e2)):
+        dx = js @ e  # shape rate the escape asks for, through the same Jacobian
+        moved = bezier.split_shape_vector(shape + 1e-3 * dx)[view]
+        _, _, d_after = closest_point(bezier.with_base(moved, base[view]), obstacle[view], curve_weights(90))
+        assert d_after > [d1, d2][view]
+
+
+def test_switching_rule(models):
+    base = np.array([[128.0, 20.0], [128.0, 20.0]])
+    ctl = ObstacleAwareController(models, base, HybridConfig(), ObstacleConfig(warning_distance_px=16.0))
+    line = np.stack([np.full(6, 128.0), np.linspace(40, 140, 6)], axis=1)
+    shape = bezier.shape_vector([bezier.with_base(line, base[0]), bezier.with_base(line, base[1])])
+    obs = {"shape": shape, "tip": np.array([0, 0, 0.12]), "u": np.zeros(6), "shape_ref": shape + 5,
+           "tip_ref": np.array([0, 0, 0.12])}
+    ctl.predict(dict(obs, obstacle_px=np.array([[138.0, 100.0], [118.0, 100.0]])))
+    assert ctl.last_terms["avoid"]  # both views within d_w
+    ctl.predict(dict(obs, obstacle_px=np.array([[138.0, 100.0], [60.0, 100.0]])))
+    assert not ctl.last_terms["avoid"]  # view 2 is clear: no 3D contact possible
+    # a view that loses sight of the obstacle keeps its last known position
+    ctl.predict(dict(obs, obstacle_px=np.array([[138.0, 100.0], [118.0, 100.0]])))
+    ctl.predict(dict(obs, obstacle_px=np.array([[138.0, 100.0], [np.nan, np.nan]])))
+    assert ctl.last_terms["avoid"]

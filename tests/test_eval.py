@@ -1,0 +1,35 @@
+"""End-to-end smoke run of `continuum-bench eval` with tiny budgets: every task, every artefact."""
+
+import json
+
+from continuum_bench.envs.tasks import TASKS, TaskConfig
+from continuum_bench.harness.evaluate import EvalConfig, run_eval
+
+TINY = TaskConfig(regulation_duration_s=0.6, tracking_duration_s=1.0, obstacle_duration_s=0.6,
+                  self_motion_duration_s=0.6, settle_steps=4, average_frames=2)
+
+
+def test_eval_smoke_all_tasks(tmp_path):
+    cfg = EvalConfig(out_dir=str(tmp_path / "out"), cache_dir=str(tmp_path / "cache"), n_samples=60,
+                     node_epochs=20, episodes={"regulation": 1, "obstacle": 1, "self_motion": 1},
+                     task_config=TINY)
+    res = run_eval(cfg, log=lambda *_: None)
+    out = tmp_path / "out"
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["schema_version"] == 1 and metrics["controller"] == "node" and metrics["seed"] == 0
+    tasks = [e["task"] for e in metrics["episodes"]]
+    assert sorted(set(tasks)) == sorted(TASKS) and tasks.count("tracking") == 2
+    for e in metrics["episodes"]:
+        for key in ("name", "shape_err_px", "tip_err_m", "backbone_err_mm", "contact", "min_clearance_m",
+                    "tip_drift_max_m", "success", "wall_s"):
+            assert key in e
+        assert len(e["shape_err_px"]["final_max"]) == 2
+        assert (out / "videos" / f"{e['name']}.mp4").stat().st_size > 0
+        assert (e["min_clearance_m"] is not None) == (e["task"] in ("obstacle", "self_motion"))
+    assert (out / "report.md").read_text().count("regulation_00") >= 1
+    assert (out / "figures" / "error_distributions.png").exists()
+    # the second run uses the cache instead of collecting and training again
+    logs = []
+    run_eval(cfg, log=logs.append)
+    assert any("loaded" in line for line in logs)
+    assert res["summary"]["regulation"]["episodes"] == 1

@@ -1,0 +1,106 @@
+"""Dataset files, the neural-ODE self-models and their Jacobians."""
+
+import numpy as np
+import pytest
+import torch
+
+from continuum_bench.control.jacobians import damped_pinv, model_jacobian
+from continuum_bench.selfmodel import dataset as D
+from continuum_bench.selfmodel import node as N
+
+
+@pytest.fixture(scope="module")
+def small_dataset():
+    return D.collect(D.CollectConfig(n_samples=240, seed=3, obs_mode="projected", episode_length=240), progress=False)
+
+
+def test_collect_is_consecutive_and_in_range(small_dataset):
+    ds = small_dataset
+    assert len(ds) == 240 and ds.meta["seed"] == 3 and ds.meta["schema_version"] == D.SCHEMA_VERSION
+    same_ep = ds.episode[1:] == ds.episode[:-1]
+    # x(t+) of a sample is x(t0) of the next one within an episode (rollouts rely on it)
+    np.testing.assert_array_equal(ds.shape_t1[:-1][same_ep], ds.shape_t0[1:][same_ep])
+    assert np.abs(ds.u).max() <= 1.0
+    step = np.abs(np.diff(ds.u, axis=0))[same_ep].max()
+    assert step <= D.CollectConfig().max_step_u + 1e-6
+    assert np.ptp(ds.u, axis=0).min() > 0.5  # the walk explores every input
+
+
+def test_save_load_roundtrip_and_schema_checks(small_dataset, tmp_path):
+    path = D.save(small_dataset, tmp_path / "d.npz")
+    back = D.load(path)
+    np.testing.assert_array_equal(back.shape_t0, small_dataset.shape_t0)
+    assert back.meta == small_dataset.meta
+    # another schema version is refused with a message that says what to do
+    z = dict(np.load(path))
+    import json
+    meta = json.loads(str(z["meta_json"]))
+    meta["schema_version"] = 999
+    z["meta_json"] = np.array(json.dumps(meta))
+    np.savez(tmp_path / "old.npz", **z)
+    with pytest.raises(D.DatasetError, match="collect"):
+        D.load(tmp_path / "old.npz")
+    z["meta_json"] = np.array(json.dumps(small_dataset.meta))
+    z["u"] = z["u"][:, :5]
+    np.savez(tmp_path / "bad.npz", **z)
+    with pytest.raises(D.DatasetError, match="'u'"):
+        D.load(tmp_path / "bad.npz")
+    with pytest.raises(D.DatasetError, match="no such dataset"):
+        D.load(tmp_path / "missing.npz")
+
+
+@pytest.fixture(scope="module")
+def trained(small_dataset):
+    return N.train_selfmodels(small_dataset, N.NodeConfig(epochs=500), progress=False)
+
+
+def test_training_fits_the_one_period_response(trained, small_dataset):
+    models, rep = trained
+    tr, _ = N.split_indices(small_dataset.episode, N.NodeConfig().val_fraction)
+    for which, model in (("shape", models.shape), ("tip", models.tip)):
+        fit = N.one_step_errors(model, small_dataset, which, tr).mean()
+        x0 = small_dataset.shape_t0 if which == "shape" else small_dataset.tip_t0
+        x1 = small_dataset.shape_t1 if which == "shape" else small_dataset.tip_t1
+        still = N._point_errors((x1 - x0)[tr].astype(np.float64), which).mean()
+        assert fit < 0.5 * still, (which, fit, still)  # it learned the motion, not "stay put"
+    for which in ("shape", "tip"):  # the report carries held-out numbers for the CLI
+        assert rep[which]["rollout_windows"] > 0
+
+
+def test_checkpoint_roundtrip_uses_weights_only(trained, tmp_path):
+    models, _ = trained
+    path = N.save_selfmodels(models, tmp_path / "sm.pt")
+    assert path.with_suffix(".json").exists()
+    back = N.load_selfmodels(path)
+    x = torch.randn(4, 24) * 10 + 120
+    u = torch.rand(4, 6) * 2 - 1
+    with torch.no_grad():
+        torch.testing.assert_close(back.shape(x, u), models.shape(x, u))
+    blob = torch.load(path, weights_only=True)
+    blob["meta_json"] = blob["meta_json"].replace('"schema_version": 1', '"schema_version": 7')
+    torch.save(blob, tmp_path / "old.pt")
+    with pytest.raises(N.CheckpointError, match="Train again"):
+        N.load_selfmodels(tmp_path / "old.pt")
+
+
+@pytest.mark.parametrize("which", ["shape", "tip"])
+def test_jacobian_modes_agree(trained, small_dataset, which):
+    models, _ = trained
+    model = getattr(models, which)
+    x = (small_dataset.shape_t0 if which == "shape" else small_dataset.tip_t0)[17]
+    u = small_dataset.u[17]
+    _, j_fd = model_jacobian(model, x, u, "fd", delta_u=1e-2)
+    p_ex, j_ex = model_jacobian(model, x, u, "exact")
+    p_fn, j_fn = model_jacobian(model, x, u, "func")
+    scale = np.abs(j_fn).max()
+    assert scale > 0
+    np.testing.assert_allclose(j_ex, j_fn, atol=1e-4 * scale)  # both exact
+    np.testing.assert_allclose(j_fd, j_fn, atol=2e-2 * scale)  # O(Δu²) and float32 round-off
+    np.testing.assert_allclose(p_ex, p_fn, rtol=1e-5, atol=1e-5)
+
+
+def test_damped_pinv_matches_pinv_when_well_conditioned():
+    rng = np.random.default_rng(0)
+    for shape in ((24, 6), (3, 6)):
+        j = rng.normal(size=shape) * 10
+        np.testing.assert_allclose(damped_pinv(j, 1e-6), np.linalg.pinv(j), atol=1e-6)
