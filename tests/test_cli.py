@@ -6,7 +6,9 @@ import pytest
 from continuum_bench.harness.cli import build_parser, main
 
 
-@pytest.mark.parametrize("argv", [["--help"], ["demo", "--help"], ["bench", "--help"], ["bench", "env", "--help"]])
+@pytest.mark.parametrize("argv", [["--help"], ["demo", "--help"], ["bench", "--help"], ["bench", "env", "--help"],
+                                  ["bench", "control", "--help"], ["eval", "--help"], ["collect", "--help"],
+                                  ["train", "--help"], ["train", "selfmodel", "--help"]])
 def test_every_subcommand_has_help(argv, capsys):
     with pytest.raises(SystemExit) as exc:
         main(argv)
@@ -27,3 +29,16 @@ def test_demo_writes_video_and_png(tmp_path):
 
     cap = cv2.VideoCapture(str(tmp_path / "demo.mp4"))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 10
+
+
+def test_eval_rejects_unknown_task(capsys):
+    assert main(["eval", "--tasks", "regulation,juggling"]) == 2
+    assert "juggling" in capsys.readouterr().err
+
+
+def test_collect_and_train_from_the_command_line(tmp_path, capsys):
+    data = tmp_path / "d.npz"
+    assert main(["collect", "--samples", "50", "--obs-mode", "projected", "--out", str(data)]) == 0
+    assert main(["train", "selfmodel", "--data", str(data), "--out", str(tmp_path / "m.pt"), "--epochs", "5"]) == 0
+    out = capsys.readouterr().out
+    assert "held-out one-step error" in out and (tmp_path / "m.json").exists()
