@@ -51,9 +51,11 @@ def make_backend(backend: str | Backend, obs_mode: str, **backend_kwargs) -> Bac
             sim = replace(sim, render=False)
         return MujocoBackend(sim)
     if backend == "hardware":
-        raise NotImplementedError(
-            "backend='hardware' is not available yet (see the hardware issue); use backend='mujoco'"
-        )
+        if obs_mode != "image":
+            raise ValueError("backend='hardware' needs obs_mode='image': there is no simulator to project")
+        from continuum_bench.envs.hardware import make_hardware_backend
+
+        return make_hardware_backend(**backend_kwargs)
     raise ValueError(f"unknown backend {backend!r}; use 'mujoco', 'hardware' or a Backend instance")
 
 
