@@ -58,8 +58,11 @@ class HybridController:
 
     name = "node"
 
-    def __init__(self, models: SelfModels, config: HybridConfig = HybridConfig(), control_dt_s: float | None = None):
-        self.models = models
+    def __init__(self, models: SelfModels | None, config: HybridConfig = HybridConfig(),
+                 control_dt_s: float | None = None):
+        if models is None and control_dt_s is None:
+            raise ValueError("control_dt_s is needed when no self-models are given")
+        self.models = models  # None for subclasses that bring their own Jacobians (baselines/reference.py)
         self.config = config
         self.control_dt_s = float(control_dt_s or models.control_dt_s)
         self.last_terms: dict = {}

@@ -11,10 +11,10 @@ import numpy as np
 
 from continuum_bench.envs.tasks import TASKS, TaskConfig, build_tasks
 from continuum_bench.harness.metrics import BARS, episode_metrics
-from continuum_bench.harness.runner import run_episode
+from continuum_bench.harness.runner import run_episode, unsupported_reason
 
 RESULTS_SCHEMA_VERSION = 1
-CONTROLLERS = ("node",)
+CONTROLLERS = ("node", "dvik", "sac", "ppo", "oracle", "broyden")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -30,16 +30,36 @@ class EvalConfig:
     jacobian: str = "fd"
     video: bool = True
     task_config: TaskConfig = TaskConfig()
+    checkpoints: dict = field(default_factory=dict)  # controller name -> checkpoint path (overrides the cache)
+
+
+def dataset_path(cfg: EvalConfig) -> Path:
+    return Path(cfg.cache_dir) / f"dataset_n{cfg.n_samples}_seed{cfg.seed}.npz"
+
+
+def ensure_dataset(cfg: EvalConfig, log=print):
+    """The cached exploration dataset for this seed, or a freshly collected (and cached) one."""
+    from continuum_bench.selfmodel import dataset as D
+
+    path = dataset_path(cfg)
+    if path.exists():
+        try:
+            ds = D.load(path)
+            log(f"dataset: loaded {path} ({len(ds)} samples)")
+            return ds
+        except D.DatasetError as exc:
+            log(f"dataset: {exc}; collecting again")
+    ds = D.collect(D.CollectConfig(n_samples=cfg.n_samples, seed=cfg.seed))
+    D.save(ds, path)
+    log(f"dataset: collected {len(ds)} samples -> {path}")
+    return ds
 
 
 def ensure_selfmodels(cfg: EvalConfig, log=print):
-    """Load the cached dataset and checkpoint for this seed, or make them (and cache them)."""
-    from continuum_bench.selfmodel import dataset as D
+    """Load the cached checkpoint for this seed, or train one (on the cached or a new dataset) and cache it."""
     from continuum_bench.selfmodel import node as N
 
-    cache = Path(cfg.cache_dir)
-    data_path = cache / f"dataset_n{cfg.n_samples}_seed{cfg.seed}.npz"
-    ckpt_path = cache / f"selfmodel_n{cfg.n_samples}_seed{cfg.seed}.pt"
+    ckpt_path = Path(cfg.cache_dir) / f"selfmodel_n{cfg.n_samples}_seed{cfg.seed}.pt"
     if ckpt_path.exists():
         try:
             models = N.load_selfmodels(ckpt_path)
@@ -47,19 +67,7 @@ def ensure_selfmodels(cfg: EvalConfig, log=print):
             return models, ckpt_path
         except N.CheckpointError as exc:
             log(f"self-models: {exc}; training again")
-    if data_path.exists():
-        try:
-            ds = D.load(data_path)
-            log(f"dataset: loaded {data_path} ({len(ds)} samples)")
-        except D.DatasetError as exc:
-            log(f"dataset: {exc}; collecting again")
-            ds = None
-    else:
-        ds = None
-    if ds is None:
-        ds = D.collect(D.CollectConfig(n_samples=cfg.n_samples, seed=cfg.seed))
-        D.save(ds, data_path)
-        log(f"dataset: collected {len(ds)} samples -> {data_path}")
+    ds = ensure_dataset(cfg, log)
     node_cfg = N.NodeConfig(seed=cfg.seed) if cfg.node_epochs is None else N.NodeConfig(seed=cfg.seed, epochs=cfg.node_epochs)
     models, report = N.train_selfmodels(ds, node_cfg)
     N.save_selfmodels(models, ckpt_path)
@@ -77,15 +85,76 @@ def format_training_report(rep: dict) -> str:
             f"({s['rollout_windows']} windows)")
 
 
-def make_controller(name: str, models, env, jacobian: str = "fd"):
+def ensure_dvik(cfg: EvalConfig, log=print) -> Path:
+    """The DVIK checkpoint for this seed (cached), trained on the same exploration data when missing."""
+    from continuum_bench.baselines import dvik as V
+
+    path = Path(cfg.checkpoints.get("dvik") or Path(cfg.cache_dir) / f"dvik_n{cfg.n_samples}_seed{cfg.seed}.pt")
+    if path.exists():
+        try:
+            V.load_dvik_net(path)
+            log(f"dvik: loaded {path}")
+            return path
+        except V.DvikError as exc:
+            if "dvik" in cfg.checkpoints:
+                raise
+            log(f"dvik: {exc}; training again")
+    elif "dvik" in cfg.checkpoints:
+        raise FileNotFoundError(f"{path}: no such DVIK checkpoint; train one with `continuum-bench train dvik`")
+    ds = ensure_dataset(cfg, log)
+    net, meta = V.train_dvik(ds, V.DvikConfig(seed=cfg.seed))
+    V.save_dvik(net, path, meta)
+    log(f"dvik: trained -> {path}; {V.format_report(meta['report'])}")
+    return path
+
+
+def ensure_rl(cfg: EvalConfig, algo: str, log=print) -> Path:
+    """The SB3 checkpoint folder for algo and this seed (cached), trained with the default budget when missing."""
+    from continuum_bench.baselines import rl
+
+    rl_cfg = rl.RlConfig(algo=algo, seed=cfg.seed)
+    out = Path(cfg.checkpoints.get(algo) or Path(cfg.cache_dir) / f"rl_{algo}_seed{cfg.seed}")
+    sidecar = (out / rl.SIDECAR_FILE) if out.suffix != ".zip" else out.with_suffix(".json")
+    if sidecar.exists():
+        log(f"{algo}: loaded {out}")
+        return out
+    if algo in cfg.checkpoints:
+        raise FileNotFoundError(f"{out}: no such {algo} checkpoint; train one with `continuum-bench train rl --algo {algo}`")
+    log(f"{algo}: no checkpoint at {out}; training with the default budget ({rl_cfg.total_timesteps} steps)")
+    rl.train_rl(rl_cfg, out)
+    return out
+
+
+def make_controller(name: str, models, env, jacobian: str = "fd", cfg: EvalConfig | None = None, log=print):
+    """The controller `name` for this env. models: the self-models ("node" only); cfg: where the
+    baselines' checkpoints are cached (they are trained when missing)."""
     from continuum_bench.control.hybrid import HybridConfig
     from continuum_bench.control.obstacle import ObstacleAwareController
 
-    if name != "node":
-        raise ValueError(f"unknown controller {name!r}; available: {CONTROLLERS}")
+    cfg = cfg or EvalConfig()
     base = env.backend.base_pixels()
-    return ObstacleAwareController(models, np.stack([base[v] for v in env.views]), HybridConfig(jacobian=jacobian),
-                                   control_dt_s=env.backend.control_dt_s)
+    base_px = np.stack([base[v] for v in env.views])
+    dt = env.backend.control_dt_s
+    if name == "node":
+        return ObstacleAwareController(models, base_px, HybridConfig(jacobian=jacobian), control_dt_s=dt)
+    if name == "oracle":
+        from continuum_bench.baselines.reference import OracleController
+        from continuum_bench.envs.oracle import SimulatorJacobian
+
+        return OracleController(SimulatorJacobian(env.backend), base_px, control_dt_s=dt)
+    if name == "broyden":
+        from continuum_bench.baselines.reference import BroydenController
+
+        return BroydenController(base_px, control_dt_s=dt)
+    if name == "dvik":
+        from continuum_bench.baselines.dvik import load_dvik
+
+        return load_dvik(ensure_dvik(cfg, log))
+    if name in ("sac", "ppo"):
+        from continuum_bench.baselines.rl import load_rl_controller
+
+        return load_rl_controller(ensure_rl(cfg, name, log), name=name)
+    raise ValueError(f"unknown controller {name!r}; available: {', '.join(CONTROLLERS)}")
 
 
 def summarize(episodes: list[dict]) -> dict:
@@ -114,16 +183,20 @@ def run_eval(cfg: EvalConfig, log=print) -> dict:
     t_start = time.perf_counter()
     out = Path(cfg.out_dir)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
-    models, ckpt = ensure_selfmodels(cfg, log)
+    models, ckpt = ensure_selfmodels(cfg, log) if cfg.controller == "node" else (None, None)
     env = TendonRobotEnv(obs_mode="image", render_mode="rgb_array" if cfg.video else None)
     planner = TendonRobotEnv(obs_mode="projected")
     try:
+        controller = make_controller(cfg.controller, models, env, cfg.jacobian, cfg, log)
         rng = np.random.default_rng(cfg.seed)
         log("recording the task references on the robot ...")
         instances = build_tasks(env, planner, tuple(cfg.tasks), rng, dict(cfg.episodes), cfg.task_config)
-        controller = make_controller(cfg.controller, models, env, cfg.jacobian)
         records, metrics = [], []
         for i, inst in enumerate(instances):
+            why = unsupported_reason(controller, inst)
+            if why is not None:
+                log(f"{inst.name:22s} skipped: {cfg.controller} {why}")
+                continue
             video = out / "videos" / f"{inst.name}.mp4" if cfg.video else None
             rec = run_episode(env, controller, inst, seed=cfg.seed * 1000 + i, controller_name=cfg.controller,
                               video_path=video)
@@ -142,7 +215,7 @@ def run_eval(cfg: EvalConfig, log=print) -> dict:
         "controller": cfg.controller,
         "seed": cfg.seed,
         "config": _jsonable(asdict(cfg)),
-        "selfmodel": {"checkpoint": str(ckpt), **models.meta.get("report", {})},
+        "selfmodel": None if models is None else {"checkpoint": str(ckpt), **models.meta.get("report", {})},
         "bars": BARS,
         "episodes": metrics,
         "summary": summarize(metrics),

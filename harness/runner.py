@@ -50,6 +50,13 @@ def controller_observation(obs: dict, info: dict, inst: TaskInstance, k: int, en
     return out
 
 
+def unsupported_reason(controller, inst: TaskInstance) -> str | None:
+    """Why this controller cannot run this task instance (None: it can)."""
+    if getattr(controller, "needs_images", False) and inst.goal_images is None:
+        return "needs a static goal image; the task's reference moves (tracking)"
+    return None
+
+
 def run_episode(env, controller, inst: TaskInstance, seed: int, controller_name: str = "",
                 video_path: Path | None = None, progress: bool = True, settle_steps: int = 40) -> EpisodeRecord:
     """Reset the env for the task, run the closed loop for inst.n_steps, return the record."""

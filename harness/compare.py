@@ -1,0 +1,258 @@
+"""`continuum-bench compare`: every contender on the same references, seeds and time budget (issue 4).
+
+The paper's comparison: N (default 12) random reachable reference shapes, recorded on the robot at
+random commands like the regulation task, each run for the regulation duration (10 s) from the
+straight pose; the final maximum shape error per view is the score. Then the obstacle case
+(contact or not, minimum 3D clearance). Optionally (`include_tasks`) the tracking and self-motion
+tasks too, for the contenders that can run them (DVIK needs a static goal image, so it cannot track).
+
+All contenders see the same task instances (recorded once), the same episode seeds
+(`seed * 1000 + i`) and the same number of control periods. Controllers that need a checkpoint are
+loaded from the cache (`cache_dir`) or trained there with their default budget when missing.
+
+Outputs in `out_dir`: comparison.json (per-episode metrics per contender, summary, the paper's
+claims with the numbers and whether each reproduced), comparison.md (the table and the claims),
+boxplot_view1.png and boxplot_view2.png (final shape error per contender).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from continuum_bench.envs.tasks import TaskConfig, obstacle_tasks, regulation_tasks, self_motion_tasks, tracking_tasks
+from continuum_bench.harness.evaluate import CONTROLLERS, EvalConfig, _jsonable, ensure_selfmodels, make_controller
+from continuum_bench.harness.metrics import episode_metrics
+from continuum_bench.harness.runner import run_episode, unsupported_reason
+
+COMPARISON_SCHEMA_VERSION = 1
+DEFAULT_CONTROLLERS = CONTROLLERS
+# Thresholds that turn the paper's words into tests (stated in comparison.md with the outcome).
+CLOSE_RATIO = 1.5  # (a) "close": median view-2 error <= 1.5 x median view-1 error + CLOSE_SLACK_PX
+CLOSE_SLACK_PX = 0.5
+MUCH_LARGER_RATIO = 2.0  # (b) "much larger": median view-2 error >= 2 x median view-1 error
+
+
+@dataclass(frozen=True, kw_only=True)
+class CompareConfig:
+    controllers: tuple[str, ...] = DEFAULT_CONTROLLERS
+    seed: int = 0
+    n_references: int = 12
+    n_obstacle: int = 1
+    include_tasks: bool = True  # also tracking (both paths) and self-motion
+    out_dir: str = "results/compare"
+    cache_dir: str = "results/cache"
+    n_samples: int = 1000
+    checkpoints: dict = field(default_factory=dict)  # controller -> checkpoint path
+    save_episodes: bool = True
+    task_config: TaskConfig = TaskConfig()
+
+    def __post_init__(self):
+        unknown = [c for c in self.controllers if c not in CONTROLLERS]
+        if unknown or not self.controllers:
+            raise ValueError(f"unknown controllers {unknown}; choose from {', '.join(CONTROLLERS)}")
+        if self.n_references < 1 or self.n_obstacle < 0:
+            raise ValueError("need n_references >= 1 and n_obstacle >= 0")
+
+
+def build_instances(env, planner, cfg: CompareConfig) -> list:
+    """The shared task instances: references, obstacle case(s), then (optionally) tracking and self-motion."""
+    rng = np.random.default_rng(cfg.seed)
+    refs = [replace(inst, name=f"reference_{i:02d}")
+            for i, inst in enumerate(regulation_tasks(env, rng, cfg.n_references, cfg.task_config))]
+    out = refs + obstacle_tasks(env, planner, rng, cfg.n_obstacle, cfg.task_config)
+    if cfg.include_tasks:
+        out += tracking_tasks(env, rng, cfg.task_config) + self_motion_tasks(env, rng, 1, cfg.task_config)
+    return out
+
+
+def summarize_contender(episodes: list[dict]) -> dict:
+    refs = [e for e in episodes if e["task"] == "regulation"]
+    out: dict = {"references": len(refs)}
+    if refs:
+        fin = np.array([e["shape_err_px"]["final_max"] for e in refs])  # (n, 2)
+        tip = np.array([e["tip_err_m"]["final"] for e in refs])
+        out.update({
+            "final_shape_px_view1": fin[:, 0].tolist(), "final_shape_px_view2": fin[:, 1].tolist(),
+            "median_final_shape_px": np.median(fin, axis=0).tolist(), "mean_final_shape_px": fin.mean(0).tolist(),
+            "median_final_tip_mm": float(1e3 * np.median(tip)),
+            "regulation_passed": int(sum(e["success"] for e in refs)),
+        })
+    obst = [e for e in episodes if e["task"] == "obstacle"]
+    if obst:
+        out["obstacle"] = [{"name": e["name"], "contact": e["contact"], "min_clearance_m": e["min_clearance_m"],
+                            "final_shape_px": e["shape_err_px"]["final_max"], "success": e["success"]} for e in obst]
+    for task in ("tracking", "self_motion"):
+        eps = [e for e in episodes if e["task"] == task]
+        if eps:
+            out[task] = [{"name": e["name"], "max_shape_px": e["shape_err_px"]["max"],
+                          "mean_tip_mm": 1e3 * e["tip_err_m"]["mean"], "contact": e["contact"],
+                          "tip_drift_max_mm": None if e.get("tip_drift_max_m") is None else 1e3 * e["tip_drift_max_m"],
+                          "success": e["success"]} for e in eps]
+    return out
+
+
+def paper_claims(summary: dict) -> list[dict]:
+    """The paper's four comparative claims, each with the numbers and 'reproduced' true/false/None (not run)."""
+    node, dvik = summary.get("node"), summary.get("dvik")
+
+    def med(s):
+        return None if s is None or "median_final_shape_px" not in s else s["median_final_shape_px"]
+
+    claims = []
+    m = med(node)
+    claims.append({
+        "id": "a", "claim": "the self-model controller's view-2 error is close to its view-1 error",
+        "test": f"median view-2 <= {CLOSE_RATIO} x median view-1 + {CLOSE_SLACK_PX} px (node, final max shape error)",
+        "numbers": m, "reproduced": None if m is None else bool(m[1] <= CLOSE_RATIO * m[0] + CLOSE_SLACK_PX)})
+    d = med(dvik)
+    claims.append({
+        "id": "b", "claim": "DVIK's view-2 error is much larger than its view-1 error",
+        "test": f"median view-2 >= {MUCH_LARGER_RATIO} x median view-1 (dvik)",
+        "numbers": d, "reproduced": None if d is None else bool(d[1] >= MUCH_LARGER_RATIO * d[0])})
+    claims.append({
+        "id": "c", "claim": "the self-model controller's view-1 error is smaller than DVIK's",
+        "test": "median view-1 (node) < median view-1 (dvik)",
+        "numbers": None if m is None or d is None else {"node": m[0], "dvik": d[0]},
+        "reproduced": None if m is None or d is None else bool(m[0] < d[0])})
+    no, do = (None if s is None else s.get("obstacle") for s in (node, dvik))
+    claims.append({
+        "id": "d", "claim": "with the obstacle, the self-model controller avoids contact and DVIK does not",
+        "test": "no contact in any obstacle episode (node) and contact in at least one (dvik)",
+        "numbers": None if not no or not do else {"node_contact": [e["contact"] for e in no],
+                                                  "dvik_contact": [e["contact"] for e in do]},
+        "reproduced": None if not no or not do else bool(not any(e["contact"] for e in no)
+                                                         and any(e["contact"] for e in do))})
+    return claims
+
+
+def run_compare(cfg: CompareConfig, log=print) -> dict:
+    from continuum_bench.envs.env import TendonRobotEnv
+
+    t_start = time.perf_counter()
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ecfg = EvalConfig(seed=cfg.seed, cache_dir=cfg.cache_dir, n_samples=cfg.n_samples,
+                      checkpoints=dict(cfg.checkpoints), video=False)
+    env = TendonRobotEnv(obs_mode="image")
+    planner = TendonRobotEnv(obs_mode="projected")
+    results: dict = {"episodes": {}, "skipped": {}, "wall_s": {}}
+    try:
+        # Every contender's artefacts first, so a failure to train shows before the long part.
+        controllers = {}
+        for name in cfg.controllers:
+            models = ensure_selfmodels(ecfg, log)[0] if name == "node" else None
+            controllers[name] = make_controller(name, models, env, "fd", ecfg, log)
+        log("recording the shared references on the robot ...")
+        instances = build_instances(env, planner, cfg)
+        for name, ctrl in controllers.items():
+            t0 = time.perf_counter()
+            eps, skipped = [], []
+            for i, inst in enumerate(instances):
+                why = unsupported_reason(ctrl, inst)
+                if why is not None:
+                    skipped.append({"name": inst.name, "reason": why})
+                    continue
+                rec = run_episode(env, ctrl, inst, seed=cfg.seed * 1000 + i, controller_name=name)
+                if cfg.save_episodes:
+                    (out / "episodes" / name).mkdir(parents=True, exist_ok=True)
+                    rec.save(out / "episodes" / name / f"{inst.name}.npz")
+                m = episode_metrics(rec)
+                eps.append(m)
+                log(f"{name:8s} {inst.name:18s} final {m['shape_err_px']['final_max'][0]:6.2f} / "
+                    f"{m['shape_err_px']['final_max'][1]:6.2f} px  tip {1e3 * m['tip_err_m']['final']:6.2f} mm  "
+                    f"contact {m['contact']}")
+            results["episodes"][name] = eps
+            results["skipped"][name] = skipped
+            results["wall_s"][name] = time.perf_counter() - t0
+    finally:
+        env.close()
+        planner.close()
+    summary = {name: summarize_contender(eps) for name, eps in results["episodes"].items()}
+    comparison = {
+        "schema_version": COMPARISON_SCHEMA_VERSION,
+        "seed": cfg.seed,
+        "controllers": list(cfg.controllers),
+        "config": _jsonable(asdict(cfg)),
+        "protocol": {"n_references": cfg.n_references, "reference_duration_s": cfg.task_config.regulation_duration_s,
+                     "episode_seeds": "seed * 1000 + episode index, the same for every contender",
+                     "obs_mode": "image"},
+        "summary": summary,
+        "claims": paper_claims(summary),
+        **results,
+        "total_wall_s": time.perf_counter() - t_start,
+    }
+    comparison = _jsonable(comparison)
+    (out / "comparison.json").write_text(json.dumps(comparison, indent=2))
+    plot_boxplots(summary, out)
+    (out / "comparison.md").write_text(markdown(comparison))
+    return comparison
+
+
+def plot_boxplots(summary: dict, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [n for n, s in summary.items() if s.get("references")]
+    paths = []
+    for v in (1, 2):
+        fig, ax = plt.subplots(figsize=(1.2 * max(len(names), 3) + 1.5, 3.6))
+        data = [summary[n][f"final_shape_px_view{v}"] for n in names]
+        if data:
+            ax.boxplot(data, showfliers=True)
+            ax.set_xticks(range(1, len(names) + 1), names)
+            for i, d in enumerate(data, start=1):
+                ax.scatter(np.full(len(d), i) + np.linspace(-0.12, 0.12, len(d)), d, s=10, color="k", alpha=0.5, zorder=3)
+        ax.axhline(2.0, color="tab:red", lw=0.8, ls=":", label="regulation bar 2 px")
+        ax.set_yscale("log")
+        ax.set_ylabel(f"final max shape error, view {v} (px)")
+        n_refs = max((summary[n]["references"] for n in names), default=0)
+        ax.set_title(f"view {v}: {n_refs} reference shapes, same seeds for every controller")
+        ax.legend(loc="upper left", fontsize=8)
+        fig.tight_layout()
+        path = out / f"boxplot_view{v}.png"
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def _f(x, digits=2, scale=1.0):
+    return "–" if x is None else f"{scale * x:.{digits}f}"
+
+
+def markdown(c: dict) -> str:
+    s = c["summary"]
+    lines = [f"# Comparison (seed {c['seed']}, image observations)", "",
+             f"{c['protocol']['n_references']} reference shapes × {c['protocol']['reference_duration_s']:.0f} s each, "
+             "the same references, seeds and time budget for every controller. Final = at the end of the episode; "
+             "shape error = largest control-point distance in the view.", "",
+             "| controller | final shape err view 1 median (px) | view 2 median (px) | tip final median (mm) "
+             "| references within bars | obstacle: contact (min clearance mm) | tracking max shape px / mean tip mm "
+             "| self-motion drift (mm) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name in c["controllers"]:
+        d = s.get(name, {})
+        med = d.get("median_final_shape_px") or [None, None]
+        obst = "; ".join(f"{'yes' if o['contact'] else 'no'} ({_f(o['min_clearance_m'], 1, 1e3)})"
+                         for o in d.get("obstacle", [])) or "–"
+        trk = "; ".join(f"{max(t['max_shape_px']):.1f} / {t['mean_tip_mm']:.1f}" for t in d.get("tracking", [])) or "n/a"
+        sm = "; ".join(_f(t["tip_drift_max_mm"], 1) for t in d.get("self_motion", [])) or "–"
+        lines.append(f"| {name} | {_f(med[0])} | {_f(med[1])} | {_f(d.get('median_final_tip_mm'))} | "
+                     f"{d.get('regulation_passed', '–')}/{d.get('references', 0)} | {obst} | {trk} | {sm} |")
+    lines += ["", "## The paper's claims", ""]
+    for cl in c["claims"]:
+        verdict = {True: "reproduced", False: "not reproduced", None: "not tested"}[cl["reproduced"]]
+        lines.append(f"- ({cl['id']}) {cl['claim']}: **{verdict}**. Test: {cl['test']}; numbers: {cl['numbers']}")
+    skipped = {k: v for k, v in c.get("skipped", {}).items() if v}
+    if skipped:
+        lines += ["", "Skipped: " + "; ".join(f"{k}: {', '.join(e['name'] for e in v)} ({v[0]['reason']})"
+                                              for k, v in skipped.items())]
+    lines += ["", "![view 1](boxplot_view1.png) ![view 2](boxplot_view2.png)", ""]
+    return "\n".join(lines)

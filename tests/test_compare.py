@@ -1,0 +1,98 @@
+"""The comparison harness and the reference controllers (oracle, Broyden) with tiny budgets."""
+
+import json
+
+import numpy as np
+import pytest
+
+from continuum_bench.baselines.reference import BroydenConfig, BroydenController, OracleController
+from continuum_bench.envs.env import TendonRobotEnv
+from continuum_bench.envs.oracle import SimulatorJacobian
+from continuum_bench.envs.tasks import TaskConfig
+from continuum_bench.harness.compare import CompareConfig, markdown, paper_claims, run_compare
+
+TINY = TaskConfig(regulation_duration_s=0.6, tracking_duration_s=1.0, obstacle_duration_s=0.6,
+                  self_motion_duration_s=0.6, settle_steps=4, average_frames=2)
+
+
+@pytest.fixture(scope="module")
+def proj_env():
+    env = TendonRobotEnv(obs_mode="projected", tip_noise_std_m=0.0)
+    yield env
+    env.close()
+
+
+def test_oracle_jacobian_predicts_the_response_and_leaves_the_state_alone(proj_env):
+    env = proj_env
+    u = np.array([0.4, -0.3, 0.2, 0.1, -0.5, 0.3])
+    obs, _ = env.reset(seed=0, options={"initial_u": u, "settle_steps": 30})
+    jac = SimulatorJacobian(env.backend)
+    qpos = env.backend.data.qpos.copy()
+    js, jp = jac(u)
+    assert js.shape == (24, 6) and jp.shape == (3, 6)
+    np.testing.assert_array_equal(env.backend.data.qpos, qpos)  # the real robot was not moved
+    du = np.array([0.05, 0, 0, 0, -0.05, 0])
+    after, *_ = env.step(u + du)
+    pred = obs["shape"] + js @ du
+    # the linear prediction explains the one-period response far better than "no motion"
+    assert np.abs(after["shape"] - pred).max() < 0.3 * np.abs(after["shape"] - obs["shape"]).max()
+
+
+def test_oracle_jacobian_refuses_a_non_simulator_backend_and_bad_u(proj_env):
+    with pytest.raises(ValueError, match="MuJoCo backend"):
+        SimulatorJacobian(object())
+    with pytest.raises(ValueError, match="finite"):
+        SimulatorJacobian(proj_env.backend)(np.full(6, np.nan))
+
+
+def test_broyden_probes_each_input_then_updates():
+    ctrl = BroydenController(np.zeros((2, 2)), broyden=BroydenConfig(probe_du=0.1, probe_settle_steps=1))
+    true_j = np.random.default_rng(0).normal(size=(27, 6))
+    u = np.full(6, 0.5)
+    y = np.zeros(27)
+    ref = {"shape_ref": np.ones(24), "tip_ref": np.ones(3)}
+    for _ in range(12):  # 6 probes x (1 + 1 settle)
+        assert ctrl.probing
+        a, _ = ctrl.predict({"shape": y[:24], "tip": y[24:], "u": u, **ref})
+        y = true_j @ (a - 0.5)  # a static linear robot around u0
+        u = a.astype(np.float64)
+    assert not ctrl.probing
+    np.testing.assert_allclose(ctrl.jacobian, true_j, atol=1e-5)  # probes move toward the middle (u0 > 0)
+    a, _ = ctrl.predict({"shape": y[:24], "tip": y[24:], "u": u, **ref})
+    assert np.all(np.abs(a) <= 1.0)
+
+
+def test_compare_smoke_and_claims(tmp_path):
+    cfg = CompareConfig(controllers=("oracle", "broyden"), n_references=2, n_obstacle=1, include_tasks=True,
+                        out_dir=str(tmp_path / "cmp"), cache_dir=str(tmp_path / "cache"), task_config=TINY)
+    res = run_compare(cfg, log=lambda *_: None)
+    out = tmp_path / "cmp"
+    c = json.loads((out / "comparison.json").read_text())
+    assert c["controllers"] == ["oracle", "broyden"]
+    for name in c["controllers"]:
+        tasks = [e["task"] for e in c["episodes"][name]]
+        assert tasks.count("regulation") == 2 and tasks.count("obstacle") == 1
+        assert tasks.count("tracking") == 2 and tasks.count("self_motion") == 1
+        assert len(c["summary"][name]["final_shape_px_view1"]) == 2
+    # both contenders saw the very same references
+    refs = [[e["name"] for e in c["episodes"][n]] for n in c["controllers"]]
+    assert refs[0] == refs[1]
+    assert (out / "boxplot_view1.png").stat().st_size > 0 and (out / "boxplot_view2.png").stat().st_size > 0
+    assert "| oracle |" in (out / "comparison.md").read_text()
+    assert all(cl["reproduced"] is None for cl in res["claims"])  # neither node nor dvik ran: not tested
+
+
+def test_paper_claims_follow_the_numbers():
+    def s(v1, v2, contact):
+        return {"median_final_shape_px": [v1, v2], "obstacle": [{"contact": contact}]}
+    claims = {c["id"]: c["reproduced"] for c in paper_claims({"node": s(1.0, 1.2, False), "dvik": s(3.0, 9.0, True)})}
+    assert claims == {"a": True, "b": True, "c": True, "d": True}
+    claims = {c["id"]: c["reproduced"] for c in paper_claims({"node": s(1.0, 5.0, True), "dvik": s(0.5, 0.6, False)})}
+    assert claims == {"a": False, "b": False, "c": False, "d": False}
+    assert "not tested" in markdown({"seed": 0, "protocol": {"n_references": 0, "reference_duration_s": 10},
+                                     "controllers": [], "summary": {}, "claims": paper_claims({})})
+
+
+def test_compare_refuses_unknown_controllers():
+    with pytest.raises(ValueError, match="unknown controllers"):
+        CompareConfig(controllers=("node", "magic"))
