@@ -41,7 +41,11 @@ class EncoderConfig:
     # Centre line: skeleton pixels move to the silhouette centroid in a (2r+1)² window.
     centroid_window_radius_px: int = 3
     # The last skeleton points are replaced by the reconstructed cap centre (see _centre_line).
-    tip_trim_px: int = 4
+    # Few, and a short tangent: a tip that curls in the image (a tip segment foreshortened along
+    # the camera axis) turns within the last 4-8 skeleton points, and a longer trim or tangent
+    # cuts that hook off and extends in the pre-hook direction (issue 2: 3-8 px tip errors).
+    tip_trim_px: int = 2
+    tip_tangent_points: int = 3  # tangent at the tip: from this many points back to the last kept one
     min_obstacle_pixels: int = 4
 
 
@@ -164,8 +168,10 @@ class ShapeEncoder:
 
         Each skeleton pixel moves to the centroid of the silhouette inside a small window around
         it (on a straight tube this is exactly the axis, whatever the tube's pixel parity); then the
-        last few points, where the window is cut by the rounded end and thinning bends sideways,
-        are replaced by the cap centre: the silhouette's end along the tangent, less half its width.
+        last `tip_trim_px` points, where the window is cut by the rounded end and thinning bends
+        sideways, are replaced by the cap centre: the silhouette's end along the local tangent (over
+        the last `tip_tangent_points` kept points), less half its width there. Trim and tangent are
+        kept short so that a tip which curls in the image (foreshortened tip segment) keeps its hook.
         """
         cfg = self.config
         r = cfg.centroid_window_radius_px
@@ -180,11 +186,11 @@ class ShapeEncoder:
         n0 = np.maximum(s0[rr, cc], 1e-6)
         pts = np.stack([sx[rr, cc] / n0, sy[rr, cc] / n0], axis=1).astype(np.float64)
         pts = _smooth(pts, cfg.smoothing_sigma_px)
-        trim = cfg.tip_trim_px
-        if len(pts) <= trim + 4:
+        trim, n_tan = cfg.tip_trim_px, cfg.tip_tangent_points
+        if len(pts) <= trim + n_tan + 1:
             return pts
         body = pts[: len(pts) - trim]
-        tangent = body[-1] - body[-5]
+        tangent = body[-1] - body[-1 - n_tan]
         norm = np.linalg.norm(tangent)
         if norm == 0:
             return pts
@@ -192,7 +198,7 @@ class ShapeEncoder:
         normal = np.array([-tangent[1], tangent[0]])
         start = body[-1]
         step = 0.25
-        steps = np.arange(0.0, 4.0 * (trim + 4), step)
+        steps = np.arange(0.0, 4.0 * (trim + n_tan + 1), step)
 
         def extent(direction: np.ndarray) -> float:
             q = start[None, :] + steps[:, None] * direction[None, :]

@@ -78,13 +78,48 @@ def test_wrong_image_type_is_a_clear_error(encoder):
         encoder.encode("view1", np.zeros((256, 256), np.float32))
 
 
+def _tube_image(line: np.ndarray, radius: float) -> np.ndarray:
+    """Dark capsule chain of `radius` px around the polyline, sampled at pixel centres (no
+    anti-aliasing, like the renderer): pixel (row i, col j) is robot when (u=j, v=i) is within
+    `radius` of the polyline."""
+    vv, uu = np.mgrid[0:256, 0:256]
+    p = np.stack([uu, vv], -1).reshape(-1, 1, 2).astype(float)
+    a, b = line[:-1][None], line[1:][None]
+    ab = b - a
+    t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab**2).sum(-1), 1e-12), 0, 1)
+    dist = np.linalg.norm(p - (a + t[..., None] * ab), axis=-1).min(1).reshape(256, 256)
+    img = np.full((256, 256, 3), 230, np.uint8)
+    img[dist <= radius] = 25
+    return img
+
+
+def test_tip_that_curls_in_the_image_keeps_its_hook(encoder):
+    """A tip segment foreshortened along the camera axis curls in the image within the last few
+    skeleton pixels. The tip must follow the hook, not extend the pre-hook direction (issue 2: that
+    was the 3-8 px tail; the earlier trim-4/tangent-4 reconstruction misses these by ~3 px)."""
+    errs = []
+    for bend_radius in (3.0, 4.0, 5.0):
+        a = np.radians(np.linspace(0, 90, 24))
+        arc = np.stack([127.3 + bend_radius * (1 - np.cos(a)), 150.2 + bend_radius * np.sin(a)], 1)
+        end = arc[-1] + [2.0, 0.0]
+        line = np.concatenate([[[127.3, 67.7]], arc, end[None]])
+        for offset in ([0.0, 0.0], [0.25, 0.4], [0.5, 0.0], [0.75, 0.4]):
+            e = encoder.encode("view1", _tube_image(line + offset, 1.75))
+            assert e.ok, e.reason
+            errs.append(np.linalg.norm(e.control_points[-1] - (end + offset)))
+    assert np.mean(errs) < 1.5, errs
+
+
 def test_accuracy_against_projected_ground_truth(sim_backend):
     """>= 100 random reachable configurations, both views, default noise.
 
-    Issue bar: mean <= 0.75 px and 99th percentile <= 2 px per view. Measured on this scene: mean
-    0.41 px; 99th percentile 2.7 px (view1) and 1.8 px (view2): the tail comes from tip segments
-    that point along a camera axis and fold onto themselves in that image. The p99 assertion is
-    therefore held at 3 px here (see the issue's closing note).
+    Issue bar: mean <= 0.75 px and 99th percentile <= 2 px per view. Measured on these 100
+    configurations: view1 mean 0.35 px, 99th percentile 1.05 px (max 1.30); view2 mean 0.41 px,
+    99th percentile 1.15 px (max 1.41). On 2 x 400 further configurations (other seeds) the 99th
+    percentile is 1.09-1.13 px and the worst control point 2.5 px. The former 2.7 px tail came from
+    tips that curl in the image (tip segment foreshortened along the camera axis): the tip
+    reconstruction cut the last 4 centre-line points and extended along a 4-point tangent, i.e.
+    along the pre-hook direction; it now trims 2 points and uses a 3-point tangent.
     """
     encoder = ShapeEncoder(sim_backend.base_pixels())
     rng = np.random.default_rng(0)
@@ -104,4 +139,4 @@ def test_accuracy_against_projected_ground_truth(sim_backend):
     for v, errs in errors.items():
         errs = np.concatenate(errs)
         assert errs.mean() <= 0.75, (v, errs.mean())
-        assert np.percentile(errs, 99) <= 3.0, (v, np.percentile(errs, 99))
+        assert np.percentile(errs, 99) <= 2.0, (v, np.percentile(errs, 99))
