@@ -33,6 +33,7 @@ class HybridConfig:
     pinv_damping_shape_px: float = 1.0  # damping of Ĵ_s† (px per unit command)
     pinv_damping_tip_m: float = 2e-3  # damping of Ĵ_p† (m per unit command)
     max_du_per_step: float = 0.15  # largest command change per control period
+    feedforward_gain: float = 1.0  # scale of the reference-rate terms ẋ^d (1: the paper's law)
     use_shape: bool = True
     use_tip: bool = True
     require_tip: bool = True
@@ -90,11 +91,11 @@ class HybridController:
         if c.use_shape and "shape_ref" in obs:
             ref = _get(obs, "shape_ref", 24)
             rate = _get(obs, "shape_ref_rate", 24, np.zeros(24))
-            du_s = damped_pinv(js, c.pinv_damping_shape_px) @ (rate + c.lambda_s * (ref - shape))
+            du_s = damped_pinv(js, c.pinv_damping_shape_px) @ (c.feedforward_gain * rate + c.lambda_s * (ref - shape))
         if c.use_tip and tip is not None and "tip_ref" in obs:
             ref = _get(obs, "tip_ref", 3)
             rate = _get(obs, "tip_ref_rate", 3, np.zeros(3))
-            du_p = damped_pinv(jp, c.pinv_damping_tip_m) @ (rate + c.lambda_p * (ref - tip))
+            du_p = damped_pinv(jp, c.pinv_damping_tip_m) @ (c.feedforward_gain * rate + c.lambda_p * (ref - tip))
         return du_s, du_p
 
     def jacobians(self, obs: dict) -> tuple[np.ndarray, np.ndarray]:

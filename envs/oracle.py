@@ -24,13 +24,16 @@ from continuum_bench.selfmodel import bezier
 class SimulatorJacobian:
     """Callable u -> (J_s, J_p) by 2m perturbed one-period simulations on a copy of the state."""
 
-    def __init__(self, backend, delta_u: float = 0.02):
+    def __init__(self, backend, delta_u: float = 0.02, hold_periods: int = 1):
         if not hasattr(backend, "model") or not hasattr(backend, "data") or backend.ground_truth() is None:
             raise ValueError("the oracle Jacobian needs the MuJoCo backend (simulator state to copy)")
         if not 0.0 < delta_u <= 0.2:
             raise ValueError(f"delta_u must be in (0, 0.2], got {delta_u}")
+        if hold_periods < 1:
+            raise ValueError(f"hold_periods must be >= 1, got {hold_periods}")
         self.backend = backend
         self.delta_u = float(delta_u)
+        self.hold_periods = int(hold_periods)  # 1: the one-period Jacobian; more: toward the static one
         self._saved = mujoco.MjData(backend.model)
         self.n_calls = 0
 
@@ -55,7 +58,8 @@ class SimulatorJacobian:
                 for val in (hi, lo):
                     uu = u.copy()
                     uu[j] = val
-                    b.apply(uu)
+                    for _ in range(self.hold_periods):
+                        b.apply(uu)
                     out.append(self._response())
                     mujoco.mj_copyData(b.data, m, self._saved)
                     b.servo_u = servo_saved.copy()

@@ -13,7 +13,11 @@ shape is reachable and is what the encoder reports for that pose):
    draw is kept only if the obstacle is well clear of the start and reference poses (3D and, in
    at least one view, beyond the warning distance), so the reference is reached only by passing it.
 4. self_motion: the robot starts on a reference pose, holds its tip, and the obstacle moves
-   horizontally toward the middle of its body, ending where the body was.
+   horizontally toward the middle of its body, ending where the body was. The controller gets the
+   tip reference only (`shape_objective=False`): self-motion is the paper's "adjust the robot's
+   shape while keeping the end-effector position fixed", so there is no shape to return to (a
+   shape reference at the start pose would pull the body back into the obstacle's path). The
+   start shape is still recorded as `shape_ref` for the plots.
 References carry `*_ref[k]`, the value expected at the end of control period k, and rates by
 central differences.
 """
@@ -62,15 +66,22 @@ class TaskInstance:
     obstacle_path_m: np.ndarray | None = None  # (T, 3) obstacle position during period k
     reference_u: np.ndarray | None = None  # (6,) or (T, 6): the command that produced the reference
     goal_images: dict | None = None  # view -> (H, W, 3) image of a static reference pose
+    shape_objective: bool = True  # False: the controller gets no shape reference (self-motion: shape free)
     info: dict = field(default_factory=dict)
 
     def observation_at(self, k: int) -> dict:
-        return {
-            "shape_ref": self.shape_ref[k],
-            "shape_ref_rate": self.shape_ref_rate[k],
-            "tip_ref": self.tip_ref[k],
-            "tip_ref_rate": self.tip_ref_rate[k],
-        }
+        """What the controller is given before control period k: the reference at the current time.
+
+        The observation at step k is taken at the start of period k, i.e. at the end of period k - 1,
+        so the reference for the same instant is `*_ref[k - 1]` (`*_ref[0]` at k = 0: every episode
+        starts at rest or on the reference). This is the paper's e(t) = x^d(t) - x(t) with both at
+        the same time; handing over `*_ref[k]` instead would make the controller lead by a period.
+        """
+        j = max(k - 1, 0)
+        out = {"tip_ref": self.tip_ref[j], "tip_ref_rate": self.tip_ref_rate[j]}
+        if self.shape_objective:
+            out.update(shape_ref=self.shape_ref[j], shape_ref_rate=self.shape_ref_rate[j])
+        return out
 
 
 def _static_reference(env, u: np.ndarray, seed: int, cfg: TaskConfig) -> dict:
@@ -239,7 +250,7 @@ def self_motion_tasks(env, rng: np.random.Generator, n: int, cfg: TaskConfig = T
         path = target + d * (cfg.self_motion_approach_m - travel)[:, None]
         out.append(TaskInstance(**_constant(dict(
             task="self_motion", name=f"self_motion_{i:02d}", n_steps=n_steps, initial_u=u, reference_u=u,
-            obstacle_path_m=path), ref, n_steps)))
+            obstacle_path_m=path, shape_objective=False), ref, n_steps)))
     return out
 
 

@@ -1,7 +1,7 @@
 """Run one task episode with any controller that has `predict(obs) -> (action, state)`.
 
 The controller sees arrays only: the env observation (`shape`, `tip`, `u`), the task's references
-for the end of the coming control period (`shape_ref`, `shape_ref_rate`, `tip_ref`,
+at the current time (`TaskInstance.observation_at`: `shape_ref`, `shape_ref_rate`, `tip_ref`,
 `tip_ref_rate`), the obstacle's image centre per view as the encoder found it (`obstacle_px`
 (2, 2), NaN where not seen) and, for controllers with `needs_images = True`, the camera images
 (`images` (2, H, W, 3)) and the reference pose's images (`goal_images`).
@@ -54,6 +54,8 @@ def unsupported_reason(controller, inst: TaskInstance) -> str | None:
     """Why this controller cannot run this task instance (None: it can)."""
     if getattr(controller, "needs_images", False) and inst.goal_images is None:
         return "needs a static goal image; the task's reference moves (tracking)"
+    if getattr(controller, "needs_shape_reference", False) and not inst.shape_objective:
+        return "needs a shape goal; the task gives the tip reference only (self-motion)"
     return None
 
 
