@@ -84,6 +84,12 @@ class TaskInstance:
         return out
 
 
+def _require_simulator(env, task: str) -> None:
+    if env.backend.ground_truth() is None:
+        raise ValueError(f"the {task} task places the obstacle from the simulated 3D backbone; on a real robot "
+                         "run regulation and tracking (place a physical obstacle by hand and judge contact yourself)")
+
+
 def _static_reference(env, u: np.ndarray, seed: int, cfg: TaskConfig) -> dict:
     obs, info = env.reset(seed=seed, options={"initial_u": u, "settle_steps": cfg.settle_steps})
     shapes, tips = [], []
@@ -196,6 +202,7 @@ def _naive_backbones(planner_env, u0: np.ndarray | None, u1: np.ndarray, n: int,
 
 def obstacle_tasks(env, planner_env, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
     """Regulation past a static obstacle; `planner_env` is a projected-mode env (no rendering)."""
+    _require_simulator(env, "obstacle")
     dt = env.backend.control_dt_s
     n_steps = int(round(cfg.obstacle_duration_s / dt))
     cams = env.backend.camera_matrices()
@@ -232,6 +239,7 @@ def _straight_backbone(planner_env, seed: int) -> np.ndarray:
 
 
 def self_motion_tasks(env, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
+    _require_simulator(env, "self_motion")
     dt = env.backend.control_dt_s
     n_steps = int(round(cfg.self_motion_duration_s / dt))
     out = []

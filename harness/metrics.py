@@ -73,7 +73,7 @@ def episode_metrics(rec: EpisodeRecord) -> dict:
             "final_pct_length": float(100 * tip_err[-1] / ROBOT_LENGTH_M),
         },
         "backbone_err_mm": {"final_mean": float(bb[-1]), "mean": float(bb.mean())},
-        "contact": bool(rec.contact.any()),
+        "contact": bool(rec.contact.any()) if rec.has_ground_truth else None,  # None: unknown (real robot)
         "contact_steps": int(rec.contact.sum()),
         "min_clearance_m": float(np.nanmin(rec.min_clearance_m)) if has_obstacle else None,
         "min_image_dist_px": [float(np.nanmin(rec.image_dist_px[:, v])) if np.isfinite(rec.image_dist_px[:, v]).any()
@@ -101,7 +101,7 @@ def _judge(task: str, m: dict) -> tuple[bool, dict]:
         checks["mean_tip_m"] = m["tip_err_m"]["mean"] <= b["mean_tip_m"]
         checks["max_tip_m"] = m["tip_err_m"]["max"] <= b["max_tip_m"]
     if task in ("obstacle", "self_motion"):
-        checks["no_contact"] = not m["contact"]
+        checks["no_contact"] = m["contact"] is False
     if task == "self_motion":
         checks["tip_drift_m"] = m["tip_drift_max_m"] <= b["tip_drift_m"]
     return all(checks.values()), checks

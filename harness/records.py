@@ -47,6 +47,7 @@ class EpisodeRecord:
     avoid_active: np.ndarray  # (T,) bool, the controller's obstacle mode (False if it has none)
     wall_s: float = 0.0
     snapshots: list[Snapshot] = field(default_factory=list)
+    has_ground_truth: bool = True  # False on a real robot: tip_true is the tracker, backbone/contact unknown
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
@@ -71,6 +72,7 @@ class EpisodeRecord:
         for k in ("task", "name", "controller"):
             d[k] = str(d[k])
         d["seed"], d["dt_s"], d["wall_s"] = int(d["seed"]), float(d["dt_s"]), float(d["wall_s"])
+        d["has_ground_truth"] = bool(d.get("has_ground_truth", True))
         for s in snaps:
             s.t_s = float(s.t_s)
         return cls(**d, snapshots=snaps)

@@ -83,6 +83,7 @@ def run_episode(env, controller, inst: TaskInstance, seed: int, controller_name:
     if video_path is not None and env.render_mode == "rgb_array":
         frame = env.render()
         video = VideoWriter(video_path, 1.0 / dt, (frame.shape[1], frame.shape[0]))
+    has_gt = True
     t0 = time.perf_counter()
     try:
         for k in tqdm(range(n), desc=f"{controller_name or 'controller'} {inst.name}", unit="step",
@@ -93,21 +94,24 @@ def run_episode(env, controller, inst: TaskInstance, seed: int, controller_name:
             action, _ = controller.predict(cobs, deterministic=True)
             obs, _, _, _, info = env.step(action)
             gt = info.get("ground_truth")
-            if gt is None:
-                raise RuntimeError("the harness measures against simulator ground truth; use the mujoco backend")
             rows["shape"].append(obs["shape"])
             rows["tip"].append(obs["tip"])
-            rows["tip_true"].append(gt["tip_m"])
             rows["u"].append(obs["u"])
-            rows["backbone"].append(gt["backbone_m"])
-            rows["contact"].append(bool(gt["contact"]))
-            obst = gt.get("obstacle_m")
-            if obst is None:
+            if gt is None:  # a real robot: score what the sensors see; 3D truth and contact are unknown
+                has_gt = False
+                rows["tip_true"].append(obs["tip"] if info.get("tip_available", True) else np.full(3, np.nan))
+                rows["backbone"].append(np.full((1, 3), np.nan))
+                rows["contact"].append(False)
                 rows["clearance"].append(np.nan)
                 rows["image_dist"].append([np.nan] * len(views))
             else:
-                rows["clearance"].append(gt["min_clearance_m"])
-                rows["image_dist"].append(image_distances(gt["backbone_m"], np.asarray(obst), gt["camera_matrix"], views))
+                rows["tip_true"].append(gt["tip_m"])
+                rows["backbone"].append(gt["backbone_m"])
+                rows["contact"].append(bool(gt["contact"]))
+                obst = gt.get("obstacle_m")
+                rows["clearance"].append(np.nan if obst is None else gt["min_clearance_m"])
+                rows["image_dist"].append([np.nan] * len(views) if obst is None else
+                                          image_distances(gt["backbone_m"], np.asarray(obst), gt["camera_matrix"], views))
             rows["avoid"].append(bool(getattr(controller, "last_terms", {}).get("avoid", False)))
             ref_cp = _reference_cps(inst.shape_ref[k], base_px, views)
             if k in snap_steps and env.last_images() is not None:
@@ -130,8 +134,10 @@ def run_episode(env, controller, inst: TaskInstance, seed: int, controller_name:
         shape=np.asarray(rows["shape"], np.float64), shape_ref=np.asarray(inst.shape_ref[:n], np.float64),
         tip=np.asarray(rows["tip"], np.float64), tip_true=np.asarray(rows["tip_true"], np.float64),
         tip_ref=np.asarray(inst.tip_ref[:n], np.float64), u=np.asarray(rows["u"], np.float64),
-        backbone=np.asarray(rows["backbone"], np.float64), backbone_ref=np.asarray(inst.backbone_ref, np.float64),
+        backbone=np.asarray(rows["backbone"], np.float64),
+        backbone_ref=np.full((1, 3), np.nan) if inst.backbone_ref is None or not has_gt
+        else np.asarray(inst.backbone_ref, np.float64),
         contact=np.asarray(rows["contact"], bool), min_clearance_m=np.asarray(rows["clearance"], np.float64),
         image_dist_px=np.asarray(rows["image_dist"], np.float64), avoid_active=np.asarray(rows["avoid"], bool),
-        wall_s=time.perf_counter() - t0, snapshots=snapshots,
+        wall_s=time.perf_counter() - t0, snapshots=snapshots, has_ground_truth=has_gt,
     )

@@ -33,3 +33,36 @@ def test_eval_smoke_all_tasks(tmp_path):
     run_eval(cfg, log=logs.append)
     assert any("loaded" in line for line in logs)
     assert res["summary"]["regulation"]["episodes"] == 1
+
+
+def test_harness_runs_without_ground_truth(tmp_path):
+    """A real robot has no simulator truth: the runner scores the sensors and marks 3D/contact unknown."""
+    import numpy as np
+    import pytest
+
+    from continuum_bench.envs.env import TendonRobotEnv
+    from continuum_bench.envs.mujoco_backend import MujocoBackend
+    from continuum_bench.envs.tasks import regulation_tasks, self_motion_tasks
+    from continuum_bench.harness.metrics import episode_metrics
+    from continuum_bench.harness.runner import run_episode
+
+    class Blind(MujocoBackend):  # the simulated robot seen only through its cameras and tracker
+        def ground_truth(self):
+            return None
+
+    env = TendonRobotEnv(backend=Blind(), obs_mode="image")
+    try:
+        inst = regulation_tasks(env, np.random.default_rng(0), 1, TINY)[0]
+
+        class Hold:
+            def predict(self, obs, deterministic=True):
+                return np.asarray(obs["u"], np.float32), None
+
+        rec = run_episode(env, Hold(), inst, seed=0, progress=False)
+        m = episode_metrics(rec)
+        assert not rec.has_ground_truth and m["contact"] is None
+        assert m["shape_err_px"]["final_max"][0] > 0 and np.isfinite(m["tip_err_m"]["final"])
+        with pytest.raises(ValueError, match="simulated 3D backbone"):
+            self_motion_tasks(env, np.random.default_rng(0), 1, TINY)
+    finally:
+        env.close()
