@@ -11,8 +11,15 @@ response x(t+) | x(t0), u(t0) the models learn is the one the controller later d
 Samples are consecutive: x(t+) of sample i is x(t0) of sample i+1 within one `episode` id, so
 open-loop rollouts can be checked against the data.
 
+Images (image mode only): `view1_t0` and `view1_t1` (N, 128, 128) uint8 hold the view-1 camera frame
+at t0 and t+ as `small_gray` makes it (grayscale, 2×2 block mean), for the image-based baselines
+(DVIK). Controllers must use the same `small_gray` on their camera images, so training and inference
+see the same pixels. Projected-mode datasets have no images (the fields are None) and `meta["images"]`
+is None.
+
 File format: a NumPy .npz with the arrays below and `meta_json`, a JSON string carrying
 `schema_version`, the collect config, the env config and the seed. `load` checks all of it.
+Schema history: 1 = no images; 2 = optional view-1 images.
 """
 
 from __future__ import annotations
@@ -28,7 +35,30 @@ from continuum_bench.envs.backend import N_INPUTS
 from continuum_bench.selfmodel.bezier import SHAPE_DIM
 
 SCHEMA = "continuum_bench.dataset"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+
+IMAGE_VIEW = "view1"  # the view whose frames are stored (DVIK is single-view)
+IMAGE_PX = 128  # stored frames are IMAGE_PX × IMAGE_PX grayscale
+IMAGE_ARRAYS = ("view1_t0", "view1_t1")  # optional: present in image-mode datasets only
+_LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)  # ITU-R BT.601
+
+
+def small_gray(image: np.ndarray, size_px: int = IMAGE_PX) -> np.ndarray:
+    """Camera image(s) (..., H, W, 3) uint8 -> grayscale (..., size_px, size_px) uint8.
+
+    BT.601 luma, then a k×k block mean (k = H / size_px, an integer), rounded. The one function that
+    makes the stored dataset frames and the frames image-based controllers see at run time.
+    """
+    img = np.asarray(image)
+    if img.ndim < 3 or img.shape[-1] != 3 or img.dtype != np.uint8:
+        raise ValueError(f"expected uint8 RGB images (..., H, W, 3), got shape {img.shape} dtype {img.dtype}")
+    h, w = img.shape[-3:-1]
+    if h != w or h % size_px:
+        raise ValueError(f"cannot downsample {h}x{w} images to {size_px}x{size_px} by an integer block mean")
+    k = h // size_px
+    gray = img.astype(np.float32) @ _LUMA
+    gray = gray.reshape(*gray.shape[:-2], size_px, k, size_px, k).mean(axis=(-3, -1))
+    return np.clip(np.rint(gray), 0, 255).astype(np.uint8)
 
 ARRAYS = {  # name -> (trailing shape, dtype)
     "shape_t0": ((SHAPE_DIM,), np.float32),
@@ -63,6 +93,12 @@ class Dataset:
     u: np.ndarray
     episode: np.ndarray
     meta: dict
+    view1_t0: np.ndarray | None = None  # (N, IMAGE_PX, IMAGE_PX) uint8, image-mode datasets only
+    view1_t1: np.ndarray | None = None
+
+    @property
+    def has_images(self) -> bool:
+        return self.view1_t0 is not None and self.view1_t1 is not None
 
     def __len__(self) -> int:
         return len(self.u)
@@ -72,7 +108,8 @@ class Dataset:
         return float(self.meta["control_dt_s"])
 
     def subset(self, idx: np.ndarray) -> "Dataset":
-        return Dataset(**{k: getattr(self, k)[idx] for k in ARRAYS}, meta=self.meta)
+        images = {k: getattr(self, k)[idx] for k in IMAGE_ARRAYS if getattr(self, k) is not None}
+        return Dataset(**{k: getattr(self, k)[idx] for k in ARRAYS}, **images, meta=self.meta)
 
 
 def exploration_commands(cfg: CollectConfig, rng: np.random.Generator):
@@ -101,7 +138,9 @@ def collect(cfg: CollectConfig = CollectConfig(), env=None, progress: bool = Tru
         env = TendonRobotEnv(obs_mode=cfg.obs_mode)
     rng = np.random.default_rng(cfg.seed)
     out = {k: [] for k in ARRAYS}
+    frames = {k: [] for k in IMAGE_ARRAYS}
     commands = exploration_commands(cfg, rng)
+    frame = None
     episode = -1
     obs = None
     bar = tqdm(total=cfg.n_samples, desc=f"collect ({cfg.obs_mode} obs)", unit="sample", disable=not progress)
@@ -111,8 +150,14 @@ def collect(cfg: CollectConfig = CollectConfig(), env=None, progress: bool = Tru
                 episode += 1
                 obs, _ = env.reset(seed=int(rng.integers(2**31 - 1)))
                 commands = exploration_commands(cfg, rng)
+                frame = _view1_frame(env)
             u = next(commands)
             nxt, *_ = env.step(u)
+            nxt_frame = _view1_frame(env)
+            if frame is not None and nxt_frame is not None:
+                frames["view1_t0"].append(frame)
+                frames["view1_t1"].append(nxt_frame)
+            frame = nxt_frame
             out["shape_t0"].append(obs["shape"])
             out["tip_t0"].append(obs["tip"])
             out["u"].append(u)
@@ -126,6 +171,9 @@ def collect(cfg: CollectConfig = CollectConfig(), env=None, progress: bool = Tru
         if own_env:
             env.close()
     arrays = {k: np.asarray(v, dtype=ARRAYS[k][1]) for k, v in out.items()}
+    has_images = len(frames["view1_t0"]) == cfg.n_samples
+    if has_images:
+        arrays.update({k: np.stack(v) for k, v in frames.items()})
     meta = {
         "schema": SCHEMA,
         "schema_version": SCHEMA_VERSION,
@@ -133,8 +181,19 @@ def collect(cfg: CollectConfig = CollectConfig(), env=None, progress: bool = Tru
         "env_config": _env_config(env),
         "seed": cfg.seed,
         "control_dt_s": float(env.backend.control_dt_s),
+        "images": {"view": IMAGE_VIEW, "size_px": IMAGE_PX, "arrays": list(IMAGE_ARRAYS),
+                   "made_by": "continuum_bench.selfmodel.dataset.small_gray"} if has_images else None,
     }
     return Dataset(**arrays, meta=meta)
+
+
+def _view1_frame(env) -> np.ndarray | None:
+    """The latest view-1 frame as small_gray makes it, or None where the env renders nothing."""
+    last = getattr(env, "last_images", None)
+    images = last() if last is not None else None
+    if not images or IMAGE_VIEW not in images:
+        return None
+    return small_gray(images[IMAGE_VIEW])
 
 
 def _env_config(env) -> dict:
@@ -150,7 +209,8 @@ def save(ds: Dataset, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, meta_json=np.array(json.dumps(ds.meta)), **{k: getattr(ds, k) for k in ARRAYS})
+    arrays = {k: getattr(ds, k) for k in (*ARRAYS, *IMAGE_ARRAYS) if getattr(ds, k) is not None}
+    np.savez_compressed(tmp, meta_json=np.array(json.dumps(ds.meta)), **arrays)
     tmp.replace(path)  # never leave a half-written file under the real name
     return path
 
@@ -186,4 +246,18 @@ def load(path: str | Path) -> Dataset:
             raise DatasetError(f"{path}: array {name!r} contains NaN or inf")
         n = len(a)
         arrays[name] = a
+    present = [k for k in IMAGE_ARRAYS if k in files]
+    if present and len(present) != len(IMAGE_ARRAYS):
+        raise DatasetError(f"{path}: has image array(s) {present} but not all of {list(IMAGE_ARRAYS)}")
+    for name in present:
+        a = files[name]
+        if a.dtype != np.uint8 or a.shape != (n, IMAGE_PX, IMAGE_PX):
+            raise DatasetError(
+                f"{path}: image array {name!r} has shape {a.shape} dtype {a.dtype}, "
+                f"expected ({n}, {IMAGE_PX}, {IMAGE_PX}) uint8"
+            )
+        arrays[name] = a
+    if bool(present) != bool(meta.get("images")):
+        raise DatasetError(f"{path}: meta_json 'images' ({meta.get('images')!r}) does not match the "
+                           f"image arrays in the file ({present or 'none'})")
     return Dataset(**arrays, meta=meta)
