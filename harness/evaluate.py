@@ -34,7 +34,11 @@ class EvalConfig:
 
 
 def dataset_path(cfg: EvalConfig) -> Path:
-    return Path(cfg.cache_dir) / f"dataset_n{cfg.n_samples}_seed{cfg.seed}.npz"
+    """Cache file of the exploration data; the schema version is in the name, so switching code
+    versions does not re-collect over the other version's file."""
+    from continuum_bench.selfmodel.dataset import SCHEMA_VERSION
+
+    return Path(cfg.cache_dir) / f"dataset_v{SCHEMA_VERSION}_n{cfg.n_samples}_seed{cfg.seed}.npz"
 
 
 def ensure_dataset(cfg: EvalConfig, log=print):
