@@ -5,11 +5,15 @@ of the one-period prediction, so its size is how far the robot moves within one 
 per unit of command (px or m per unit u), not the static shape-to-command sensitivity.
 
 Modes (`mode=`):
-- "fd": the paper's central differences, all 2m perturbed solves batched into one solve.
+- "fd": the paper's central differences, all 2m perturbed solves (of all ensemble members, and of
+  the shape and the tip model together) batched into one solve.
 - "exact": the exact derivative of the same discrete solve by forward sensitivities (the
-  sensitivity ∂x/∂u integrated with x by the same RK4 steps; see selfmodel/node.py).
+  sensitivity ∂x/∂u integrated with x by the same RK4 steps; see selfmodel/node.py), again one
+  solve for both models.
 - "func": the exact derivative by torch.func.jacrev through the torchdiffeq solve (generic, the
   slowest on a CPU; the reference the tests compare the other two with).
+
+The self-models are ensembles (selfmodel/node.py); every mode differentiates the members' mean.
 """
 
 from __future__ import annotations
@@ -39,11 +43,25 @@ def model_jacobian(model: NodeModel, x: np.ndarray, u: np.ndarray, mode: str = "
 
 
 def selfmodel_jacobians(models: SelfModels, shape: np.ndarray, tip: np.ndarray, u: np.ndarray,
-                        mode: str = "fd", delta_u: float = 1e-2) -> tuple[np.ndarray, np.ndarray]:
-    """Shape Jacobian Ĵ_s (24, 6) and tip Jacobian Ĵ_p (3, 6) at the current state."""
-    _, js = model_jacobian(models.shape, shape, u, mode, delta_u)
-    _, jp = model_jacobian(models.tip, tip, u, mode, delta_u)
-    return js, jp
+                        mode: str = "fd", delta_u: float = 1e-2, fused: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Shape Jacobian Ĵ_s (24, 6) and tip Jacobian Ĵ_p (3, 6) at the current state.
+
+    With `fused` (the default) "fd" and "exact" solve both models in one batched solve
+    (selfmodel/node.py `PairSolver`; same numbers as two solves to float32 round-off).
+    """
+    pair = models.pair() if fused and mode in ("fd", "exact") else None
+    if pair is None:
+        _, js = model_jacobian(models.shape, shape, u, mode, delta_u)
+        _, jp = model_jacobian(models.tip, tip, u, mode, delta_u)
+        return js, jp
+    xs = torch.as_tensor(np.asarray(shape, dtype=np.float32))
+    xp = torch.as_tensor(np.asarray(tip, dtype=np.float32))
+    ut = torch.as_tensor(np.asarray(u, dtype=np.float32))
+    if mode == "fd":
+        (_, js), (_, jp) = pair.jacobian_fd(xs, xp, ut, delta_u)
+    else:
+        (_, js), (_, jp) = pair.jacobian_forward(xs, xp, ut)
+    return js.numpy().astype(np.float64), jp.numpy().astype(np.float64)
 
 
 def damped_pinv(jac: np.ndarray, damping: float) -> np.ndarray:

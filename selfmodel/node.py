@@ -1,7 +1,7 @@
 """Neural-ODE self-models of the shape and the tip (the paper's "Data-Driven Self-Modeling").
 
     dx/dt = f_NN(x, u, t),  x(t0) given,  u held over [t0, t+],
-    x̂(t+) = ODES(f_NN, x(t0), u(t0), [t0, t+])          (torchdiffeq, fixed-step RK4)
+    x̂(t+) = ODES(f_NN, x(t0), u(t0), [t0, t+])          (fixed-step RK4, `rk4_steps` steps)
 
 The shape model has x = x_s ∈ R^24 (px), the tip model x = x_p ∈ R^3 (m). Time is normalized to
 τ = (t - t0) / (t+ - t0) ∈ [0, 1], so the net sees the same time range for any control period.
@@ -9,22 +9,65 @@ The shape model has x = x_s ∈ R^24 (px), the tip model x = x_p ∈ R^3 (m). Ti
 Normalization: the net sees z = (x - mean_x) / std_x, u (already in [-1, 1]) and τ, and returns
 the rate in units of std_Δ (the spread of one-period changes): dx/dτ = std_Δ ⊙ net(z, u, τ). The
 loss is the paper's ‖x̂(t+) - x(t+)‖, measured in those per-coordinate units (so pixels and metres
-both matter) and averaged over the batch.
+both matter) and averaged over the batch. (The normalization is folded into the first and last
+layer's weights at every solve, so the solve itself sees plain affine layers.)
+
+Departures from the paper, and why
+----------------------------------
+- **An ensemble of wider NODEs per model (`NodeConfig.n_ensemble`, default 4; `hidden` 96, was
+  64).** The paper trains one shape NODE and one tip NODE. Here each of them is E NODEs of the
+  paper's form, trained from different random initializations on the same samples (same loss, each
+  member its own loss), and the self-model's prediction is the members' mean, x̂(t+) = (1/E) Σ_e
+  ODES(f_e, x(t0), u, [0, 1]). The controller differentiates that mean (the Jacobian of the mean =
+  the mean of the members' Jacobians). Why: the one-period response of the simulated robot depends
+  on state the model does not see (servo lag, body velocity), so one NODE fits its u-dependence with
+  a large seed-to-seed variance, and the controller is sensitive to it: where the learned segment-3
+  Jacobian columns disagree with the simulator's one-period Jacobian (cosine 0.75-0.9), the command
+  drifts to its bounds. Measured on the seed-0 dataset, against the simulator's Jacobian at 48
+  held-out states not taken from any task (min real eigenvalue of Ĵs†Js + Ĵp†Jp, which must stay > 0 for
+  the hybrid law to converge; median / 10th percentile / min), and by the final errors of 8
+  regulation references (pass = ≤ 2 px and ≤ 1.5 mm):
+    single NODE, 64 units:       0.83 / -0.56 / -1.81,  3/8 pass, 3 references drift to the bounds
+    5 NODEs, 64 units:           1.22 /  0.24 / -2.13,  3/8 (10 NODEs: 1.23 / 0.07 / -0.20, 5/8)
+    10 NODEs, 32 units:          0.55 / -0.65 / -1.79,  0/8  (a smaller net is worse)
+    4 NODEs, 96 units (default): 1.19 /  0.43 /  0.10,  6/8, the two misses at 1.8 mm and 1.5 mm
+    5 NODEs, 128 units:          1.11 /  0.68 /  0.01,  6/8, but over the controller-step budget
+  (the single NODE is the seed-0 checkpoint of the first implementation; all rows use the same data,
+  control law and references.) Ensembling removes the drifts; the width removes most of the
+  remaining bias (segment-3 columns are shrunk towards zero by a net that is too small). This is not
+  yet reliable: on the seed-1 dataset the same default passes 3/8 (two drift; eigenvalue median /
+  p10 / min 1.12 / -0.61 / -3.93) where one 64-unit NODE passes 4/8: the segment-3 shape columns
+  stay too short (0.6-0.8 of the simulator's) with every width and ensemble size tried, which points
+  at the model's inputs (no velocity or servo state), not at its variance. All members live in one
+  batched network (per-member weights along a leading ensemble axis, `torch.baddbmm`), so training,
+  the 2m perturbed solves of the finite differences and the sensitivity solve of all members are
+  each one RK4 solve. `n_ensemble=1` is the paper's single NODE.
+- **One solve for both models at control time.** `PairSolver` stacks the tip model's members
+  (zero-padded to the shape's state size) after the shape model's, so the controller's two
+  Jacobians per step are one RK4 solve (control/jacobians.py uses it for "fd" and "exact").
+- **The solver.** The issue asks for torchdiffeq. Training integrates with torchdiffeq's fixed-grid
+  "rk4" (`train_solver`). The control-time solves (`solver="rk4"`, the default) use `rk4()` below,
+  a hand-written copy of the same scheme (torchdiffeq's rk4 is the 3/8 rule, `rk4_alt_step_func`,
+  on the same grid), because torchdiffeq's per-solve overhead (~0.65 ms on this CPU) was a third of
+  the controller's step. The two agree to float32 round-off (tests/test_selfmodel.py holds them to
+  1e-6); `solver="torchdiffeq"` selects torchdiffeq everywhere.
 
 Derivatives of the prediction with respect to u (the Jacobians of control/) come in three ways:
-`jacobian_fd` (the paper's central differences, all 2m perturbed solves in one batched solve),
-`jacobian_forward` (exact: the sensitivity S = ∂x/∂u integrated with x by the same RK4 steps,
-which is the derivative of the discrete solve; the MLP's Jacobian-vector products are written out
-below), and `jacobian_func` (exact: torch.func.jacrev through the torchdiffeq solve; generic but
-slower on a CPU because of per-operation overhead). Tests hold the three together.
+`jacobian_fd` (the paper's central differences, all 2m perturbed solves of all members in one
+batched solve), `jacobian_forward` (exact: the sensitivity S = ∂x/∂u integrated with x by the same
+RK4 steps, which is the derivative of the discrete solve; the MLP's Jacobian-vector products are
+written out below), and `jacobian_func` (exact: torch.func.jacrev through the torchdiffeq solve;
+generic but slower on a CPU because of per-operation overhead, and the reference the tests compare
+the other two with). Tests hold the three together.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import platform
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +79,8 @@ from continuum_bench.envs.backend import N_INPUTS
 from continuum_bench.selfmodel.bezier import SHAPE_DIM
 
 CHECKPOINT_SCHEMA = "continuum_bench.selfmodel"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: ensemble weights (E, in, out) per layer; 1 (single nn.Linear MLPs) is refused
+SOLVERS = ("rk4", "torchdiffeq")
 
 
 class CheckpointError(ValueError):
@@ -45,90 +89,159 @@ class CheckpointError(ValueError):
 
 @dataclass(frozen=True, kw_only=True)
 class NodeConfig:
-    hidden: int = 64
+    hidden: int = 96  # tanh units per hidden layer (64 before the ensemble; see the docstring)
     n_hidden_layers: int = 2
     rk4_steps: int = 2  # fixed RK4 steps over one control period
+    n_ensemble: int = 4  # NODEs per model, averaged (1 = the paper's single NODE); see the docstring
     epochs: int = 1500  # full-batch Adam iterations
     lr: float = 3e-3
     weight_decay: float = 1e-4
     val_fraction: float = 0.15  # the last part of every episode is held out (contiguous, for rollouts)
     seed: int = 0
+    solver: str = "rk4"  # control-time solves: "rk4" (rk4() below) | "torchdiffeq"
+    train_solver: str = "torchdiffeq"  # the training solve (same scheme; see the docstring)
+
+    def __post_init__(self):
+        if self.solver not in SOLVERS or self.train_solver not in SOLVERS:
+            raise ValueError(f"solver and train_solver must be one of {SOLVERS}")
+        if min(self.hidden, self.n_hidden_layers, self.rk4_steps, self.n_ensemble, self.epochs) < 1:
+            raise ValueError("hidden, n_hidden_layers, rk4_steps, n_ensemble and epochs must be >= 1")
+
+
+_THIRD, _TWO_THIRDS = 1.0 / 3.0, 2.0 / 3.0
+
+
+def rk4(func, y0, n_steps: int):
+    """Integrate dy/dτ = func(τ, y) over τ ∈ [0, 1] in `n_steps` equal steps; return y(1).
+
+    The scheme and grid of torchdiffeq's fixed-grid "rk4" (the 3/8 rule of `rk4_alt_step_func`),
+    without its per-call bookkeeping. `y0` is a tensor or a tuple of tensors (then func returns a
+    tuple too). τ is passed as a Python float.
+    """
+    single = not isinstance(y0, tuple)
+    f = (lambda t, s: (func(t, s[0]),)) if single else func
+    y = (y0,) if single else y0
+    dt = 1.0 / n_steps
+    for i in range(n_steps):
+        t0 = i * dt
+        t1 = 1.0 if i == n_steps - 1 else (i + 1) * dt
+        k1 = f(t0, y)
+        k2 = f(t0 + dt * _THIRD, tuple(torch.add(a, b, alpha=dt * _THIRD) for a, b in zip(y, k1)))
+        k3 = f(t0 + dt * _TWO_THIRDS,
+               tuple(torch.add(a, torch.add(b, c, alpha=-_THIRD), alpha=dt) for a, b, c in zip(y, k2, k1)))
+        k4 = f(t1, tuple(torch.add(a, (b1 - b2).add_(b3), alpha=dt) for a, b1, b2, b3 in zip(y, k1, k2, k3)))
+        y = tuple(torch.add(a, torch.add(b1, b2 + b3, alpha=3.0).add_(b4), alpha=dt * 0.125)
+                  for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
+    return y[0] if single else y
 
 
 class VectorField(nn.Module):
-    """f(τ, x) for a held command u: an MLP on (normalized x, u, τ) with tanh hidden layers."""
+    """f_e(τ, x) for a held command u, for E ensemble members at once: tanh MLPs on (z, u, τ).
 
-    def __init__(self, n_x: int, n_u: int, hidden: int, n_hidden_layers: int):
+    Layer l of member e is h ↦ h @ W_l[e] + b_l[e] with W_l of shape (E, in, out); inputs and
+    states carry the member axis first, (E, B, ·).
+    """
+
+    def __init__(self, n_x: int, n_u: int, hidden: int, n_hidden_layers: int, n_ensemble: int = 1):
         super().__init__()
         dims = [n_x + n_u + 1] + [hidden] * n_hidden_layers + [n_x]
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
-        self.n_x, self.n_u = n_x, n_u
+        self.n_x, self.n_u, self.n_ensemble = n_x, n_u, n_ensemble
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for a, b in zip(dims[:-1], dims[1:]):
+            bound = 1.0 / math.sqrt(a)  # nn.Linear's default initialization, per member
+            self.weights.append(nn.Parameter(torch.empty(n_ensemble, a, b).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(n_ensemble, 1, b).uniform_(-bound, bound)))
         self.register_buffer("x_mean", torch.zeros(n_x))
         self.register_buffer("x_std", torch.ones(n_x))
         self.register_buffer("delta_std", torch.ones(n_x))
-        self.u: torch.Tensor | None = None  # the held command, set by the solver wrapper
 
-    def _inputs(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        z = (x - self.x_mean) / self.x_std
-        u = self.u.expand(*x.shape[:-1], self.n_u)
-        tau = t.to(x.dtype).expand(*x.shape[:-1], 1)
-        return torch.cat([z, u, tau], dim=-1)
+    def folded(self) -> tuple:
+        """The weights as the solve uses them: (Wz, b0, wt, Wu, hidden [(W, b)], WL, bL).
 
-    def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        h = self._inputs(t, x)
-        for layer in self.layers[:-1]:
-            h = torch.tanh(layer(h))
-        return self.layers[-1](h) * self.delta_std
-
-    def forward_with_tangent(self, t, x, tx, tu):
-        """f and its directional derivatives: tx (B, n_x, k) = ∂x/∂u, tu (n_u, k) = ∂u/∂u.
-
-        Returns f (B, n_x) and df (B, n_x, k) = ∂f/∂x · tx + ∂f/∂u · tu (exact, by the chain rule).
+        The first layer is split into its x part (with the input normalization folded in: z @ W =
+        x @ (W / std_x) − (mean_x / std_x) @ W), its u part, its τ row and its bias; the last layer
+        has the output scale std_Δ folded in. Differentiable (training goes through it).
         """
-        h = self._inputs(t, x)
-        th = torch.cat([tx / self.x_std[:, None], tu.expand(x.shape[0], -1, -1),
-                        torch.zeros(x.shape[0], 1, tx.shape[-1], dtype=x.dtype)], dim=1)
-        for layer in self.layers[:-1]:
-            h = torch.tanh(layer(h))
-            th = (layer.weight @ th) * (1.0 - h * h)[..., None]
-        last = self.layers[-1]
-        return last(h) * self.delta_std, (last.weight @ th) * self.delta_std[:, None]
+        n_x, n_u = self.n_x, self.n_u
+        w0 = self.weights[0]
+        wx = w0[:, :n_x]
+        b0 = self.biases[0] - torch.matmul(self.x_mean / self.x_std, wx)[:, None]
+        hid = [(w, b) for w, b in zip(self.weights[1:-1], self.biases[1:-1])]
+        return (wx / self.x_std[:, None], b0, w0[:, n_x + n_u :], w0[:, n_x : n_x + n_u], hid,
+                self.weights[-1] * self.delta_std, self.biases[-1] * self.delta_std)
 
+    @staticmethod
+    def hold(folded: tuple, u: torch.Tensor) -> tuple:
+        """The per-solve constants for held commands u ((B, n_u) or (E, B, n_u)): c = u @ Wu + b0."""
+        wz, b0, wt, wu, hid, wl, bl = folded
+        return wz, torch.matmul(u, wu) + b0, wt, wu, hid, wl, bl
 
-class _Augmented(nn.Module):
-    """The state and its sensitivity integrated together (for jacobian_forward)."""
+    def held(self, u: torch.Tensor) -> tuple:
+        return self.hold(self.folded(), u)
 
-    def __init__(self, field: VectorField):
-        super().__init__()
-        self.field = field
-        self.tu = torch.eye(field.n_u)
+    @staticmethod
+    def rate(p: tuple, t, x: torch.Tensor) -> torch.Tensor:
+        """dx/dτ (E, B, n_x) at states x (E, B, n_x), for the constants p of `hold`."""
+        wz, c, wt, _, hid, wl, bl = p
+        h = torch.tanh(torch.baddbmm(torch.add(c, wt, alpha=float(t)), x, wz))
+        for w, b in hid:
+            h = torch.tanh(torch.baddbmm(b, h, w))
+        return torch.baddbmm(bl, h, wl)
 
-    def forward(self, t, state):
-        x, s = state
-        return self.field.forward_with_tangent(t, x, s, self.tu)
+    @staticmethod
+    def rate_with_tangent(p: tuple, t, x: torch.Tensor, s: torch.Tensor):
+        """f and its derivative along u: x (E, 1, n_x), s = ∂x/∂u as rows (E, n_u, n_x).
+
+        Returns f (E, 1, n_x) and ∂f/∂x · s + ∂f/∂u as rows (E, n_u, n_x) (exact, by the chain rule).
+        """
+        wz, c, wt, wu, hid, wl, bl = p
+        h = torch.tanh(torch.baddbmm(torch.add(c, wt, alpha=float(t)), x, wz))
+        dh = torch.baddbmm(wu, s, wz).mul_(torch.addcmul(torch.ones_like(h), h, h, value=-1.0))
+        for w, b in hid:
+            h = torch.tanh(torch.baddbmm(b, h, w))
+            dh = torch.bmm(dh, w).mul_(torch.addcmul(torch.ones_like(h), h, h, value=-1.0))
+        return torch.baddbmm(bl, h, wl), torch.bmm(dh, wl)
 
 
 class NodeModel(nn.Module):
-    """One neural-ODE self-model: x(t+) = ODES(f, x(t0), u, [0, 1])."""
+    """One self-model: the mean of E neural ODEs, x̂(t+) = mean_e ODES(f_e, x(t0), u, [0, 1])."""
 
     def __init__(self, n_x: int, config: NodeConfig = NodeConfig()):
         super().__init__()
         self.config = config
-        self.field = VectorField(n_x, N_INPUTS, config.hidden, config.n_hidden_layers)
+        self.field = VectorField(n_x, N_INPUTS, config.hidden, config.n_hidden_layers, config.n_ensemble)
         self.register_buffer("t_span", torch.tensor([0.0, 1.0]))
 
     @property
     def n_x(self) -> int:
         return self.field.n_x
 
-    def _solve(self, func, x0):
-        return odeint(func, x0, self.t_span, method="rk4",
-                      options={"step_size": 1.0 / self.config.rk4_steps})
+    @property
+    def n_ensemble(self) -> int:
+        return self.field.n_ensemble
 
-    def forward(self, x0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """x̂(t+) for x0 (..., n_x) and held commands u (..., 6)."""
-        self.field.u = u
-        return self._solve(self.field, x0)[-1]
+    def _solve(self, func, y0, solver: str):
+        if solver == "rk4":
+            return rk4(func, y0, self.config.rk4_steps)
+        if solver != "torchdiffeq":
+            raise ValueError(f"unknown solver {solver!r}; use one of {SOLVERS}")
+        out = odeint(func, y0, self.t_span, method="rk4", options={"step_size": 1.0 / self.config.rk4_steps})
+        return tuple(o[-1] for o in out) if isinstance(y0, tuple) else out[-1]
+
+    def members(self, x0: torch.Tensor, u: torch.Tensor, solver: str | None = None) -> torch.Tensor:
+        """Every member's x̂(t+), (E, B, n_x), for x0 (B, n_x) or (E, B, n_x) and u (B, 6) or (E, B, 6)."""
+        if x0.dim() == 2:
+            x0 = x0.expand(self.n_ensemble, *x0.shape)
+        p = self.field.held(u)
+        return self._solve(lambda t, x: self.field.rate(p, t, x), x0, solver or self.config.solver)
+
+    def forward(self, x0: torch.Tensor, u: torch.Tensor, solver: str | None = None) -> torch.Tensor:
+        """The mean prediction x̂(t+) for x0 (..., n_x) and held commands u (..., 6)."""
+        batch = torch.broadcast_shapes(x0.shape[:-1], u.shape[:-1])
+        x = x0.expand(*batch, self.n_x).reshape(-1, self.n_x)
+        uu = u.expand(*batch, u.shape[-1]).reshape(-1, u.shape[-1])
+        return self.members(x, uu, solver).mean(0).reshape(*batch, self.n_x)
 
     def set_normalization(self, x: np.ndarray, delta: np.ndarray) -> None:
         f = self.field
@@ -136,33 +249,42 @@ class NodeModel(nn.Module):
         f.x_std.copy_(torch.as_tensor(np.maximum(x.std(0), 1e-6), dtype=torch.float32))
         f.delta_std.copy_(torch.as_tensor(np.maximum(delta.std(0), 1e-6), dtype=torch.float32))
 
-    # -- Jacobians ∂x̂(t+)/∂u at one state (x (n_x,), u (6,)) ---------------------------------
+    # -- Jacobians ∂x̂(t+)/∂u of the mean prediction at one state (x (n_x,), u (6,)) -------------
     @torch.no_grad()
-    def jacobian_fd(self, x: torch.Tensor, u: torch.Tensor, delta_u: float = 1e-2) -> tuple[torch.Tensor, torch.Tensor]:
-        """The paper's central differences, all 2m perturbed solves batched. Returns (x̂(t+), J)."""
+    def jacobian_fd(self, x: torch.Tensor, u: torch.Tensor, delta_u: float = 1e-2,
+                    solver: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The paper's central differences; all 2m perturbed solves of all members in one solve.
+
+        Returns (x̂(t+), J)."""
         m = u.shape[-1]
         eye = torch.eye(m, dtype=u.dtype)
         us = torch.cat([u + delta_u * eye, u - delta_u * eye, u[None]], dim=0)
-        out = self(x.expand(2 * m + 1, -1), us)
+        out = self.members(x.expand(2 * m + 1, self.n_x), us, solver).mean(0)
         jac = (out[:m] - out[m : 2 * m]).T / (2 * delta_u)
         return out[-1], jac
 
     @torch.no_grad()
-    def jacobian_forward(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def jacobian_forward(self, x: torch.Tensor, u: torch.Tensor,
+                         solver: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Exact Jacobian of the discrete solve by forward sensitivities. Returns (x̂(t+), J)."""
-        self.field.u = u
-        aug = _Augmented(self.field)
-        s0 = torch.zeros(1, self.n_x, u.shape[-1], dtype=x.dtype)
-        xs, ss = self._solve(aug, (x[None], s0))
-        return xs[-1, 0], ss[-1, 0]
+        e, m = self.n_ensemble, u.shape[-1]
+        p = self.field.held(u.reshape(1, 1, m))
+        x0 = x.reshape(1, 1, self.n_x).expand(e, 1, self.n_x)
+        s0 = torch.zeros(e, m, self.n_x, dtype=x.dtype)
+        xs, ss = self._solve(lambda t, y: self.field.rate_with_tangent(p, t, *y), (x0, s0),
+                             solver or self.config.solver)
+        return xs.mean(0)[0], ss.mean(0).T
 
     def jacobian_func(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Exact Jacobian by torch.func.jacrev through the torchdiffeq solve. Returns (x̂(t+), J)."""
         from torch.func import jacrev
 
+        def f(uu):
+            return self(x, uu, solver="torchdiffeq")
+
         with torch.no_grad():
-            pred = self(x, u)
-        jac = jacrev(lambda uu: self(x, uu))(u)
+            pred = f(u)
+        jac = jacrev(f)(u)
         return pred, jac.detach()
 
 
@@ -184,7 +306,12 @@ def split_indices(episode: np.ndarray, val_fraction: float) -> tuple[np.ndarray,
 
 
 def train_model(ds, which: str, config: NodeConfig = NodeConfig(), progress: bool = True) -> tuple[NodeModel, dict]:
-    """Fit one model (which = "shape" | "tip") on the training split; return it and its history."""
+    """Fit one model (which = "shape" | "tip") on the training split; return it and its history.
+
+    All ensemble members are fitted together (one batched solve per iteration); each member's loss
+    is the paper's ‖x̂ − x‖ of its own prediction, and the members' losses are summed, so a
+    member's gradient does not depend on the others.
+    """
     from tqdm import trange
 
     torch.manual_seed(config.seed)
@@ -197,19 +324,19 @@ def train_model(ds, which: str, config: NodeConfig = NodeConfig(), progress: boo
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=config.epochs, eta_min=config.lr * 0.02)
     losses = []
-    t0 = time.perf_counter()
-    bar = trange(config.epochs, desc=f"train {which} NODE", unit="epoch", disable=not progress)
+    t0, c0 = time.perf_counter(), time.process_time()
+    bar = trange(config.epochs, desc=f"train {which} NODE x{config.n_ensemble}", unit="epoch", disable=not progress)
     for _ in bar:
         opt.zero_grad()
-        pred = model(X0, U)
-        loss = torch.linalg.vector_norm((pred - X1) / scale, dim=-1).mean()  # the paper's ‖x̂ - x‖
-        loss.backward()
+        pred = model.members(X0, U, config.train_solver)  # (E, n, n_x)
+        per_member = torch.linalg.vector_norm((pred - X1) / scale, dim=-1).mean(-1)  # the paper's ‖x̂ - x‖
+        per_member.sum().backward()
         opt.step()
         sched.step()
-        losses.append(float(loss.detach()))
+        losses.append(float(per_member.detach().mean()))
         if len(losses) % 50 == 0:
             bar.set_postfix(loss=f"{losses[-1]:.4f}")
-    return model.eval(), {"loss": losses, "train_s": time.perf_counter() - t0}
+    return model.eval(), {"loss": losses, "train_s": time.perf_counter() - t0, "train_cpu_s": time.process_time() - c0}
 
 
 @torch.no_grad()
@@ -246,6 +373,91 @@ def rollout_errors(model: NodeModel, ds, which: str, idx: np.ndarray, horizon: i
     return err.mean(-1) if which == "shape" else err
 
 
+def _pad_cols(t: torch.Tensor, n: int) -> torch.Tensor:
+    return torch.nn.functional.pad(t, (0, n - t.shape[-1]))
+
+
+def _pad_rows(t: torch.Tensor, n: int) -> torch.Tensor:
+    return torch.nn.functional.pad(t, (0, 0, 0, n - t.shape[-2]))
+
+
+class PairSolver:
+    """The shape and the tip model in one solve, for the controller's two Jacobians per step.
+
+    Both models have the same architecture, so the tip model's members are padded to the shape's
+    state size (zero input rows and zero output columns: the padded coordinates start at 0, stay 0
+    and influence nothing) and stacked after the shape's members on the ensemble axis; one RK4
+    solve of 2E members then gives both predictions and both Jacobians, which halves the per-step
+    operator count. The result equals the two separate solves to float32 round-off (tested).
+    The stacked weights are cached and rebuilt when any parameter or buffer changes.
+    """
+
+    def __init__(self, shape: NodeModel, tip: NodeModel):
+        a, b = shape.config, tip.config
+        if not self.compatible(shape, tip):
+            raise ValueError("PairSolver needs two models of the same architecture and solver")
+        self.shape, self.tip = shape, tip
+        self._key = None
+        self._folded = None
+
+    @staticmethod
+    def compatible(shape: NodeModel, tip: NodeModel) -> bool:
+        a, b = shape.config, tip.config
+        return (a.hidden, a.n_hidden_layers, a.n_ensemble, a.rk4_steps, a.solver) == \
+            (b.hidden, b.n_hidden_layers, b.n_ensemble, b.rk4_steps, b.solver)
+
+    def _tensors(self):
+        return [*self.shape.parameters(), *self.shape.buffers(), *self.tip.parameters(), *self.tip.buffers()]
+
+    @torch.no_grad()
+    def folded(self) -> tuple:
+        key = tuple((id(t), t._version) for t in self._tensors())
+        if key != self._key:
+            n = self.shape.n_x
+            s, t = self.shape.field.folded(), self.tip.field.folded()
+            wz = torch.cat([s[0], _pad_rows(t[0], n)])
+            hid = [(torch.cat([ws, wt]), torch.cat([bs, bt])) for (ws, bs), (wt, bt) in zip(s[4], t[4])]
+            self._folded = (wz, torch.cat([s[1], t[1]]), torch.cat([s[2], t[2]]), torch.cat([s[3], t[3]]), hid,
+                            torch.cat([s[5], _pad_cols(t[5], n)]), torch.cat([s[6], _pad_cols(t[6], n)]))
+            self._key = key
+        return self._folded
+
+    def _x0(self, x_s: torch.Tensor, x_p: torch.Tensor, rows: int) -> torch.Tensor:
+        e, n = self.shape.n_ensemble, self.shape.n_x
+        return torch.cat([x_s.reshape(1, 1, n).expand(e, rows, n),
+                          _pad_cols(x_p.reshape(1, 1, -1), n).expand(e, rows, n)])
+
+    def _split(self, y: torch.Tensor):
+        e = self.shape.n_ensemble
+        return y[:e].mean(0), y[e:, :, : self.tip.n_x].mean(0)
+
+    @torch.no_grad()
+    def jacobian_fd(self, x_s, x_p, u, delta_u: float = 1e-2):
+        """((x̂_s, J_s), (x̂_p, J_p)) by central differences, like NodeModel.jacobian_fd."""
+        m = u.shape[-1]
+        eye = torch.eye(m, dtype=u.dtype)
+        us = torch.cat([u + delta_u * eye, u - delta_u * eye, u[None]], dim=0)
+        p = VectorField.hold(self.folded(), us)
+        out = self.shape._solve(lambda t, x: VectorField.rate(p, t, x), self._x0(x_s, x_p, 2 * m + 1),
+                                self.shape.config.solver)
+        res = []
+        for o in self._split(out):
+            res.append((o[-1], (o[:m] - o[m : 2 * m]).T / (2 * delta_u)))
+        return tuple(res)
+
+    @torch.no_grad()
+    def jacobian_forward(self, x_s, x_p, u):
+        """((x̂_s, J_s), (x̂_p, J_p)) by forward sensitivities, like NodeModel.jacobian_forward."""
+        m = u.shape[-1]
+        p = VectorField.hold(self.folded(), u.reshape(1, 1, m))
+        x0 = self._x0(x_s, x_p, 1)
+        s0 = torch.zeros(x0.shape[0], m, x0.shape[-1], dtype=x0.dtype)
+        xs, ss = self.shape._solve(lambda t, y: VectorField.rate_with_tangent(p, t, *y), (x0, s0),
+                                   self.shape.config.solver)
+        (ps, pp), (js, jp) = self._split(xs), self._split(ss)
+        return (ps[0], js.T), (pp[0], jp.T)
+
+
 @dataclass
 class SelfModels:
     """The pair the controllers use, with the metadata that made them."""
@@ -253,10 +465,17 @@ class SelfModels:
     shape: NodeModel
     tip: NodeModel
     meta: dict
+    _pair: PairSolver | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def control_dt_s(self) -> float:
         return float(self.meta["control_dt_s"])
+
+    def pair(self) -> PairSolver | None:
+        """The fused shape+tip solver (None when the two models differ in architecture)."""
+        if self._pair is None or self._pair.shape is not self.shape or self._pair.tip is not self.tip:
+            self._pair = PairSolver(self.shape, self.tip) if PairSolver.compatible(self.shape, self.tip) else None
+        return self._pair
 
 
 def train_selfmodels(ds, config: NodeConfig = NodeConfig(), progress: bool = True) -> tuple[SelfModels, dict]:
@@ -282,6 +501,8 @@ def train_selfmodels(ds, config: NodeConfig = NodeConfig(), progress: bool = Tru
             "rollout_windows": int(len(roll)),
             "final_loss": hist["loss"][-1],
             "train_s": hist["train_s"],
+            "train_cpu_s": hist["train_cpu_s"],  # CPU time of this process (wall time above is load-dependent)
+            "n_ensemble": config.n_ensemble,
         }
     report["train_s_total"] = time.perf_counter() - t0
     meta = {
@@ -323,7 +544,10 @@ def load_selfmodels(path: str | Path) -> SelfModels:
             f"{path}: schema {meta.get('schema')!r} version {meta.get('schema_version')!r}; this code reads "
             f"{CHECKPOINT_SCHEMA!r} version {CHECKPOINT_VERSION}. Train again with `continuum-bench train selfmodel`."
         )
-    config = NodeConfig(**meta["node_config"])
+    try:
+        config = NodeConfig(**meta["node_config"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: its NodeConfig does not match this code ({exc}); train again") from exc
     models = []
     for which, n_x in (("shape", SHAPE_DIM), ("tip", 3)):
         m = NodeModel(n_x, config)

@@ -2,8 +2,10 @@
 
 import numpy as np
 import pytest
+import torch
 
 from continuum_bench.control.hybrid import HybridConfig, HybridController
+from continuum_bench.control.jacobians import selfmodel_jacobians
 from continuum_bench.control.obstacle import (ObstacleAwareController, ObstacleConfig, closest_point,
                                               closest_point_jacobian, curve_weights)
 from continuum_bench.selfmodel import bezier
@@ -14,6 +16,42 @@ from continuum_bench.selfmodel import node as N
 def models():
     cfg = N.NodeConfig(hidden=16)
     return N.SelfModels(N.NodeModel(24, cfg).eval(), N.NodeModel(3, cfg).eval(), {"control_dt_s": 0.05})
+
+
+def _ensemble_models(n_ensemble=3):
+    """Untrained ensemble self-models with realistic normalizations (tanh units not saturated)."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    cfg = N.NodeConfig(hidden=16, n_ensemble=n_ensemble)
+    shape, tip = N.NodeModel(24, cfg).eval(), N.NodeModel(3, cfg).eval()
+    shape.set_normalization(rng.normal(120, 20, (50, 24)), rng.normal(0, 3, (50, 24)))
+    tip.set_normalization(rng.normal(0, 0.05, (50, 3)) + [0, 0, 0.12], rng.normal(0, 0.01, (50, 3)))
+    return N.SelfModels(shape, tip, {"control_dt_s": 0.05})
+
+
+@pytest.mark.parametrize("n_ensemble", [1, 3])
+def test_fused_jacobians_match_per_model_and_modes_agree(n_ensemble):
+    """The one-solve shape+tip Jacobians equal the per-model ones, in every mode, for ensembles."""
+    sm = _ensemble_models(n_ensemble)
+    rng = np.random.default_rng(2)
+    shape, tip, u = rng.normal(120, 20, 24), np.array([0.02, -0.01, 0.12]), rng.uniform(-0.9, 0.9, 6)
+    ref = selfmodel_jacobians(sm, shape, tip, u, "func")  # torch.func through torchdiffeq, per model
+    for mode, tol in (("exact", 1e-4), ("fd", 2e-2)):
+        fused = selfmodel_jacobians(sm, shape, tip, u, mode)
+        single = selfmodel_jacobians(sm, shape, tip, u, mode, fused=False)
+        for a, b, r in zip(fused, single, ref):
+            scale = np.abs(r).max()
+            assert scale > 0
+            np.testing.assert_allclose(a, b, atol=1e-5 * scale if mode == "exact" else 1e-3 * scale)
+            np.testing.assert_allclose(a, r, atol=tol * scale)
+    # the fused solver notices new weights (its stacked copy is rebuilt)
+    before = selfmodel_jacobians(sm, shape, tip, u, "exact")[1]
+    with torch.no_grad():
+        sm.tip.field.weights[-1].mul_(2.0)
+    after = selfmodel_jacobians(sm, shape, tip, u, "exact")[1]
+    assert np.abs(after - before).max() > 0.1 * np.abs(before).max()
+    np.testing.assert_allclose(after, selfmodel_jacobians(sm, shape, tip, u, "exact", fused=False)[1],
+                               atol=1e-5 * np.abs(after).max())
 
 
 def test_closest_point_jacobian_is_the_bernstein_map():

@@ -51,7 +51,70 @@ def test_save_load_roundtrip_and_schema_checks(small_dataset, tmp_path):
 
 @pytest.fixture(scope="module")
 def trained(small_dataset):
-    return N.train_selfmodels(small_dataset, N.NodeConfig(epochs=500), progress=False)
+    # a 3-member ensemble of 64-unit nets (the default is 4 x 96) keeps the test short and still
+    # exercises the ensemble axis
+    return N.train_selfmodels(small_dataset, N.NodeConfig(epochs=500, n_ensemble=3, hidden=64), progress=False)
+
+
+def _random_model(n_x, seed=0, **kw):
+    """An untrained model with a realistic normalization (so the tanh units are not saturated)."""
+    torch.manual_seed(seed)
+    m = N.NodeModel(n_x, N.NodeConfig(**kw)).eval()
+    rng = np.random.default_rng(seed)
+    x = rng.normal(120.0, 20.0, (50, n_x))
+    m.set_normalization(x, rng.normal(0.0, 3.0, (50, n_x)))
+    return m
+
+
+@pytest.mark.parametrize("steps", [1, 2, 3])
+def test_handwritten_rk4_matches_torchdiffeq(steps):
+    m = _random_model(24, n_ensemble=4, rk4_steps=steps)
+    x = torch.randn(9, 24) * 20 + 120
+    u = torch.rand(9, 6) * 2 - 1
+    with torch.no_grad():
+        a = m.members(x, u, solver="rk4")
+        b = m.members(x, u, solver="torchdiffeq")
+    assert a.shape == (4, 9, 24)
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-6 * float(b.abs().max()))
+    # the sensitivity solve (a tuple state) too
+    pa, ja = m.jacobian_forward(x[0], u[0], solver="rk4")
+    pb, jb = m.jacobian_forward(x[0], u[0], solver="torchdiffeq")
+    torch.testing.assert_close(pa, pb, rtol=0, atol=1e-6 * float(pb.abs().max()))
+    torch.testing.assert_close(ja, jb, rtol=0, atol=1e-6 * float(jb.abs().max()))
+    # a fourth-order scheme takes dy/dτ = y one step h to exactly (1 + h + h²/2 + h³/6 + h⁴/24) y
+    h = 1.0 / steps
+    y1 = N.rk4(lambda t, y: y, torch.ones(1, dtype=torch.float64), steps)
+    assert float(y1) == pytest.approx((1 + h + h**2 / 2 + h**3 / 6 + h**4 / 24) ** steps, rel=1e-12)
+
+
+def test_ensemble_shapes_and_mean():
+    m = _random_model(3, n_ensemble=5, hidden=16)
+    assert [tuple(w.shape) for w in m.field.weights] == [(5, 3 + 6 + 1, 16), (5, 16, 16), (5, 16, 3)]
+    assert [tuple(b.shape) for b in m.field.biases] == [(5, 1, 16), (5, 1, 16), (5, 1, 3)]
+    x = torch.randn(7, 3) * 20 + 120
+    u = torch.rand(7, 6) * 2 - 1
+    with torch.no_grad():
+        each = m.members(x, u)
+        mean = m(x, u)
+        one = m(x[2], u[2])  # unbatched
+        broadcast = m(x[2], u)  # one state, several commands
+    assert each.shape == (5, 7, 3) and mean.shape == (7, 3) and one.shape == (3,) and broadcast.shape == (7, 3)
+    torch.testing.assert_close(mean, each.mean(0))
+    torch.testing.assert_close(one, mean[2])
+    assert (each[0] - each[1]).abs().max() > 1e-3  # members start from different weights
+    # member e of the batched net is a plain MLP NODE with that member's weights
+    # and the Jacobian of the mean is the mean of the members' Jacobians
+    jacs = []
+    for e in range(5):
+        single = N.NodeModel(3, N.NodeConfig(n_ensemble=1, hidden=16))
+        single.load_state_dict({k: (v[e : e + 1] if k.startswith(("field.weights", "field.biases")) else v)
+                                for k, v in m.state_dict().items()})
+        with torch.no_grad():
+            torch.testing.assert_close(single(x, u), each[e], rtol=1e-5, atol=1e-4)
+        jacs.append(single.jacobian_forward(x[0], u[0])[1])
+    _, j = m.jacobian_forward(x[0], u[0])
+    assert j.shape == (3, 6)
+    torch.testing.assert_close(j, torch.stack(jacs).mean(0), rtol=1e-4, atol=1e-6)
 
 
 def test_training_fits_the_one_period_response(trained, small_dataset):
@@ -76,11 +139,21 @@ def test_checkpoint_roundtrip_uses_weights_only(trained, tmp_path):
     u = torch.rand(4, 6) * 2 - 1
     with torch.no_grad():
         torch.testing.assert_close(back.shape(x, u), models.shape(x, u))
+        torch.testing.assert_close(back.tip.members(x[:, :3] * 1e-3, u), models.tip.members(x[:, :3] * 1e-3, u))
+    assert back.shape.n_ensemble == models.shape.n_ensemble == 3
+    assert back.meta["node_config"]["n_ensemble"] == 3
     blob = torch.load(path, weights_only=True)
-    blob["meta_json"] = blob["meta_json"].replace('"schema_version": 1', '"schema_version": 7')
-    torch.save(blob, tmp_path / "old.pt")
-    with pytest.raises(N.CheckpointError, match="Train again"):
-        N.load_selfmodels(tmp_path / "old.pt")
+    for old_version in (1, 7):  # version 1 is the single-MLP format
+        old = dict(blob, meta_json=blob["meta_json"].replace(f'"schema_version": {N.CHECKPOINT_VERSION}',
+                                                             f'"schema_version": {old_version}'))
+        torch.save(old, tmp_path / "old.pt")
+        with pytest.raises(N.CheckpointError, match="Train again"):
+            N.load_selfmodels(tmp_path / "old.pt")
+    # weights that do not fit the config are refused, not half-loaded
+    bad = dict(blob, meta_json=blob["meta_json"].replace('"n_ensemble": 3', '"n_ensemble": 2'))
+    torch.save(bad, tmp_path / "bad.pt")
+    with pytest.raises(N.CheckpointError, match="does not match"):
+        N.load_selfmodels(tmp_path / "bad.pt")
 
 
 @pytest.mark.parametrize("which", ["shape", "tip"])
