@@ -14,10 +14,10 @@ shape is reachable and is what the encoder reports for that pose):
    at least one view, beyond the warning distance), so the reference is reached only by passing it.
 4. self_motion: the robot starts on a reference pose, holds its tip, and the obstacle moves
    horizontally toward the middle of its body, ending where the body was. The controller gets the
-   tip reference only (`shape_objective=False`): self-motion is the paper's "adjust the robot's
-   shape while keeping the end-effector position fixed", so there is no shape to return to (a
-   shape reference at the start pose would pull the body back into the obstacle's path). The
-   start shape is still recorded as `shape_ref` for the plots.
+   start shape as its shape reference: the paper's overall controller, whose shape term is on
+   whenever one view is clear of the obstacle. (`TaskInstance.shape_objective=False`, tip reference
+   only, was tried: the oracle held its tip either way (drift 1.6 vs 1.3 mm), but the learned
+   self-model drifted 175 mm and touched the obstacle without the shape term.)
 References carry `*_ref[k]`, the value expected at the end of control period k, and rates by
 central differences.
 """
@@ -258,7 +258,7 @@ def self_motion_tasks(env, rng: np.random.Generator, n: int, cfg: TaskConfig = T
         path = target + d * (cfg.self_motion_approach_m - travel)[:, None]
         out.append(TaskInstance(**_constant(dict(
             task="self_motion", name=f"self_motion_{i:02d}", n_steps=n_steps, initial_u=u, reference_u=u,
-            obstacle_path_m=path, shape_objective=False), ref, n_steps)))
+            obstacle_path_m=path), ref, n_steps)))
     return out
 
 
