@@ -34,6 +34,7 @@ DEFAULT_CONTROLLERS = CONTROLLERS
 # Thresholds that turn the paper's words into tests (stated in comparison.md with the outcome).
 CLOSE_RATIO = 1.5  # (a) "close": median view-2 error <= 1.5 x median view-1 error + CLOSE_SLACK_PX
 CLOSE_SLACK_PX = 0.5
+PLOT_FLOOR_PX = 0.01
 MUCH_LARGER_RATIO = 2.0  # (b) "much larger": median view-2 error >= 2 x median view-1 error
 
 
@@ -203,7 +204,8 @@ def plot_boxplots(summary: dict, out: Path) -> list[Path]:
     paths = []
     for v in (1, 2):
         fig, ax = plt.subplots(figsize=(1.2 * max(len(names), 3) + 1.5, 3.6))
-        data = [summary[n][f"final_shape_px_view{v}"] for n in names]
+        # log axis: errors below PLOT_FLOOR_PX (an encoding identical to the reference's) sit on the floor
+        data = [np.maximum(summary[n][f"final_shape_px_view{v}"], PLOT_FLOOR_PX) for n in names]
         if data:
             ax.boxplot(data, showfliers=True)
             ax.set_xticks(range(1, len(names) + 1), names)
@@ -211,7 +213,8 @@ def plot_boxplots(summary: dict, out: Path) -> list[Path]:
                 ax.scatter(np.full(len(d), i) + np.linspace(-0.12, 0.12, len(d)), d, s=10, color="k", alpha=0.5, zorder=3)
         ax.axhline(2.0, color="tab:red", lw=0.8, ls=":", label="regulation bar 2 px")
         ax.set_yscale("log")
-        ax.set_ylabel(f"final max shape error, view {v} (px)")
+        ax.set_ylim(bottom=0.5 * PLOT_FLOOR_PX)
+        ax.set_ylabel(f"final max shape error, view {v} (px)\n(< {PLOT_FLOOR_PX} px drawn at {PLOT_FLOOR_PX})", fontsize=8)
         n_refs = max((summary[n]["references"] for n in names), default=0)
         ax.set_title(f"view {v}: {n_refs} reference shapes, same seeds for every controller")
         ax.legend(loc="upper left", fontsize=8)
