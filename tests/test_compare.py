@@ -96,3 +96,34 @@ def test_paper_claims_follow_the_numbers():
 def test_compare_refuses_unknown_controllers():
     with pytest.raises(ValueError, match="unknown controllers"):
         CompareConfig(controllers=("node", "magic"))
+
+
+def test_tasks_a_contender_cannot_do_are_skipped_with_a_reason():
+    from continuum_bench.envs.tasks import TaskInstance
+    from continuum_bench.harness.runner import unsupported_reason
+
+    def _instance(**kw):
+        z = np.zeros((3, 24))
+        return TaskInstance(task="tracking", name="t", n_steps=3, shape_ref=z, shape_ref_rate=z,
+                            tip_ref=z[:, :3], tip_ref_rate=z[:, :3], backbone_ref=np.zeros((4, 3)),
+                            initial_u=None, **kw)
+
+    class NeedsImages:
+        needs_images = True
+
+    class NeedsShapeGoal:
+        needs_shape_reference = True
+
+    moving = _instance()  # no goal images: a tracking reference
+    assert "static goal image" in unsupported_reason(NeedsImages(), moving)
+    assert unsupported_reason(NeedsShapeGoal(), moving) is None
+    tip_only = _instance(shape_objective=False)
+    assert "shape goal" in unsupported_reason(NeedsShapeGoal(), tip_only)
+    assert unsupported_reason(object(), tip_only) is None
+
+
+def test_unknown_controller_name_is_refused_with_the_choices(proj_env):
+    from continuum_bench.harness.evaluate import make_controller
+
+    with pytest.raises(ValueError, match="available: node, dvik"):
+        make_controller("magic", None, proj_env)
