@@ -1,27 +1,17 @@
 """Fault tests: corrupted frames, link silence, the port vanishing mid-episode."""
 
-import os
-import shutil
 import time
 
 import numpy as np
 import pytest
 
 from continuum_bench.envs.hardware import protocol as P
-from continuum_bench.envs.hardware.ccore import CCore, build_core
+from continuum_bench.envs.hardware.ccore import CCore
 from continuum_bench.envs.hardware.fake import BoardCore, FakeBoard, FakeCameraSource
 from continuum_bench.envs.hardware.link import LinkConfig, LinkLostError, SerialLink
 
 N_FRAMES = 10_000
 
-
-@pytest.fixture(scope="module")
-def core_lib(tmp_path_factory):
-    if shutil.which("gcc") is None and shutil.which("cc") is None:
-        if os.environ.get("CONTINUUM_BENCH_REQUIRE_FIRMWARE") == "1":
-            pytest.fail("CONTINUUM_BENCH_REQUIRE_FIRMWARE=1 but no host C compiler (apt-get install gcc)")
-        pytest.skip("no host C compiler (gcc): the C protocol core cannot be built here")
-    return build_core(tmp_path_factory.mktemp("ccore"))
 
 
 def corrupted_frames(rng: np.random.Generator, n: int) -> list[tuple[str, bytes]]:

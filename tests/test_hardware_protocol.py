@@ -1,24 +1,14 @@
 """Protocol: Python and the firmware's C core agree byte for byte; host-side limiting."""
 
-import os
-import shutil
 import struct
 
 import numpy as np
 import pytest
 
 from continuum_bench.envs.hardware import protocol as P
-from continuum_bench.envs.hardware.ccore import CCore, build_core
+from continuum_bench.envs.hardware.ccore import CCore
 from continuum_bench.envs.hardware.fake import BoardCore
 
-
-@pytest.fixture(scope="module")
-def core_lib(tmp_path_factory):
-    if shutil.which("gcc") is None and shutil.which("cc") is None:
-        if os.environ.get("CONTINUUM_BENCH_REQUIRE_FIRMWARE") == "1":
-            pytest.fail("CONTINUUM_BENCH_REQUIRE_FIRMWARE=1 but no host C compiler (apt-get install gcc)")
-        pytest.skip("no host C compiler (gcc): the C protocol core cannot be built here")
-    return build_core(tmp_path_factory.mktemp("ccore"))
 
 
 def config_frame(seq=2, lo=2500, hi=15500, safe=9000, step=1750):
