@@ -113,8 +113,9 @@ def run_episode(env, controller, inst: TaskInstance, seed: int, controller_name:
                 rows["image_dist"].append([np.nan] * len(views) if obst is None else
                                           image_distances(gt["backbone_m"], np.asarray(obst), gt["camera_matrix"], views))
             rows["avoid"].append(bool(getattr(controller, "last_terms", {}).get("avoid", False)))
-            ref_cp = _reference_cps(inst.shape_ref[k], base_px, views)
-            if k in snap_steps and env.last_images() is not None:
+            snap = k in snap_steps and env.last_images() is not None
+            ref_cp = _reference_cps(inst.shape_ref[k], base_px, views) if snap or video is not None else None
+            if snap:
                 cps = env.control_points()
                 imgs = env.last_images()
                 snapshots.append(Snapshot(
