@@ -118,12 +118,13 @@ def ensure_rl(cfg: EvalConfig, algo: str, log=print) -> Path:
 
     rl_cfg = rl.RlConfig(algo=algo, seed=cfg.seed)
     out = Path(cfg.checkpoints.get(algo) or Path(cfg.cache_dir) / f"rl_{algo}_seed{cfg.seed}")
-    sidecar = (out / rl.SIDECAR_FILE) if out.suffix != ".zip" else out.with_suffix(".json")
-    if sidecar.exists():
+    try:
+        rl._resolve(out)  # the same lookup load_rl_controller does (folder, model.zip or model.json)
         log(f"{algo}: loaded {out}")
         return out
-    if algo in cfg.checkpoints:
-        raise FileNotFoundError(f"{out}: no such {algo} checkpoint; train one with `continuum-bench train rl --algo {algo}`")
+    except FileNotFoundError:
+        if algo in cfg.checkpoints:
+            raise
     log(f"{algo}: no checkpoint at {out}; training with the default budget ({rl_cfg.total_timesteps} steps)")
     rl.train_rl(rl_cfg, out)
     return out
