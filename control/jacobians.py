@@ -27,16 +27,20 @@ MODES = ("fd", "exact", "func")
 
 
 def model_jacobian(model: NodeModel, x: np.ndarray, u: np.ndarray, mode: str = "fd",
-                   delta_u: float = 1e-2) -> tuple[np.ndarray, np.ndarray]:
-    """(x̂(t+), J) for one state, as float64 arrays: J has shape (n_x, 6)."""
+                   delta_u: float = 1e-2, u_prev: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(x̂(t+), J) for one state, as float64 arrays: J has shape (n_x, 6).
+
+    `u_prev` is the command held over the period before (needed by models that take it; default:
+    u itself, i.e. the command is being held, which is the controller's linearization point)."""
     xt = torch.as_tensor(np.asarray(x, dtype=np.float32))
     ut = torch.as_tensor(np.asarray(u, dtype=np.float32))
+    upt = ut if u_prev is None else torch.as_tensor(np.asarray(u_prev, dtype=np.float32))
     if mode == "fd":
-        pred, jac = model.jacobian_fd(xt, ut, delta_u)
+        pred, jac = model.jacobian_fd(xt, ut, delta_u, u_prev=upt)
     elif mode == "exact":
-        pred, jac = model.jacobian_forward(xt, ut)
+        pred, jac = model.jacobian_forward(xt, ut, u_prev=upt)
     elif mode == "func":
-        pred, jac = model.jacobian_func(xt, ut)
+        pred, jac = model.jacobian_func(xt, ut, u_prev=upt)
     else:
         raise ValueError(f"unknown Jacobian mode {mode!r}; use one of {MODES}")
     return pred.numpy().astype(np.float64), jac.numpy().astype(np.float64)
@@ -48,6 +52,10 @@ def selfmodel_jacobians(models: SelfModels, shape: np.ndarray, tip: np.ndarray, 
 
     With `fused` (the default) "fd" and "exact" solve both models in one batched solve
     (selfmodel/node.py `PairSolver`; same numbers as two solves to float32 round-off).
+
+    The Jacobians are taken at the held command: the next command u_new = u, and for models that
+    also take the previous command (NodeConfig.prev_u_input) u_prev = u, the command held over the
+    period that just ended (the env's obs["u"]).
     """
     pair = models.pair() if fused and mode in ("fd", "exact") else None
     if pair is None:
@@ -58,9 +66,9 @@ def selfmodel_jacobians(models: SelfModels, shape: np.ndarray, tip: np.ndarray, 
     xp = torch.as_tensor(np.asarray(tip, dtype=np.float32))
     ut = torch.as_tensor(np.asarray(u, dtype=np.float32))
     if mode == "fd":
-        (_, js), (_, jp) = pair.jacobian_fd(xs, xp, ut, delta_u)
+        (_, js), (_, jp) = pair.jacobian_fd(xs, xp, ut, delta_u, u_prev=ut)
     else:
-        (_, js), (_, jp) = pair.jacobian_forward(xs, xp, ut)
+        (_, js), (_, jp) = pair.jacobian_forward(xs, xp, ut, u_prev=ut)
     return js.numpy().astype(np.float64), jp.numpy().astype(np.float64)
 
 

@@ -58,7 +58,15 @@ def _cmd_train_selfmodel(args: argparse.Namespace) -> int:
     kw = {"seed": args.seed}
     if args.epochs is not None:
         kw["epochs"] = args.epochs
-    models, report = N.train_selfmodels(ds, N.NodeConfig(**kw))
+    if args.ensemble is not None:
+        kw["n_ensemble"] = args.ensemble
+    if args.no_prev_u:
+        kw["prev_u_input"] = False
+    try:
+        config = N.NodeConfig(**kw)
+    except ValueError as exc:
+        raise SystemExit(f"train selfmodel: {exc}") from exc
+    models, report = N.train_selfmodels(ds, config)
     path = N.save_selfmodels(models, args.out)
     print(format_training_report(report))
     print(f"trained on {report['n_train']} samples, held out {report['n_val']}, in {report['train_s_total']:.0f} s; "
@@ -230,6 +238,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--data", default="results/cache/dataset.npz", help="dataset from `continuum-bench collect`")
     t.add_argument("--out", default="results/cache/selfmodel.pt", help="checkpoint path (a .json sidecar is written too)")
     t.add_argument("--epochs", type=int, default=None, help="training iterations (default: NodeConfig's)")
+    t.add_argument("--ensemble", type=int, default=None, help="NODEs per model, averaged (default: NodeConfig's; "
+                   "1 = the paper's single NODE)")
+    t.add_argument("--no-prev-u", action="store_true", help="the paper's f_NN(x, u, t): do not give the nets the "
+                   "command held over the previous period (selfmodel/node.py explains the default)")
     t.add_argument("--seed", type=int, default=0)
     t.set_defaults(func=_cmd_train_selfmodel)
     t = tsub.add_parser("dvik", help="train the DVIK baseline (single-view CNN inverse kinematics)",

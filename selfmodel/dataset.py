@@ -9,7 +9,10 @@ command cube and, like closed-loop control, visits both moving and settled state
 response x(t+) | x(t0), u(t0) the models learn is the one the controller later differentiates.
 
 Samples are consecutive: x(t+) of sample i is x(t0) of sample i+1 within one `episode` id, so
-open-loop rollouts can be checked against the data.
+open-loop rollouts can be checked against the data. The command held over the period *before* t0
+(`Dataset.u_prev`, for self-models that take it, selfmodel/node.py `prev_u_input`) follows from
+that: u of sample i-1 within an episode, and the reset command 0 at an episode's first sample
+(`collect` resets the env without options, which holds u = 0). It is derived on load, not stored.
 
 Images (image mode only): `view1_t0` and `view1_t1` (N, 128, 128) uint8 hold the view-1 camera frame
 at t0 and t+ as `small_gray` makes it (grayscale, 2×2 block mean), for the image-based baselines
@@ -95,6 +98,11 @@ class Dataset:
     meta: dict
     view1_t0: np.ndarray | None = None  # (N, IMAGE_PX, IMAGE_PX) uint8, image-mode datasets only
     view1_t1: np.ndarray | None = None
+    u_prev: np.ndarray | None = None  # (N, 6) command held before t0; derived (module docstring) when None
+
+    def __post_init__(self):
+        if self.u_prev is None:
+            object.__setattr__(self, "u_prev", previous_commands(self.u, self.episode))
 
     @property
     def has_images(self) -> bool:
@@ -109,7 +117,17 @@ class Dataset:
 
     def subset(self, idx: np.ndarray) -> "Dataset":
         images = {k: getattr(self, k)[idx] for k in IMAGE_ARRAYS if getattr(self, k) is not None}
-        return Dataset(**{k: getattr(self, k)[idx] for k in ARRAYS}, **images, meta=self.meta)
+        return Dataset(**{k: getattr(self, k)[idx] for k in ARRAYS}, **images, meta=self.meta,
+                       u_prev=self.u_prev[idx])
+
+
+def previous_commands(u: np.ndarray, episode: np.ndarray) -> np.ndarray:
+    """The command held over the period before each sample: u[i-1] within an episode, 0 at its start."""
+    u = np.asarray(u)
+    prev = np.zeros_like(u)
+    cont = np.flatnonzero(np.asarray(episode)[1:] == np.asarray(episode)[:-1]) + 1
+    prev[cont] = u[cont - 1]
+    return prev
 
 
 def exploration_commands(cfg: CollectConfig, rng: np.random.Generator):

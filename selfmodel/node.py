@@ -38,10 +38,25 @@ Departures from the paper, and why
   yet reliable: on the seed-1 dataset the same default passes 3/8 (two drift; eigenvalue median /
   p10 / min 1.12 / -0.61 / -3.93) where one 64-unit NODE passes 4/8: the segment-3 shape columns
   stay too short (0.6-0.8 of the simulator's) with every width and ensemble size tried, which points
-  at the model's inputs (no velocity or servo state), not at its variance. All members live in one
+  at the model's inputs (no velocity or servo state), not at its variance (next item). All members live in one
   batched network (per-member weights along a leading ensemble axis, `torch.baddbmm`), so training,
   the 2m perturbed solves of the finite differences and the sensitivity solve of all members are
   each one RK4 solve. `n_ensemble=1` is the paper's single NODE.
+- **The previous command as an input (`NodeConfig.prev_u_input`, default on).** The paper's
+  f_NN(x, u, t) sees the state and the held command only. The simulated robot's servos are
+  rate-limited and its body has velocity, so the response over [t0, t+] also depends on what was
+  commanded before t0, which the image-based state x does not show. Here each NODE is
+  f_NN(x, u, t; u_prev) with u_prev the command held over the period before t0 (in the data: the
+  previous sample's u, `Dataset.u_prev`; at control time: obs["u"], the command being held). It is
+  a constant of the solve like u, so it enters the first layer's bias and costs nothing per RK4
+  stage. The controller's Jacobians are ∂x̂/∂u at u = u_prev = obs["u"] (u_prev held fixed).
+  Measured on the same data, law and 8 regulation references as above (default 4 × 96 ensemble;
+  pass = ≤ 2 px and ≤ 1.5 mm at 10 s), without → with u_prev:
+    seed-0 dataset: held-out one-step shape 1.46 → 1.11 px, tip 8.98 → 5.74 mm;  5/8 → 8/8 pass
+    seed-1 dataset: held-out one-step shape 2.10 → 1.41 px, tip 13.9 → 7.90 mm;  3/8 → 7/8 pass
+  (the one seed-1 miss diverges to 8.2 px / 21.7 mm). The 20-step open-loop tip rollout gets worse
+  on seed 0 (6.2 → 9.6 mm) and better on seed 1 (16.4 → 14.8 mm); the shape rollout improves on
+  both. It is not the paper's model, so `prev_u_input=False` gives the paper's f_NN(x, u, t).
 - **One solve for both models at control time.** `PairSolver` stacks the tip model's members
   (zero-padded to the shape's state size) after the shape model's, so the controller's two
   Jacobians per step are one RK4 solve (control/jacobians.py uses it for "fd" and "exact").
@@ -79,7 +94,7 @@ from continuum_bench.envs.backend import N_INPUTS
 from continuum_bench.selfmodel.bezier import SHAPE_DIM
 
 CHECKPOINT_SCHEMA = "continuum_bench.selfmodel"
-CHECKPOINT_VERSION = 2  # 2: ensemble weights (E, in, out) per layer; 1 (single nn.Linear MLPs) is refused
+CHECKPOINT_VERSION = 3  # 3: prev_u_input; 2: ensemble weights (E, in, out) per layer; 1: single nn.Linear MLPs
 SOLVERS = ("rk4", "torchdiffeq")
 
 
@@ -98,6 +113,7 @@ class NodeConfig:
     weight_decay: float = 1e-4
     val_fraction: float = 0.15  # the last part of every episode is held out (contiguous, for rollouts)
     seed: int = 0
+    prev_u_input: bool = True  # the net also sees the command held over the period before t0 (docstring)
     solver: str = "rk4"  # control-time solves: "rk4" (rk4() below) | "torchdiffeq"
     train_solver: str = "torchdiffeq"  # the training solve (same scheme; see the docstring)
 
@@ -136,16 +152,18 @@ def rk4(func, y0, n_steps: int):
 
 
 class VectorField(nn.Module):
-    """f_e(τ, x) for a held command u, for E ensemble members at once: tanh MLPs on (z, u, τ).
+    """f_e(τ, x) for a held command u, for E ensemble members at once: tanh MLPs on (z, u, τ[, u_prev]).
 
     Layer l of member e is h ↦ h @ W_l[e] + b_l[e] with W_l of shape (E, in, out); inputs and
-    states carry the member axis first, (E, B, ·).
+    states carry the member axis first, (E, B, ·). With `n_prev` > 0 the first layer also takes
+    the previous command u_prev (n_prev numbers), a constant over the solve like u.
     """
 
-    def __init__(self, n_x: int, n_u: int, hidden: int, n_hidden_layers: int, n_ensemble: int = 1):
+    def __init__(self, n_x: int, n_u: int, hidden: int, n_hidden_layers: int, n_ensemble: int = 1,
+                 n_prev: int = 0):
         super().__init__()
-        dims = [n_x + n_u + 1] + [hidden] * n_hidden_layers + [n_x]
-        self.n_x, self.n_u, self.n_ensemble = n_x, n_u, n_ensemble
+        dims = [n_x + n_u + 1 + n_prev] + [hidden] * n_hidden_layers + [n_x]
+        self.n_x, self.n_u, self.n_ensemble, self.n_prev = n_x, n_u, n_ensemble, n_prev
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         for a, b in zip(dims[:-1], dims[1:]):
@@ -157,28 +175,37 @@ class VectorField(nn.Module):
         self.register_buffer("delta_std", torch.ones(n_x))
 
     def folded(self) -> tuple:
-        """The weights as the solve uses them: (Wz, b0, wt, Wu, hidden [(W, b)], WL, bL).
+        """The weights as the solve uses them: (Wz, b0, wt, Wu, hidden [(W, b)], WL, bL, Wprev).
 
         The first layer is split into its x part (with the input normalization folded in: z @ W =
-        x @ (W / std_x) − (mean_x / std_x) @ W), its u part, its τ row and its bias; the last layer
-        has the output scale std_Δ folded in. Differentiable (training goes through it).
+        x @ (W / std_x) − (mean_x / std_x) @ W), its u part, its τ row, its u_prev part (None
+        without one) and its bias; the last layer has the output scale std_Δ folded in.
+        Differentiable (training goes through it).
         """
         n_x, n_u = self.n_x, self.n_u
         w0 = self.weights[0]
         wx = w0[:, :n_x]
         b0 = self.biases[0] - torch.matmul(self.x_mean / self.x_std, wx)[:, None]
         hid = [(w, b) for w, b in zip(self.weights[1:-1], self.biases[1:-1])]
-        return (wx / self.x_std[:, None], b0, w0[:, n_x + n_u :], w0[:, n_x : n_x + n_u], hid,
-                self.weights[-1] * self.delta_std, self.biases[-1] * self.delta_std)
+        wprev = w0[:, n_x + n_u + 1 :] if self.n_prev else None
+        return (wx / self.x_std[:, None], b0, w0[:, n_x + n_u : n_x + n_u + 1], w0[:, n_x : n_x + n_u], hid,
+                self.weights[-1] * self.delta_std, self.biases[-1] * self.delta_std, wprev)
 
     @staticmethod
-    def hold(folded: tuple, u: torch.Tensor) -> tuple:
-        """The per-solve constants for held commands u ((B, n_u) or (E, B, n_u)): c = u @ Wu + b0."""
-        wz, b0, wt, wu, hid, wl, bl = folded
-        return wz, torch.matmul(u, wu) + b0, wt, wu, hid, wl, bl
+    def hold(folded: tuple, u: torch.Tensor, u_prev: torch.Tensor | None = None) -> tuple:
+        """The per-solve constants for held commands u ((B, n_u) or (E, B, n_u)): c = u @ Wu + b0
+        (+ u_prev @ Wprev for a field that takes the previous command; u_prev broadcasts against u)."""
+        wz, b0, wt, wu, hid, wl, bl, wprev = folded
+        c = torch.matmul(u, wu) + b0
+        if wprev is not None:
+            if u_prev is None:
+                raise ValueError("this self-model also takes the previous command (NodeConfig.prev_u_input); "
+                                 "pass u_prev, the command held over the period before t0")
+            c = c + torch.matmul(u_prev, wprev)
+        return wz, c, wt, wu, hid, wl, bl
 
-    def held(self, u: torch.Tensor) -> tuple:
-        return self.hold(self.folded(), u)
+    def held(self, u: torch.Tensor, u_prev: torch.Tensor | None = None) -> tuple:
+        return self.hold(self.folded(), u, u_prev)
 
     @staticmethod
     def rate(p: tuple, t, x: torch.Tensor) -> torch.Tensor:
@@ -210,7 +237,8 @@ class NodeModel(nn.Module):
     def __init__(self, n_x: int, config: NodeConfig = NodeConfig()):
         super().__init__()
         self.config = config
-        self.field = VectorField(n_x, N_INPUTS, config.hidden, config.n_hidden_layers, config.n_ensemble)
+        self.field = VectorField(n_x, N_INPUTS, config.hidden, config.n_hidden_layers, config.n_ensemble,
+                                 N_INPUTS if config.prev_u_input else 0)
         self.register_buffer("t_span", torch.tensor([0.0, 1.0]))
 
     @property
@@ -229,19 +257,32 @@ class NodeModel(nn.Module):
         out = odeint(func, y0, self.t_span, method="rk4", options={"step_size": 1.0 / self.config.rk4_steps})
         return tuple(o[-1] for o in out) if isinstance(y0, tuple) else out[-1]
 
-    def members(self, x0: torch.Tensor, u: torch.Tensor, solver: str | None = None) -> torch.Tensor:
-        """Every member's x̂(t+), (E, B, n_x), for x0 (B, n_x) or (E, B, n_x) and u (B, 6) or (E, B, 6)."""
+    @property
+    def uses_prev_u(self) -> bool:
+        """Whether the prediction also depends on u_prev, the command held over the period before t0."""
+        return self.field.n_prev > 0
+
+    def members(self, x0: torch.Tensor, u: torch.Tensor, solver: str | None = None,
+                u_prev: torch.Tensor | None = None) -> torch.Tensor:
+        """Every member's x̂(t+), (E, B, n_x), for x0 (B, n_x) or (E, B, n_x) and u (B, 6) or (E, B, 6).
+
+        `u_prev` (same shapes as u, or broadcastable) is the command held before t0; it is needed by
+        a model with `uses_prev_u` and ignored by one without."""
         if x0.dim() == 2:
             x0 = x0.expand(self.n_ensemble, *x0.shape)
-        p = self.field.held(u)
+        p = self.field.held(u, u_prev)
         return self._solve(lambda t, x: self.field.rate(p, t, x), x0, solver or self.config.solver)
 
-    def forward(self, x0: torch.Tensor, u: torch.Tensor, solver: str | None = None) -> torch.Tensor:
-        """The mean prediction x̂(t+) for x0 (..., n_x) and held commands u (..., 6)."""
-        batch = torch.broadcast_shapes(x0.shape[:-1], u.shape[:-1])
+    def forward(self, x0: torch.Tensor, u: torch.Tensor, solver: str | None = None,
+                u_prev: torch.Tensor | None = None) -> torch.Tensor:
+        """The mean prediction x̂(t+) for x0 (..., n_x), held commands u (..., 6) and (models with
+        `uses_prev_u`) the commands u_prev (..., 6) held over the period before."""
+        shapes = [x0.shape[:-1], u.shape[:-1]] + ([u_prev.shape[:-1]] if u_prev is not None else [])
+        batch = torch.broadcast_shapes(*shapes)
         x = x0.expand(*batch, self.n_x).reshape(-1, self.n_x)
         uu = u.expand(*batch, u.shape[-1]).reshape(-1, u.shape[-1])
-        return self.members(x, uu, solver).mean(0).reshape(*batch, self.n_x)
+        up = None if u_prev is None else u_prev.expand(*batch, u_prev.shape[-1]).reshape(-1, u_prev.shape[-1])
+        return self.members(x, uu, solver, up).mean(0).reshape(*batch, self.n_x)
 
     def set_normalization(self, x: np.ndarray, delta: np.ndarray) -> None:
         f = self.field
@@ -252,35 +293,36 @@ class NodeModel(nn.Module):
     # -- Jacobians ∂x̂(t+)/∂u of the mean prediction at one state (x (n_x,), u (6,)) -------------
     @torch.no_grad()
     def jacobian_fd(self, x: torch.Tensor, u: torch.Tensor, delta_u: float = 1e-2,
-                    solver: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                    solver: str | None = None, u_prev: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The paper's central differences; all 2m perturbed solves of all members in one solve.
 
-        Returns (x̂(t+), J)."""
+        Returns (x̂(t+), J). J is ∂x̂/∂u with u_prev (if the model takes it) held fixed."""
         m = u.shape[-1]
         eye = torch.eye(m, dtype=u.dtype)
         us = torch.cat([u + delta_u * eye, u - delta_u * eye, u[None]], dim=0)
-        out = self.members(x.expand(2 * m + 1, self.n_x), us, solver).mean(0)
+        out = self.members(x.expand(2 * m + 1, self.n_x), us, solver, _row(u_prev)).mean(0)
         jac = (out[:m] - out[m : 2 * m]).T / (2 * delta_u)
         return out[-1], jac
 
     @torch.no_grad()
-    def jacobian_forward(self, x: torch.Tensor, u: torch.Tensor,
-                         solver: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def jacobian_forward(self, x: torch.Tensor, u: torch.Tensor, solver: str | None = None,
+                         u_prev: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Exact Jacobian of the discrete solve by forward sensitivities. Returns (x̂(t+), J)."""
         e, m = self.n_ensemble, u.shape[-1]
-        p = self.field.held(u.reshape(1, 1, m))
+        p = self.field.held(u.reshape(1, 1, m), None if u_prev is None else u_prev.reshape(1, 1, m))
         x0 = x.reshape(1, 1, self.n_x).expand(e, 1, self.n_x)
         s0 = torch.zeros(e, m, self.n_x, dtype=x.dtype)
         xs, ss = self._solve(lambda t, y: self.field.rate_with_tangent(p, t, *y), (x0, s0),
                              solver or self.config.solver)
         return xs.mean(0)[0], ss.mean(0).T
 
-    def jacobian_func(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def jacobian_func(self, x: torch.Tensor, u: torch.Tensor,
+                      u_prev: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Exact Jacobian by torch.func.jacrev through the torchdiffeq solve. Returns (x̂(t+), J)."""
         from torch.func import jacrev
 
         def f(uu):
-            return self(x, uu, solver="torchdiffeq")
+            return self(x, uu, solver="torchdiffeq", u_prev=u_prev)
 
         with torch.no_grad():
             pred = f(u)
@@ -288,10 +330,18 @@ class NodeModel(nn.Module):
         return pred, jac.detach()
 
 
+def _row(u_prev: torch.Tensor | None) -> torch.Tensor | None:
+    return None if u_prev is None else u_prev.reshape(1, -1)
+
+
 def _dataset_arrays(ds, which: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if which == "shape":
         return ds.shape_t0.astype(np.float64), ds.u.astype(np.float64), ds.shape_t1.astype(np.float64)
     return ds.tip_t0.astype(np.float64), ds.u.astype(np.float64), ds.tip_t1.astype(np.float64)
+
+
+def _tensor(a: np.ndarray) -> torch.Tensor:
+    return torch.as_tensor(a, dtype=torch.float32)
 
 
 def split_indices(episode: np.ndarray, val_fraction: float) -> tuple[np.ndarray, np.ndarray]:
@@ -319,7 +369,7 @@ def train_model(ds, which: str, config: NodeConfig = NodeConfig(), progress: boo
     tr, _ = split_indices(ds.episode, config.val_fraction)
     model = NodeModel(x0.shape[1], config)
     model.set_normalization(x0[tr], x1[tr] - x0[tr])
-    X0, U, X1 = (torch.as_tensor(a[tr], dtype=torch.float32) for a in (x0, u, x1))
+    X0, U, X1, UP = (_tensor(a[tr]) for a in (x0, u, x1, ds.u_prev))
     scale = model.field.delta_std
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=config.epochs, eta_min=config.lr * 0.02)
@@ -328,7 +378,7 @@ def train_model(ds, which: str, config: NodeConfig = NodeConfig(), progress: boo
     bar = trange(config.epochs, desc=f"train {which} NODE x{config.n_ensemble}", unit="epoch", disable=not progress)
     for _ in bar:
         opt.zero_grad()
-        pred = model.members(X0, U, config.train_solver)  # (E, n, n_x)
+        pred = model.members(X0, U, config.train_solver, UP)  # (E, n, n_x)
         per_member = torch.linalg.vector_norm((pred - X1) / scale, dim=-1).mean(-1)  # the paper's ‖x̂ - x‖
         per_member.sum().backward()
         opt.step()
@@ -343,7 +393,7 @@ def train_model(ds, which: str, config: NodeConfig = NodeConfig(), progress: boo
 def one_step_errors(model: NodeModel, ds, which: str, idx: np.ndarray) -> np.ndarray:
     """Per-sample prediction errors on idx: per-point px (shape, (n, 12)) or m (tip, (n,))."""
     x0, u, x1 = _dataset_arrays(ds, which)
-    pred = model(torch.as_tensor(x0[idx], dtype=torch.float32), torch.as_tensor(u[idx], dtype=torch.float32)).numpy()
+    pred = model(_tensor(x0[idx]), _tensor(u[idx]), u_prev=_tensor(ds.u_prev[idx])).numpy()
     return _point_errors(pred - x1[idx], which)
 
 
@@ -366,9 +416,9 @@ def rollout_errors(model: NodeModel, ds, which: str, idx: np.ndarray, horizon: i
     if not starts:
         return np.zeros(0)
     starts = np.array(starts)
-    x = torch.as_tensor(x0[starts], dtype=torch.float32)
-    for k in range(horizon):
-        x = model(x, torch.as_tensor(u[starts + k], dtype=torch.float32))
+    x = _tensor(x0[starts])
+    for k in range(horizon):  # within a window, the command held before step k is u of step k-1
+        x = model(x, _tensor(u[starts + k]), u_prev=_tensor(ds.u_prev[starts + k]))
     err = _point_errors(x.numpy() - x1[starts + horizon - 1], which)
     return err.mean(-1) if which == "shape" else err
 
@@ -403,8 +453,8 @@ class PairSolver:
     @staticmethod
     def compatible(shape: NodeModel, tip: NodeModel) -> bool:
         a, b = shape.config, tip.config
-        return (a.hidden, a.n_hidden_layers, a.n_ensemble, a.rk4_steps, a.solver) == \
-            (b.hidden, b.n_hidden_layers, b.n_ensemble, b.rk4_steps, b.solver)
+        return (a.hidden, a.n_hidden_layers, a.n_ensemble, a.rk4_steps, a.solver, a.prev_u_input) == \
+            (b.hidden, b.n_hidden_layers, b.n_ensemble, b.rk4_steps, b.solver, b.prev_u_input)
 
     def _tensors(self):
         return [*self.shape.parameters(), *self.shape.buffers(), *self.tip.parameters(), *self.tip.buffers()]
@@ -417,8 +467,9 @@ class PairSolver:
             s, t = self.shape.field.folded(), self.tip.field.folded()
             wz = torch.cat([s[0], _pad_rows(t[0], n)])
             hid = [(torch.cat([ws, wt]), torch.cat([bs, bt])) for (ws, bs), (wt, bt) in zip(s[4], t[4])]
+            wprev = None if s[7] is None else torch.cat([s[7], t[7]])
             self._folded = (wz, torch.cat([s[1], t[1]]), torch.cat([s[2], t[2]]), torch.cat([s[3], t[3]]), hid,
-                            torch.cat([s[5], _pad_cols(t[5], n)]), torch.cat([s[6], _pad_cols(t[6], n)]))
+                            torch.cat([s[5], _pad_cols(t[5], n)]), torch.cat([s[6], _pad_cols(t[6], n)]), wprev)
             self._key = key
         return self._folded
 
@@ -432,12 +483,12 @@ class PairSolver:
         return y[:e].mean(0), y[e:, :, : self.tip.n_x].mean(0)
 
     @torch.no_grad()
-    def jacobian_fd(self, x_s, x_p, u, delta_u: float = 1e-2):
+    def jacobian_fd(self, x_s, x_p, u, delta_u: float = 1e-2, u_prev=None):
         """((x̂_s, J_s), (x̂_p, J_p)) by central differences, like NodeModel.jacobian_fd."""
         m = u.shape[-1]
         eye = torch.eye(m, dtype=u.dtype)
         us = torch.cat([u + delta_u * eye, u - delta_u * eye, u[None]], dim=0)
-        p = VectorField.hold(self.folded(), us)
+        p = VectorField.hold(self.folded(), us, _row(u_prev))
         out = self.shape._solve(lambda t, x: VectorField.rate(p, t, x), self._x0(x_s, x_p, 2 * m + 1),
                                 self.shape.config.solver)
         res = []
@@ -446,10 +497,10 @@ class PairSolver:
         return tuple(res)
 
     @torch.no_grad()
-    def jacobian_forward(self, x_s, x_p, u):
+    def jacobian_forward(self, x_s, x_p, u, u_prev=None):
         """((x̂_s, J_s), (x̂_p, J_p)) by forward sensitivities, like NodeModel.jacobian_forward."""
         m = u.shape[-1]
-        p = VectorField.hold(self.folded(), u.reshape(1, 1, m))
+        p = VectorField.hold(self.folded(), u.reshape(1, 1, m), None if u_prev is None else u_prev.reshape(1, 1, m))
         x0 = self._x0(x_s, x_p, 1)
         s0 = torch.zeros(x0.shape[0], m, x0.shape[-1], dtype=x0.dtype)
         xs, ss = self.shape._solve(lambda t, y: VectorField.rate_with_tangent(p, t, *y), (x0, s0),

@@ -18,21 +18,22 @@ def models():
     return N.SelfModels(N.NodeModel(24, cfg).eval(), N.NodeModel(3, cfg).eval(), {"control_dt_s": 0.05})
 
 
-def _ensemble_models(n_ensemble=3):
+def _ensemble_models(n_ensemble=3, prev_u_input=False):
     """Untrained ensemble self-models with realistic normalizations (tanh units not saturated)."""
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
-    cfg = N.NodeConfig(hidden=16, n_ensemble=n_ensemble)
+    cfg = N.NodeConfig(hidden=16, n_ensemble=n_ensemble, prev_u_input=prev_u_input)
     shape, tip = N.NodeModel(24, cfg).eval(), N.NodeModel(3, cfg).eval()
     shape.set_normalization(rng.normal(120, 20, (50, 24)), rng.normal(0, 3, (50, 24)))
     tip.set_normalization(rng.normal(0, 0.05, (50, 3)) + [0, 0, 0.12], rng.normal(0, 0.01, (50, 3)))
     return N.SelfModels(shape, tip, {"control_dt_s": 0.05})
 
 
-@pytest.mark.parametrize("n_ensemble", [1, 3])
-def test_fused_jacobians_match_per_model_and_modes_agree(n_ensemble):
-    """The one-solve shape+tip Jacobians equal the per-model ones, in every mode, for ensembles."""
-    sm = _ensemble_models(n_ensemble)
+@pytest.mark.parametrize("n_ensemble,prev_u_input", [(1, False), (3, False), (3, True)])
+def test_fused_jacobians_match_per_model_and_modes_agree(n_ensemble, prev_u_input):
+    """The one-solve shape+tip Jacobians equal the per-model ones, in every mode, for ensembles
+    (and for models that also take the previous command, which the controller sets to the held u)."""
+    sm = _ensemble_models(n_ensemble, prev_u_input)
     rng = np.random.default_rng(2)
     shape, tip, u = rng.normal(120, 20, 24), np.array([0.02, -0.01, 0.12]), rng.uniform(-0.9, 0.9, 6)
     ref = selfmodel_jacobians(sm, shape, tip, u, "func")  # torch.func through torchdiffeq, per model

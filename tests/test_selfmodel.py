@@ -26,10 +26,24 @@ def test_collect_is_consecutive_and_in_range(small_dataset):
     assert np.ptp(ds.u, axis=0).min() > 0.5  # the walk explores every input
 
 
+def test_previous_command_is_the_one_held_before_each_sample(small_dataset):
+    """u_prev (derived, not stored) is the command of the sample before, 0 where an episode starts."""
+    u = np.arange(5 * 6, dtype=np.float32).reshape(5, 6)
+    episode = np.array([0, 0, 0, 1, 1], dtype=np.int32)
+    prev = D.previous_commands(u, episode)
+    np.testing.assert_array_equal(prev, np.stack([np.zeros(6), u[0], u[1], np.zeros(6), u[3]]))
+    ds = small_dataset
+    np.testing.assert_array_equal(ds.u_prev[0], np.zeros(6))
+    np.testing.assert_array_equal(ds.u_prev[1:], ds.u[:-1])  # one episode
+    sub = ds.subset(np.array([5, 9, 10]))  # a subset keeps each sample's own previous command
+    np.testing.assert_array_equal(sub.u_prev, ds.u[[4, 8, 9]])
+
+
 def test_save_load_roundtrip_and_schema_checks(small_dataset, tmp_path):
     path = D.save(small_dataset, tmp_path / "d.npz")
     back = D.load(path)
     np.testing.assert_array_equal(back.shape_t0, small_dataset.shape_t0)
+    np.testing.assert_array_equal(back.u_prev, small_dataset.u_prev)
     assert back.meta == small_dataset.meta
     # another schema version is refused with a message that says what to do
     z = dict(np.load(path))
@@ -71,14 +85,15 @@ def test_handwritten_rk4_matches_torchdiffeq(steps):
     m = _random_model(24, n_ensemble=4, rk4_steps=steps)
     x = torch.randn(9, 24) * 20 + 120
     u = torch.rand(9, 6) * 2 - 1
+    up = torch.rand(9, 6) * 2 - 1  # the default model also takes the previous command
     with torch.no_grad():
-        a = m.members(x, u, solver="rk4")
-        b = m.members(x, u, solver="torchdiffeq")
+        a = m.members(x, u, solver="rk4", u_prev=up)
+        b = m.members(x, u, solver="torchdiffeq", u_prev=up)
     assert a.shape == (4, 9, 24)
     torch.testing.assert_close(a, b, rtol=0, atol=1e-6 * float(b.abs().max()))
     # the sensitivity solve (a tuple state) too
-    pa, ja = m.jacobian_forward(x[0], u[0], solver="rk4")
-    pb, jb = m.jacobian_forward(x[0], u[0], solver="torchdiffeq")
+    pa, ja = m.jacobian_forward(x[0], u[0], solver="rk4", u_prev=up[0])
+    pb, jb = m.jacobian_forward(x[0], u[0], solver="torchdiffeq", u_prev=up[0])
     torch.testing.assert_close(pa, pb, rtol=0, atol=1e-6 * float(pb.abs().max()))
     torch.testing.assert_close(ja, jb, rtol=0, atol=1e-6 * float(jb.abs().max()))
     # a fourth-order scheme takes dy/dτ = y one step h to exactly (1 + h + h²/2 + h³/6 + h⁴/24) y
@@ -88,7 +103,7 @@ def test_handwritten_rk4_matches_torchdiffeq(steps):
 
 
 def test_ensemble_shapes_and_mean():
-    m = _random_model(3, n_ensemble=5, hidden=16)
+    m = _random_model(3, n_ensemble=5, hidden=16, prev_u_input=False)
     assert [tuple(w.shape) for w in m.field.weights] == [(5, 3 + 6 + 1, 16), (5, 16, 16), (5, 16, 3)]
     assert [tuple(b.shape) for b in m.field.biases] == [(5, 1, 16), (5, 1, 16), (5, 1, 3)]
     x = torch.randn(7, 3) * 20 + 120
@@ -106,7 +121,7 @@ def test_ensemble_shapes_and_mean():
     # and the Jacobian of the mean is the mean of the members' Jacobians
     jacs = []
     for e in range(5):
-        single = N.NodeModel(3, N.NodeConfig(n_ensemble=1, hidden=16))
+        single = N.NodeModel(3, N.NodeConfig(n_ensemble=1, hidden=16, prev_u_input=False))
         single.load_state_dict({k: (v[e : e + 1] if k.startswith(("field.weights", "field.biases")) else v)
                                 for k, v in m.state_dict().items()})
         with torch.no_grad():
@@ -115,6 +130,37 @@ def test_ensemble_shapes_and_mean():
     _, j = m.jacobian_forward(x[0], u[0])
     assert j.shape == (3, 6)
     torch.testing.assert_close(j, torch.stack(jacs).mean(0), rtol=1e-4, atol=1e-6)
+
+
+def test_previous_command_input():
+    """With prev_u_input the prediction depends on u_prev, which must then be given; without, it is ignored."""
+    m = _random_model(24, n_ensemble=3, hidden=16, prev_u_input=True)
+    plain = _random_model(24, n_ensemble=3, hidden=16, prev_u_input=False)
+    assert m.uses_prev_u and not plain.uses_prev_u
+    assert tuple(m.field.weights[0].shape) == (3, 24 + 6 + 1 + 6, 16)
+    x = torch.randn(5, 24) * 20 + 120
+    u = torch.rand(5, 6) * 2 - 1
+    up = torch.rand(5, 6) * 2 - 1
+    with torch.no_grad():
+        a, b = m(x, u, u_prev=up), m(x, u, u_prev=-up)
+        assert (a - b).abs().max() > 1e-3
+        # the u_prev rows of the first layer act exactly like an input: zero them and u_prev stops mattering
+        m.field.weights[0][:, 24 + 6 + 1 :] = 0.0
+        torch.testing.assert_close(m(x, u, u_prev=up), m(x, u, u_prev=-up))
+        torch.testing.assert_close(plain(x, u, u_prev=up), plain(x, u))
+    with pytest.raises(ValueError, match="u_prev"):
+        m(x, u)
+    # the Jacobian w.r.t. u holds u_prev fixed; all three ways agree
+    m = _random_model(24, n_ensemble=3, hidden=16, prev_u_input=True)
+    x0, u0, up0 = x[0].numpy(), u[0].numpy(), up[0].numpy()
+    p_fn, j_fn = model_jacobian(m, x0, u0, "func", u_prev=up0)
+    _, j_ex = model_jacobian(m, x0, u0, "exact", u_prev=up0)
+    _, j_fd = model_jacobian(m, x0, u0, "fd", u_prev=up0)
+    scale = np.abs(j_fn).max()
+    np.testing.assert_allclose(j_ex, j_fn, atol=1e-4 * scale)
+    np.testing.assert_allclose(j_fd, j_fn, atol=2e-2 * scale)
+    np.testing.assert_allclose(p_fn, m(x[0], u[0], u_prev=up[0]).detach().numpy(), rtol=1e-5, atol=1e-4)
+    assert np.abs(j_fn - model_jacobian(m, x0, u0, "func", u_prev=-up0)[1]).max() > 1e-3 * scale
 
 
 def test_training_fits_the_one_period_response(trained, small_dataset):
@@ -137,9 +183,12 @@ def test_checkpoint_roundtrip_uses_weights_only(trained, tmp_path):
     back = N.load_selfmodels(path)
     x = torch.randn(4, 24) * 10 + 120
     u = torch.rand(4, 6) * 2 - 1
+    up = torch.rand(4, 6) * 2 - 1
+    assert back.shape.uses_prev_u and back.tip.uses_prev_u  # the default, kept through the file
     with torch.no_grad():
-        torch.testing.assert_close(back.shape(x, u), models.shape(x, u))
-        torch.testing.assert_close(back.tip.members(x[:, :3] * 1e-3, u), models.tip.members(x[:, :3] * 1e-3, u))
+        torch.testing.assert_close(back.shape(x, u, u_prev=up), models.shape(x, u, u_prev=up))
+        torch.testing.assert_close(back.tip.members(x[:, :3] * 1e-3, u, u_prev=up),
+                                   models.tip.members(x[:, :3] * 1e-3, u, u_prev=up))
     assert back.shape.n_ensemble == models.shape.n_ensemble == 3
     assert back.meta["node_config"]["n_ensemble"] == 3
     blob = torch.load(path, weights_only=True)
