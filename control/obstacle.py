@@ -121,11 +121,12 @@ class ObstacleAwareController(HybridController):
     def rate(self, obs: dict) -> np.ndarray:
         shape, _, _ = self._state(obs)
         js, jp = self.jacobians(obs)
-        du_s, du_p = self.shape_position_rates(obs, js, jp)
+        du_hybrid, terms = self.hybrid_rate(obs, js, jp)
+        du_s, du_p = terms["du_s"], terms["du_p"]
         escapes = self.view_escapes(shape, self._obstacle_px(obs), damped_pinv(js, self.config.pinv_damping_shape_px))
         (d1, e1), (d2, e2) = escapes
         d_w = self.obstacle.warning_distance_px
         avoid = not (d1 > d_w or d2 > d_w)
         du_o = e1 if d1 > d2 else e2
         self.last_terms = {"du_s": du_s, "du_p": du_p, "du_o": du_o, "avoid": avoid, "d_px": [d1, d2]}
-        return du_o + du_p if avoid else du_s + du_p
+        return du_o + du_p if avoid else du_hybrid

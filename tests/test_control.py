@@ -121,3 +121,38 @@ def test_switching_rule(models):
     ctl.predict(dict(obs, obstacle_px=np.array([[138.0, 100.0], [118.0, 100.0]])))
     ctl.predict(dict(obs, obstacle_px=np.array([[138.0, 100.0], [np.nan, np.nan]])))
     assert ctl.last_terms["avoid"]
+
+
+class _LinearJacobians(HybridController):
+    """The hybrid law on a known linear robot (x_s = A u, x_p = B u): Jacobians without a model."""
+
+    def __init__(self, a, b, config):
+        super().__init__(None, config, control_dt_s=0.05)
+        self.a, self.b = a, b
+
+    def jacobians(self, obs):
+        return self.a, self.b
+
+
+def test_stacked_law_moves_at_the_reference_rate_and_the_paper_sum_twice_as_fast():
+    """On the reference with consistent reference rates, "stacked" asks for the reference command
+    rate; the paper's sum adds the tip term's copy of the same motion on top (control/hybrid.py)."""
+    rng = np.random.default_rng(4)
+    a, b = rng.normal(size=(24, 6)) * 30, rng.normal(size=(3, 6)) * 0.02
+    u_rate = rng.normal(size=6) * 0.5
+    u = np.zeros(6)
+    obs = {"shape": a @ u, "tip": b @ u, "u": u, "shape_ref": a @ u, "tip_ref": b @ u,
+           "shape_ref_rate": a @ u_rate, "tip_ref_rate": b @ u_rate}
+    tiny = dict(pinv_damping_shape_px=1e-6, pinv_damping_tip_m=1e-9, tip_weight_px_per_m=1e3)
+    stacked = _LinearJacobians(a, b, HybridConfig(combine="stacked", **tiny))
+    np.testing.assert_allclose(stacked.rate(obs), u_rate, atol=1e-6)
+    summed = _LinearJacobians(a, b, HybridConfig(combine="sum", **tiny))
+    np.testing.assert_allclose(summed.rate(obs), u_rate + np.linalg.pinv(b) @ b @ u_rate, atol=1e-6)
+    # off the reference both reduce the error of each task they serve
+    off = dict(obs, shape_ref_rate=np.zeros(24), tip_ref_rate=np.zeros(3), shape_ref=a @ u_rate, tip_ref=b @ u_rate)
+    np.testing.assert_allclose(stacked.rate(off), stacked.config.lambda_s * u_rate, rtol=1e-6)
+    # one task only: the stacked solve is that task's damped pseudo-inverse
+    shape_only = _LinearJacobians(a, b, HybridConfig(combine="stacked", use_tip=False, **tiny))
+    np.testing.assert_allclose(shape_only.rate(dict(obs, tip=None)), u_rate, atol=1e-6)
+    with pytest.raises(ValueError, match="combine"):
+        HybridConfig(combine="average")
