@@ -82,6 +82,19 @@ class HybridConfig:
             raise ValueError("tip_weight_px_per_m must be > 0")
 
 
+LAWS = {  # named HybridConfig presets (`continuum-bench eval --law`)
+    "stacked": {},  # the defaults: one least-squares solve of both tasks, λ = 8 /s
+    "paper": {"combine": "sum", "lambda_s": 4.0, "lambda_p": 4.0},  # u̇ = u̇_s + u̇_p as the paper writes it
+}
+
+
+def law_config(law: str = "stacked", **overrides) -> HybridConfig:
+    """The HybridConfig of a named law (LAWS), with further fields overridden."""
+    if law not in LAWS:
+        raise ValueError(f"unknown law {law!r}; use one of {tuple(LAWS)}")
+    return HybridConfig(**{**LAWS[law], **overrides})
+
+
 def _get(obs: dict, key: str, size: int, default=None) -> np.ndarray | None:
     if key not in obs or obs[key] is None:
         return default

@@ -144,7 +144,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     episodes = {"regulation": args.episodes, "obstacle": args.obstacle_episodes, "self_motion": args.self_motion_episodes}
     cfg = EvalConfig(controller=args.controller, tasks=tasks, seed=args.seed, episodes=episodes,
                      out_dir=args.out, cache_dir=args.cache, n_samples=args.samples, node_epochs=args.epochs,
-                     jacobian=args.jacobian, video=not args.no_video,
+                     jacobian=args.jacobian, law=args.law, video=not args.no_video,
                      checkpoints={args.controller: args.checkpoint} if args.checkpoint else {})
     res = run_eval(cfg)
     s = res["summary"]
@@ -293,6 +293,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=int, default=1000, help="exploration samples if no dataset is cached (default 1000)")
     p.add_argument("--epochs", type=int, default=None, help="self-model training iterations if none is cached")
     p.add_argument("--jacobian", choices=("fd", "exact", "func"), default="fd", help="Jacobian of the self-models (default fd)")
+    p.add_argument("--law", choices=("stacked", "paper"), default="stacked",
+                   help="hybrid law of node/oracle/broyden: stacked (default: one least-squares solve of the shape and "
+                   "tip tasks, lambda 8/s) or paper (the paper's sum of the two terms, lambda 4/s); control/hybrid.py")
     p.add_argument("--out", default="results/eval", help="results folder (default results/eval)")
     p.add_argument("--cache", default="results/cache", help="where datasets and checkpoints are cached")
     p.add_argument("--no-video", action="store_true", help="skip the per-episode videos")

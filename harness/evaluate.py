@@ -28,6 +28,7 @@ class EvalConfig:
     n_samples: int = 1000  # exploration samples when no dataset is cached
     node_epochs: int | None = None  # None: NodeConfig's default
     jacobian: str = "fd"
+    law: str = "stacked"  # hybrid law of node/oracle/broyden: control/hybrid.py LAWS ("paper": the paper's sum)
     video: bool = True
     task_config: TaskConfig = TaskConfig()
     checkpoints: dict = field(default_factory=dict)  # controller name -> checkpoint path (overrides the cache)
@@ -133,24 +134,25 @@ def ensure_rl(cfg: EvalConfig, algo: str, log=print) -> Path:
 def make_controller(name: str, models, env, jacobian: str = "fd", cfg: EvalConfig | None = None, log=print):
     """The controller `name` for this env. models: the self-models ("node" only); cfg: where the
     baselines' checkpoints are cached (they are trained when missing)."""
-    from continuum_bench.control.hybrid import HybridConfig
+    from continuum_bench.control.hybrid import law_config
     from continuum_bench.control.obstacle import ObstacleAwareController
 
     cfg = cfg or EvalConfig()
+    law = law_config(cfg.law)
     base = env.backend.base_pixels()
     base_px = np.stack([base[v] for v in env.views])
     dt = env.backend.control_dt_s
     if name == "node":
-        return ObstacleAwareController(models, base_px, HybridConfig(jacobian=jacobian), control_dt_s=dt)
+        return ObstacleAwareController(models, base_px, law_config(cfg.law, jacobian=jacobian), control_dt_s=dt)
     if name == "oracle":
         from continuum_bench.baselines.reference import OracleController
         from continuum_bench.envs.oracle import SimulatorJacobian
 
-        return OracleController(SimulatorJacobian(env.backend), base_px, control_dt_s=dt)
+        return OracleController(SimulatorJacobian(env.backend), base_px, law, control_dt_s=dt)
     if name == "broyden":
         from continuum_bench.baselines.reference import BroydenController
 
-        return BroydenController(base_px, control_dt_s=dt)
+        return BroydenController(base_px, law, control_dt_s=dt)
     if name == "dvik":
         from continuum_bench.baselines.dvik import load_dvik
 

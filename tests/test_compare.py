@@ -127,3 +127,20 @@ def test_unknown_controller_name_is_refused_with_the_choices(proj_env):
 
     with pytest.raises(ValueError, match="available: node, dvik"):
         make_controller("magic", None, proj_env)
+
+
+def test_law_option_reaches_every_hybrid_law_controller(proj_env):
+    """`eval --law paper` runs the paper's sum law (λ 4 /s) in node, oracle and broyden; default stacked."""
+    from continuum_bench.control.hybrid import law_config
+    from continuum_bench.harness.evaluate import EvalConfig, make_controller
+    from continuum_bench.selfmodel import node as N
+
+    cfg = N.NodeConfig(hidden=8, n_ensemble=1)
+    models = N.SelfModels(N.NodeModel(24, cfg).eval(), N.NodeModel(3, cfg).eval(), {"control_dt_s": 0.05})
+    for law, combine, lam in (("paper", "sum", 4.0), ("stacked", "stacked", 8.0)):
+        for name in ("node", "oracle", "broyden"):
+            c = make_controller(name, models, proj_env, "exact", EvalConfig(law=law)).config
+            assert (c.combine, c.lambda_s, c.lambda_p) == (combine, lam, lam), (law, name)
+        assert make_controller("node", models, proj_env, "exact", EvalConfig(law=law)).config.jacobian == "exact"
+    with pytest.raises(ValueError, match="unknown law"):
+        law_config("fastest")
