@@ -147,23 +147,17 @@ class HybridController:
             v_p = c.feedforward_gain * rate + c.lambda_p * (ref - tip)
         return v_s, v_p
 
-    def shape_position_rates(self, obs: dict, js: np.ndarray, jp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(u̇_s, u̇_p) of the paper's shape and position controllers."""
+    def hybrid_rate(self, obs: dict, js: np.ndarray, jp: np.ndarray) -> tuple[np.ndarray, dict]:
+        """The shape-position command rate by `config.combine`, and the terms for `last_terms`:
+        du_s and du_p, the paper's shape and position controllers' rates (each on its own)."""
         c = self.config
         v_s, v_p = self.task_velocities(obs)
         du_s = np.zeros(6) if v_s is None else damped_pinv(js, c.pinv_damping_shape_px) @ v_s
         du_p = np.zeros(6) if v_p is None else damped_pinv(jp, c.pinv_damping_tip_m) @ v_p
-        return du_s, du_p
-
-    def hybrid_rate(self, obs: dict, js: np.ndarray, jp: np.ndarray) -> tuple[np.ndarray, dict]:
-        """The shape-position command rate by `config.combine`, and the terms for `last_terms`."""
-        du_s, du_p = self.shape_position_rates(obs, js, jp)
         terms = {"du_s": du_s, "du_p": du_p}
-        if self.config.combine == "sum":
+        if c.combine == "sum":
             return du_s + du_p, terms
-        c = self.config
         w = c.tip_weight_px_per_m
-        v_s, v_p = self.task_velocities(obs)
         rows = ([js] if v_s is not None else []) + ([w * jp] if v_p is not None else [])
         rhs = ([v_s] if v_s is not None else []) + ([w * v_p] if v_p is not None else [])
         if not rows:

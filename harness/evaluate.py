@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -143,7 +143,7 @@ def make_controller(name: str, models, env, jacobian: str = "fd", cfg: EvalConfi
     base_px = np.stack([base[v] for v in env.views])
     dt = env.backend.control_dt_s
     if name == "node":
-        return ObstacleAwareController(models, base_px, law_config(cfg.law, jacobian=jacobian), control_dt_s=dt)
+        return ObstacleAwareController(models, base_px, replace(law, jacobian=jacobian), control_dt_s=dt)
     if name == "oracle":
         from continuum_bench.baselines.reference import OracleController
         from continuum_bench.envs.oracle import SimulatorJacobian
