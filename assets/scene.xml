@@ -8,6 +8,9 @@
     <headlight ambient='0.35 0.35 0.35' diffuse='0.5 0.5 0.5' specular='0 0 0'/>
     <rgba haze='1 1 1 1'/>
   </visual>
+  <custom>
+    <numeric name='image_size_px' data='256'/>
+  </custom>
   <include file='robot.xml'/>
   <asset>
     <material name='backdrop' rgba='0.85 0.85 0.85 1' emission='0.6' specular='0'/>
@@ -30,4 +33,9 @@
             material='obstacle' contype='0' conaffinity='1'/>
     </body>
   </worldbody>
+  <keyframe>
+    <!-- home: straight pose at zero command (qpos 0; ctrl = straight cable length - pretension, m). -->
+    <key name='home' qpos='0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0' mpos='0 0 -10'
+         ctrl='0.09950000000000009 0.09950000000000009 0.09950000000000009 0.09950000000000009 0.19950000000000018 0.19950000000000018 0.19950000000000018 0.19950000000000018 0.29950000000000027 0.29950000000000027 0.29950000000000027 0.29950000000000027'/>
+  </keyframe>
 </mujoco>

@@ -12,71 +12,43 @@ thin body) and the 6 actuations tiled as constant channels. Then `len(channels)`
 convolution (no padding), ReLU and 2×2 max-pooling, and one fully connected layer to 6 outputs with
 tanh. The first convolution is computed as the convolution of the two image channels plus, for the
 six constant channels, the kernel sums times u as a per-channel bias: for a valid (unpadded)
-convolution that is exactly the convolution of the tiled input (a test holds the two together) at
-a quarter of the cost. MSE loss on the command, Adam with a cosine learning-rate decay.
+convolution that is exactly the convolution of the tiled input (a test holds the two together).
+MSE loss on the command; Adam at `lr`, cosine decay to `lr` × `lr_final_fraction` over `epochs`.
+Where this differs from the public code of Almanzor et al.: docs/decisions.md §16.
 
-Training pairs, from the exploration data of `continuum-bench collect` (the self-models' data).
-A "frame" is a view-1 image with the command that was being held when it was taken: the t+ frame of
-every sample with that sample's command u, plus the straight pose at every episode start with u = 0.
-This is what the controller sees at run time (`obs["u"]` is the command held over the period that
-ended at the current frame). A pair is (current frame j: image and command; goal frame k: image)
-with target u_k, the known command of the goal frame:
-- the current frame is drawn uniformly from all training frames (moving and settled: at run time
-  the current frame is often moving);
-- the goal frame is, with probability `same_pair_fraction`, the current frame itself (so the net
-  learns that "already there" means "hold the command", the fixed point of the closed loop); with
-  probability `near_goal_fraction` (default 0: off), one of the `near_goal_k` frames nearest to the
-  current one in command space (small corrections, which decide where the closed loop comes to
-  rest; random pairs are almost always far apart; 0.3 made no measurable difference to the final
-  closed-loop error on four regulation references, so the default keeps the plain pairs); otherwise, with probability `settled_goal_fraction`, a settled frame
-  (its command held for at least `settle_periods` periods, so the image is the static pose of u_k,
-  like the static reference images of the tasks), else any frame. Moving frames lag their command by a fraction of a period; they are
-  kept as goals because settled frames are few (about a fifth of a waypoint walk) and the lag
-  averages out over directions of motion, but the settled ones are over-weighted.
-Pairs are drawn afresh every epoch (`pairs_per_epoch` of them). Validation: the last
-`val_fraction` of every episode is held out (as for the self-models); the reported error is the
-command MSE on fixed held-out pairs whose goal is a settled held-out frame, next to the MSE of
-"hold the current command" for scale.
+Training pairs and augmentation: baselines/dvik_data.py.
 
-Augmentation (training only): translation by up to `shift_px` pixels, the same shift for the current
-and the goal image of a pair (a camera that moves moves both; a shift of one image against the other
-would mean a different pose, i.e. a wrong label); occlusion by a random rectangle of random gray
-level on the current image only (disturbances such as the obstacle appear in the live view; the goal
-images are references recorded in a clean scene); Gaussian pixel noise drawn independently for
-each image (every frame has its own sensor noise).
+Closed loop (`DvikController`): each control period u ← clip(u + β (u_net - u), -1, 1), β = `beta`,
+starting from the held command obs["u"] of the first step. It needs the camera images and a static
+goal image (`needs_images`); without a goal image `predict` raises ValueError, so tracking tasks
+are skipped.
 
-Closed loop (`DvikController`): each control period u ← clip(u + β (u_net - u), -1, 1), β = `beta`.
-It needs a static goal image and refuses tracking tasks.
-
-Checkpoint: torch.save of {"meta_json", "state_dict"} (loadable with weights_only=True) and a .json
-sidecar; the meta carries the schema version, the config, the dataset's meta, the training report
-and library versions.
+Checkpoint (`continuum_bench.checkpoint`): torch.save of {"meta_json", "state_dict"} (loadable with
+weights_only=True) and a .json sidecar; the meta carries the schema version, the weights' sha256,
+the config, the dataset's meta, the training report and library versions.
 """
 
 from __future__ import annotations
 
-import json
 import platform
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
+from torch.nn import functional
 
-from continuum_bench.envs.backend import N_INPUTS
-from continuum_bench.selfmodel.dataset import IMAGE_PX, small_gray
+from continuum_bench.checkpoint import CheckpointError, config_from_dict, load_torch, save_torch
+from continuum_bench.contracts import N_INPUTS, VIEWS, ControllerInput
+from continuum_bench.baselines.dvik_data import DvikError, Frames, augment, draw_pairs, frames_from_dataset
+from continuum_bench.selfmodel.dataset import IMAGE_PX, Dataset, small_gray
 
 CHECKPOINT_SCHEMA = "continuum_bench.dvik"
-CHECKPOINT_VERSION = 1
-VIEW_INDEX = 0  # view 1 is the first view of the env (envs.backend.VIEWS); DVIK uses it only
+CHECKPOINT_VERSION = 2  # 2: sha256 in the metadata
+VIEW_INDEX = VIEWS.index("view1")  # DVIK sees view 1 only
 NO_GOAL_MESSAGE = "DVIK needs a static goal image; it cannot do tracking"
-
-
-class DvikError(ValueError):
-    """A DVIK checkpoint is missing, of another schema, or does not match the code; or bad data."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -127,17 +99,6 @@ class DvikConfig:
         if min(self.epochs, self.pairs_per_epoch, self.batch_size, self.val_pairs, self.near_goal_k) < 1:
             raise ValueError("epochs, pairs_per_epoch, batch_size, val_pairs and near_goal_k must be positive")
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "DvikConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise DvikError(f"unknown DvikConfig fields {sorted(unknown)}")
-        d = dict(d)
-        if "channels" in d:
-            d["channels"] = tuple(int(c) for c in d["channels"])
-        return cls(**d)
-
 
 def _feature_px(px: int, n_blocks: int) -> int:
     for _ in range(n_blocks):
@@ -179,116 +140,20 @@ class DvikNet(nn.Module):
         # constant tiled channels: a valid 2×2 conv of a constant u_c is u_c · sum(kernel_c)
         bias_u = u @ w[:, self.N_IMAGES :].sum(dim=(2, 3)).T
         # ... and a per-channel constant commutes with max-pooling, so it is added after the pool
-        h = F.max_pool2d(F.conv2d(images, w[:, : self.N_IMAGES], first.bias), 2)
-        h = F.relu(h + bias_u[:, :, None, None])
+        h = functional.max_pool2d(functional.conv2d(images, w[:, : self.N_IMAGES], first.bias), 2)
+        h = functional.relu(h + bias_u[:, :, None, None])
         for conv in self.convs[1:]:
-            h = F.relu(F.max_pool2d(conv(h), 2))
+            h = functional.relu(functional.max_pool2d(conv(h), 2))
         return torch.tanh(self.fc(h.flatten(1)))
 
     def forward_tiled(self, images: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """The same network on the literally tiled 8-channel input (reference for the tests)."""
         b, _, hh, ww = images.shape
         x = torch.cat([images, u[:, :, None, None].expand(b, u.shape[1], hh, ww)], dim=1)
-        h = F.max_pool2d(F.relu(self.convs[0](x)), 2)
+        h = functional.max_pool2d(functional.relu(self.convs[0](x)), 2)
         for conv in self.convs[1:]:
-            h = F.max_pool2d(F.relu(conv(h)), 2)
+            h = functional.max_pool2d(functional.relu(conv(h)), 2)
         return torch.tanh(self.fc(h.flatten(1)))
-
-
-# -- training data --------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Frames:
-    """View-1 frames with the command held when each was taken."""
-
-    images: np.ndarray  # (M, 128, 128) uint8 (small_gray)
-    u: np.ndarray  # (M, 6) float32
-    settled: np.ndarray  # (M,) bool
-    val: np.ndarray  # (M,) bool, held out
-
-
-def frames_from_dataset(ds, config: DvikConfig = DvikConfig()) -> Frames:
-    """The frames of an exploration dataset (see module docstring)."""
-    from continuum_bench.selfmodel.node import split_indices
-
-    if not getattr(ds, "has_images", False):
-        raise DvikError("this dataset has no view-1 images; collect one in image mode "
-                        "(`continuum-bench collect --obs-mode image`)")
-    ep = np.asarray(ds.episode)
-    u = np.asarray(ds.u, dtype=np.float32)
-    n = len(u)
-    # held[i]: the command u[i] has been held for `settle_periods` periods ending at frame t+ of i
-    held = np.ones(n, bool)
-    for lag in range(1, config.settle_periods):
-        same = np.zeros(n, bool)
-        same[lag:] = (ep[lag:] == ep[:-lag]) & (np.abs(u[lag:] - u[:-lag]).max(1) <= 1e-7)
-        held &= same
-    _, val_idx = split_indices(ep, config.val_fraction)
-    is_val = np.zeros(n, bool)
-    is_val[val_idx] = True
-    starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])  # reset pose: straight, settled, u = 0
-    images = np.concatenate([ds.view1_t1, ds.view1_t0[starts]])
-    return Frames(
-        images=images,
-        u=np.concatenate([u, np.zeros((len(starts), N_INPUTS), np.float32)]),
-        settled=np.concatenate([held, np.ones(len(starts), bool)]),
-        val=np.concatenate([is_val, np.zeros(len(starts), bool)]),
-    )
-
-
-def draw_pairs(frames: Frames, pool: np.ndarray, n: int, rng: np.random.Generator, config: DvikConfig,
-               settled_only_goals: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """n (current, goal) frame index pairs from the frame indices in `pool`."""
-    if len(pool) == 0:
-        raise DvikError("no frames to draw training pairs from")
-    settled = pool[frames.settled[pool]]
-    pos = rng.integers(0, len(pool), n)
-    cur = pool[pos]
-    if settled_only_goals:
-        return cur, rng.choice(settled if len(settled) else pool, n)
-    goal = rng.choice(pool, n)
-    r = rng.random(n)
-    p_same, p_near = config.same_pair_fraction, config.near_goal_fraction
-    same = r < p_same
-    goal[same] = cur[same]
-    near = (~same) & (r < p_same + p_near)
-    if near.any():
-        k = min(config.near_goal_k, len(pool) - 1) if len(pool) > 1 else 1
-        d = np.abs(frames.u[pool][:, None, :] - frames.u[pool][None, :, :]).max(-1)  # (P, P) command distance
-        np.fill_diagonal(d, np.inf)  # another frame, not the current one itself
-        nearest = np.argsort(d, axis=1, kind="stable")[:, :k] if len(pool) > 1 else np.zeros((1, 1), int)
-        goal[near] = pool[nearest[pos[near], rng.integers(0, nearest.shape[1], int(near.sum()))]]
-    rest = (~same) & (~near)
-    if len(settled):
-        use_settled = rest & (rng.random(n) < config.settled_goal_fraction)
-        goal[use_settled] = rng.choice(settled, int(use_settled.sum()))
-    return cur, goal
-
-
-def augment(cur: np.ndarray, goal: np.ndarray, rng: np.random.Generator, config: DvikConfig,
-            gen: torch.Generator) -> torch.Tensor:
-    """(B, H, W) inputs in [0, 1] -> (B, 2, H, W) augmented (see module docstring).
-
-    Shifts and occlusions come from `rng`, the pixel noise from `gen` (torch draws normals faster).
-    """
-    b, h, w = cur.shape
-    s = config.shift_px
-    x = np.stack([cur, goal], axis=1)
-    if s > 0:
-        padded = np.pad(x, ((0, 0), (0, 0), (s, s), (s, s)))  # background is 0 after inversion
-        dy, dx = rng.integers(0, 2 * s + 1, (2, b))
-        x = np.stack([padded[i, :, dy[i] : dy[i] + h, dx[i] : dx[i] + w] for i in range(b)])
-    else:
-        x = x.copy()
-    occ = np.flatnonzero(rng.random(b) < config.occlusion_prob)
-    for i in occ:
-        oh, ow = rng.integers(4, config.occlusion_max_px + 1, 2)
-        y0, x0 = rng.integers(0, h - oh + 1), rng.integers(0, w - ow + 1)
-        x[i, 0, y0 : y0 + oh, x0 : x0 + ow] = rng.uniform(0.0, 1.0)
-    x = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
-    if config.noise_std_max > 0:
-        std = torch.from_numpy(rng.uniform(0.0, config.noise_std_max, (b, 2, 1, 1)).astype(np.float32))
-        x += std * torch.randn(x.shape, generator=gen)
-    return x.clamp_(0.0, 1.0)
 
 
 def _batch(frames: Frames, inputs: np.ndarray, cur: np.ndarray, goal: np.ndarray, config: DvikConfig,
@@ -313,7 +178,7 @@ def pair_mse(net: DvikNet, frames: Frames, inputs: np.ndarray, cur: np.ndarray, 
     return se / (len(cur) * N_INPUTS)
 
 
-def train_dvik(ds, config: DvikConfig = DvikConfig(), progress: bool = True) -> tuple[DvikNet, dict]:
+def train_dvik(ds: Dataset, config: DvikConfig = DvikConfig(), progress: bool = True) -> tuple[DvikNet, dict]:
     """Train DVIK on an exploration dataset with images. Returns (net, meta) with meta["report"]."""
     from tqdm import trange
 
@@ -345,7 +210,7 @@ def train_dvik(ds, config: DvikConfig = DvikConfig(), progress: bool = True) -> 
         for bi in range(n_batches):
             sl = slice(bi * config.batch_size, (bi + 1) * config.batch_size)
             x, u, target = _batch(frames, inputs, cur[sl], goal[sl], config, rng, gen)
-            loss = F.mse_loss(net(x, u), target)
+            loss = functional.mse_loss(net(x, u), target)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -391,48 +256,32 @@ def format_report(report: dict) -> str:
 
 
 # -- checkpoint ------------------------------------------------------------------------------------
+RETRAIN_HINT = "Train one with `continuum-bench train dvik` (eval retrains a cached one by itself)"
+
+
 def save_dvik(net: DvikNet, path: str | Path, meta: dict | None = None) -> Path:
+    """Write the network and its metadata to `path` (+ a .json sidecar), atomically. Returns the path."""
     meta = meta if meta is not None else getattr(net, "meta", None)
     if meta is None:
         raise DvikError("no metadata to save with this network; train it with train_dvik")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save({"meta_json": json.dumps(meta), "state_dict": net.state_dict()}, tmp)
-    tmp.replace(path)
-    path.with_suffix(".json").write_text(json.dumps(meta, indent=2))
-    return path
+    return save_torch(path, meta, {"state_dict": net.state_dict()})
 
 
 def load_dvik_net(path: str | Path) -> DvikNet:
-    """The trained network (with .config and .meta) from a checkpoint; weights_only=True."""
-    path = Path(path)
-    if not path.exists():
-        raise DvikError(f"{path}: no such checkpoint; train one with `continuum-bench train dvik --out {path}`")
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001
-        raise DvikError(f"{path}: not a readable checkpoint ({exc})") from exc
-    if not isinstance(blob, dict) or "meta_json" not in blob or "state_dict" not in blob:
-        raise DvikError(f"{path}: not a continuum_bench DVIK checkpoint")
-    try:
-        meta = json.loads(blob["meta_json"])
-    except (TypeError, ValueError) as exc:
-        raise DvikError(f"{path}: unreadable metadata ({exc})") from exc
-    if meta.get("schema") != CHECKPOINT_SCHEMA or meta.get("schema_version") != CHECKPOINT_VERSION:
-        raise DvikError(
-            f"{path}: schema {meta.get('schema')!r} version {meta.get('schema_version')!r}; this code reads "
-            f"{CHECKPOINT_SCHEMA!r} version {CHECKPOINT_VERSION}. Train again with `continuum-bench train dvik`."
-        )
-    try:
-        config = DvikConfig.from_dict(meta["dvik_config"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise DvikError(f"{path}: bad DVIK config in the metadata ({exc})") from exc
+    """The trained network (with .config and .meta) from a checkpoint written by `save_dvik`.
+
+    Raises:
+        CheckpointError: missing, unreadable, another schema or version, altered or non-finite
+            weights, or weights that do not match the stored DvikConfig.
+    """
+    meta, states = load_torch(path, schema=CHECKPOINT_SCHEMA, version=CHECKPOINT_VERSION, parts=("state_dict",),
+                              hint=RETRAIN_HINT, label="DVIK")
+    config = config_from_dict(DvikConfig, meta.get("dvik_config"), where=f"{path}: dvik_config")
     net = DvikNet(config)
     try:
-        net.load_state_dict(blob["state_dict"])
+        net.load_state_dict(states["state_dict"])
     except (RuntimeError, TypeError) as exc:
-        raise DvikError(f"{path}: the weights do not match DvikConfig {config} ({exc})") from exc
+        raise CheckpointError(f"{path}: the weights do not match DvikConfig {config} ({exc}); {RETRAIN_HINT}") from exc
     net.meta = meta
     return net.eval()
 
@@ -448,7 +297,9 @@ def load_dvik(path: str | Path, beta: float | None = None) -> "DvikController":
 class DvikController:
     """Closed-loop DVIK: u <- clip(u + beta (u_net - u), -1, 1) every control period (view 1 only)."""
 
+    name = "dvik"
     needs_images = True
+    needs_shape_reference = True  # its goal is a static image of the reference pose
 
     def __init__(self, model: DvikNet, cfg: DvikConfig | None = None):
         self.model = model.eval()
@@ -459,6 +310,7 @@ class DvikController:
     def reset(self) -> None:
         self._u: np.ndarray | None = None
         self.last_u_net: np.ndarray | None = None
+        self.last_terms: dict = {}
 
     @torch.no_grad()
     def network_command(self, image: np.ndarray, goal_image: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -467,7 +319,12 @@ class DvikController:
         out = self.model(torch.from_numpy(x), torch.as_tensor(np.asarray(u, np.float32)[None]))
         return out[0].numpy().astype(np.float64)
 
-    def predict(self, obs: dict, deterministic: bool = True):
+    def predict(self, obs: ControllerInput, state=None, episode_start=None, deterministic: bool = True):
+        """SB3-style (action, state): the low-passed network command for the current and goal images.
+
+        Raises:
+            ValueError: no goal image (tracking tasks) or no camera images (projected mode).
+        """
         goal = obs.get("goal_images")
         if goal is None:
             raise ValueError(NO_GOAL_MESSAGE)
@@ -480,4 +337,4 @@ class DvikController:
         u_net = self.network_command(images[VIEW_INDEX], goal[VIEW_INDEX], u_held)
         self.last_u_net = u_net
         self._u = np.clip(self._u + self.cfg.beta * (u_net - self._u), -1.0, 1.0)
-        return self._u.astype(np.float32), None
+        return self._u.astype(np.float32), state

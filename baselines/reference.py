@@ -1,24 +1,29 @@
-"""Reference controllers for the comparison (issue 4): the simulator oracle and a model-free Broyden law.
+"""Reference controllers for the comparison: the simulator oracle and a model-free Broyden law.
 
-Both run the paper's control law unchanged (control/hybrid.py: u̇ = J_s†(ẋ_s^d + λ_s e_s) +
-J_p†(ẋ_p^d + λ_p e_p), with the obstacle escape and switching rule of control/obstacle.py); only
-where the Jacobians come from differs:
+Both are `ObstacleAwareController`s: they run the hybrid law of the `HybridConfig` they are given
+(control/hybrid.py; default the stacked least-squares law, λ = 8 /s; `law_config("paper")` gives
+the paper's sum) with the escape term and switching rule of control/obstacle.py. Only the source
+of the Jacobians J_s (24, 6) px and J_p (3, 6) m per unit command differs:
 
-- `OracleController`: the simulator's own one-period Jacobians (envs/oracle.py: central differences
-  on a copy of the MuJoCo state, 2m = 12 extra one-period simulations per control step). It is the
-  upper bound of the Jacobian approach: what the paper's method would do with a perfect self-model.
-  It is given a callable `jacobian_fn(u) -> (J_s, J_p)`, never the simulator itself.
-- `BroydenController`: after Yip & Camarillo (IEEE T-RO 2014, "Model-less feedback control of
-  continuum manipulators in constrained environments"): no model and no training. At the start of an
-  episode the Jacobian of the stacked observation y = [x_s; x_p] (27,) is probed one input at a
-  time: command u0 + δ_j e_j for one control period, measure Δy, return to u0 and let the robot
-  settle (`probe_settle_steps`), so each column is the one-period response to a step of δ_j, the
-  quantity the hybrid law needs. Afterwards every control step refines it by Broyden's rank-one
-  update, Ĵ ← Ĵ + γ (Δy − Ĵ Δu) Δuᵀ / (Δuᵀ Δu), applied only when ‖Δu‖ exceeds `min_update_du`
-  (image noise would otherwise dominate). The probe sign points toward the middle of the command
-  range so that probes stay in bounds. Reading taken: Δy is the change between consecutive
-  observations and Δu the change of the held command; the robot's lag makes this the one-period
-  (not the static) Jacobian, like the self-models' and the oracle's.
+- `OracleController`: the simulator's own one-period Jacobians, from a callable
+  `jacobian_fn(u) -> (J_s, J_p)` (envs/oracle.py `SimulatorJacobian`: central differences on a
+  copy of the MuJoCo state, 2m = 12 extra one-period simulations per control step). The controller
+  never sees the simulator. It is the upper bound of the Jacobian approach: the paper's method
+  with a perfect self-model.
+- `BroydenController`, after Yip & Camarillo (IEEE T-RO 2014, "Model-less feedback control of
+  continuum manipulators in constrained environments"): no model, no training. For the first
+  6 (1 + `probe_settle_steps`) control periods of an episode it probes the Jacobian of
+  y = [x_s; x_p] (27,) one input at a time: command u0 + δ_j e_j for one period, take column j =
+  Δy / δ_j, return to u0 for `probe_settle_steps` periods. |δ_j| = `probe_du`, signed toward the
+  middle of the command range. Then, every control step, Broyden's rank-one update
+
+      Ĵ ← Ĵ + γ (Δy − Ĵ Δu) Δuᵀ / (Δuᵀ Δu),   γ = `update_gain`,
+
+  applied only when ‖Δu‖ ≥ `min_update_du` (below that, image noise dominates Δy). Reading taken:
+  Δy is the change between consecutive observations and Δu the change of the held command, so Ĵ
+  is the one-period Jacobian (not the static one), like the self-models' and the oracle's.
+
+Measurements: docs/decisions.md §17.
 """
 
 from __future__ import annotations
@@ -27,11 +32,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from continuum_bench.control.hybrid import HybridConfig, _get
+from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, ControllerInput, input_array
+from continuum_bench.control.hybrid import HybridConfig
 from continuum_bench.control.obstacle import ObstacleAwareController, ObstacleConfig
 
-N_INPUTS = 6
-SHAPE_DIM = 24
 
 
 class OracleController(ObstacleAwareController):
@@ -123,9 +127,9 @@ class BroydenController(ObstacleAwareController):
         self.jacobian += self.broyden.update_gain * np.outer(dy - self.jacobian @ du, du) / nn
         self.n_updates += 1
 
-    def predict(self, obs: dict, state=None, episode_start=None, deterministic: bool = True):
+    def predict(self, obs: ControllerInput, state=None, episode_start=None, deterministic: bool = True):
         y = self._y(obs)
-        u = _get(obs, "u", N_INPUTS)
+        u = input_array(obs, "u", N_INPUTS)
         if self._u0 is None:
             self._u0 = u.copy()
         if self.probing:

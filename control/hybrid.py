@@ -1,45 +1,36 @@
-"""The paper's Jacobian-based shape-position hybrid controller.
+"""The Jacobian-based shape-position hybrid controller on the learned self-models.
 
-    u̇ = Ĵ_s† (ẋ_s^d + λ_s (x_s^d − x_s)) + Ĵ_p† (ẋ_p^d + λ_p (x_p^d − x_p))
+Task rates, from the references at the current time (envs/tasks.py) and e = x^d − x:
 
-with Ĵ_s, Ĵ_p the Jacobians of the learned one-period predictions (control/jacobians.py). The rate
-is integrated over one control period, u_{k+1} = u_k + Δt·u̇, the change per period is capped
-(`max_du_per_step`, below what the servos can follow in one period) and u is kept in [-1, 1].
-The pseudo-inverses are damped least squares (`damped_pinv`), which equal the plain pseudo-inverse
-away from singularities and stay bounded near them; the damping has the units of the Jacobian.
+    v_s = g ẋ_s^d + λ_s e_s   (24,) px/s,      v_p = g ẋ_p^d + λ_p e_p   (3,) m/s
 
-How the two terms are combined (`HybridConfig.combine`; a departure from the paper by default)
----------------------------------------------------------------------------------------------
-The paper adds the shape controller's and the position controller's rates. Each term alone
-already asks for the whole command rate that moves its task along its reference: when the shape
-and tip references are consistent (both recorded from one motion of the robot, as in every task
-here), Ĵ_s† ẋ_s^d ≈ u̇_ref and Ĵ_p† ẋ_p^d is u̇_ref's part in the tip Jacobian's row space, so the
-sum drives the robot up to twice as fast as the reference. Measured in the ∞ tracking task with the
-simulator's own one-period Jacobian (`OracleController`, projected observations): with "sum" the
-robot runs two control periods *ahead* of the reference (the tip error is smallest, 1.1 mm, against
-the reference shifted by −2 periods), mean tip error 7.1 mm, max 12.6 mm. The evident intent of
-the ẋ^d terms is to move at the reference rate, so the default is "stacked": one damped least-
-squares solve of both tasks together,
+with g = `feedforward_gain` (1 in the paper's law). Ĵ_s (24, 6) px and Ĵ_p (3, 6) m per unit
+command are the Jacobians of the one-period predictions (control/jacobians.py); † is the damped
+pseudo-inverse J^T (J J^T + μ² I)^-1 (`damped_pinv`; μ_s = `pinv_damping_shape_px`,
+μ_p = `pinv_damping_tip_m`).
 
-    u̇ = argmin ‖Ĵ_s u̇ − v_s‖² + w² ‖Ĵ_p u̇ − v_p‖² + μ_s² ‖u̇‖²,   v = ẋ^d + λ (x^d − x),
+Combination of the two tasks (`HybridConfig.combine`):
 
-with w = `tip_weight_px_per_m` (500 px/m = μ_s/μ_p, so the damping is the one of the two separate
-pseudo-inverses) — the rate that serves both tasks at once, u̇_ref itself for consistent references.
-Solving once also halves the feedback gain the sum has where the two tasks agree, so λ_s = λ_p =
-8 /s (the paper's law was run at 4 /s here) keeps the feedback about as strong as before. Measured
-(each a `combine`, λ pair on the same references; regulation = 8 references per dataset seed,
-pass ≤ 2 px and ≤ 1.5 mm at 10 s; tracking = mean / max tip error, ∞ path, learned self-models,
-projected observations):
-    "sum", λ 4:        regulation 8/8 and 7/8 pass (seed-0 / seed-1 self-models); tracking 7.4 / 10.8 mm
-    "stacked", λ 4:    regulation 8/8 and 8/8;  tracking 2.25 / 4.9 mm, 0.7 periods behind
-    "stacked", λ 8:    regulation 8/8 and 8/8;  tracking 1.19 / 2.8 mm, max shape error 0.9 / 0.7 px
-`combine="sum"` with λ 4 is the paper's law as written. In obstacle avoidance mode the paper's
-switching rule replaces the shape term by the escape term, u̇ = u̇_o + u̇_p, with either setting.
+- "stacked" (default; λ_s = λ_p = 8 /s): one damped least-squares solve of both tasks,
 
-Controllers see arrays only. `predict(obs)` takes the env observation (`shape`, `tip`, `u`)
-extended by the task with the references: `shape_ref` (24,), `shape_ref_rate` (24,) px/s,
-`tip_ref` (3,), `tip_ref_rate` (3,) m/s (rates default to zero). A missing `tip_ref` or tip
-measurement turns the position term off only if `require_tip=False`; by default it is an error.
+      u̇ = argmin ‖Ĵ_s u̇ − v_s‖² + w² ‖Ĵ_p u̇ − v_p‖² + μ_s² ‖u̇‖² = [Ĵ_s; w Ĵ_p]† [v_s; w v_p],
+
+  w = `tip_weight_px_per_m` (500 px/m = μ_s/μ_p). For shape and tip references recorded from one
+  motion of the robot it moves at the reference rate.
+- "sum": the paper's law as written, u̇ = u̇_s + u̇_p = Ĵ_s† v_s + Ĵ_p† v_p. `law_config("paper")`
+  (`continuum-bench eval --law paper`) runs it with λ = 4 /s.
+
+The sum moves up to twice as fast as consistent references; docs/decisions.md §7 gives the
+reasoning and the measurements. In obstacle-avoidance mode (control/obstacle.py) the shape term is
+replaced by the escape term, u̇ = u̇_o + u̇_p, whichever `combine` is set.
+
+Discrete time: u_{k+1} = clip(u_k + clip(Δt·u̇, ±`max_du_per_step`), −1, 1), Δt the control period
+(docs/decisions.md §8).
+
+Input of `predict(obs)` (arrays only, `ControllerInput`): `shape` (24,) px, `tip` (3,) m, `u` (6,)
+and the task's `shape_ref` (24,) px, `shape_ref_rate` (24,) px/s, `tip_ref` (3,) m, `tip_ref_rate`
+(3,) m/s (rates default to zero). A task term is off when its reference is absent. A missing tip
+measurement raises ValueError unless `require_tip=False`, which turns the position term off.
 """
 
 from __future__ import annotations
@@ -48,7 +39,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from continuum_bench.control.jacobians import MODES, damped_pinv, selfmodel_jacobians
+from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM, ControllerInput, input_array
+from continuum_bench.control.jacobians import JACOBIAN_MODES, damped_pinv, selfmodel_jacobians
 from continuum_bench.selfmodel.node import SelfModels
 
 
@@ -72,8 +64,8 @@ class HybridConfig:
     require_tip: bool = True
 
     def __post_init__(self):
-        if self.jacobian not in MODES:
-            raise ValueError(f"jacobian must be one of {MODES}, got {self.jacobian!r}")
+        if self.jacobian not in JACOBIAN_MODES:
+            raise ValueError(f"jacobian must be one of {JACOBIAN_MODES}, got {self.jacobian!r}")
         if self.lambda_s < 0 or self.lambda_p < 0 or self.max_du_per_step <= 0:
             raise ValueError("gains must be >= 0 and max_du_per_step > 0")
         if self.combine not in COMBINE:
@@ -95,19 +87,12 @@ def law_config(law: str = "stacked", **overrides) -> HybridConfig:
     return HybridConfig(**{**LAWS[law], **overrides})
 
 
-def _get(obs: dict, key: str, size: int, default=None) -> np.ndarray | None:
-    if key not in obs or obs[key] is None:
-        return default
-    a = np.asarray(obs[key], dtype=np.float64).reshape(-1)
-    if a.shape != (size,) or not np.isfinite(a).all():
-        raise ValueError(f"obs[{key!r}] must be {size} finite numbers, got shape {a.shape}")
-    return a
-
-
 class HybridController:
     """The hybrid shape-position law on the learned self-models (stacked, or the paper's u̇_s + u̇_p)."""
 
-    name = "node"
+    name = "node_hybrid"
+    needs_images = False
+    needs_shape_reference = False
 
     def __init__(self, models: SelfModels | None, config: HybridConfig = HybridConfig(),
                  control_dt_s: float | None = None):
@@ -122,11 +107,11 @@ class HybridController:
         self.last_terms = {}
 
     def _state(self, obs: dict):
-        shape = _get(obs, "shape", 24)
-        u = _get(obs, "u", 6)
-        tip = _get(obs, "tip", 3)
+        shape = input_array(obs, "shape", SHAPE_DIM)
+        u = input_array(obs, "u", N_INPUTS)
+        tip = input_array(obs, "tip", TIP_DIM)
         if shape is None or u is None:
-            raise ValueError("obs needs 'shape' (24,) and 'u' (6,)")
+            raise ValueError(f"the observation needs 'shape' ({SHAPE_DIM},) and 'u' ({N_INPUTS},)")
         if tip is None and self.config.use_tip and self.config.require_tip:
             raise ValueError("position control needs a tip measurement (obs['tip']); connect a tip tracker "
                              "or use HybridConfig(use_tip=False)")
@@ -137,13 +122,13 @@ class HybridController:
         c = self.config
         shape, tip, _ = self._state(obs)
         v_s = v_p = None
-        if c.use_shape and "shape_ref" in obs:
-            ref = _get(obs, "shape_ref", 24)
-            rate = _get(obs, "shape_ref_rate", 24, np.zeros(24))
+        if c.use_shape and obs.get("shape_ref") is not None:
+            ref = input_array(obs, "shape_ref", SHAPE_DIM)
+            rate = input_array(obs, "shape_ref_rate", SHAPE_DIM, np.zeros(SHAPE_DIM))
             v_s = c.feedforward_gain * rate + c.lambda_s * (ref - shape)
-        if c.use_tip and tip is not None and "tip_ref" in obs:
-            ref = _get(obs, "tip_ref", 3)
-            rate = _get(obs, "tip_ref_rate", 3, np.zeros(3))
+        if c.use_tip and tip is not None and obs.get("tip_ref") is not None:
+            ref = input_array(obs, "tip_ref", TIP_DIM)
+            rate = input_array(obs, "tip_ref_rate", TIP_DIM, np.zeros(TIP_DIM))
             v_p = c.feedforward_gain * rate + c.lambda_p * (ref - tip)
         return v_s, v_p
 
@@ -152,8 +137,8 @@ class HybridController:
         du_s and du_p, the paper's shape and position controllers' rates (each on its own)."""
         c = self.config
         v_s, v_p = self.task_velocities(obs)
-        du_s = np.zeros(6) if v_s is None else damped_pinv(js, c.pinv_damping_shape_px) @ v_s
-        du_p = np.zeros(6) if v_p is None else damped_pinv(jp, c.pinv_damping_tip_m) @ v_p
+        du_s = np.zeros(N_INPUTS) if v_s is None else damped_pinv(js, c.pinv_damping_shape_px) @ v_s
+        du_p = np.zeros(N_INPUTS) if v_p is None else damped_pinv(jp, c.pinv_damping_tip_m) @ v_p
         terms = {"du_s": du_s, "du_p": du_p}
         if c.combine == "sum":
             return du_s + du_p, terms
@@ -161,12 +146,12 @@ class HybridController:
         rows = ([js] if v_s is not None else []) + ([w * jp] if v_p is not None else [])
         rhs = ([v_s] if v_s is not None else []) + ([w * v_p] if v_p is not None else [])
         if not rows:
-            return np.zeros(6), terms
+            return np.zeros(N_INPUTS), terms
         return damped_pinv(np.vstack(rows), c.pinv_damping_shape_px) @ np.concatenate(rhs), terms
 
     def jacobians(self, obs: dict) -> tuple[np.ndarray, np.ndarray]:
         shape, tip, u = self._state(obs)
-        tip_in = tip if tip is not None else np.zeros(3)
+        tip_in = tip if tip is not None else np.zeros(TIP_DIM)
         return selfmodel_jacobians(self.models, shape, tip_in, u, self.config.jacobian, self.config.delta_u)
 
     def rate(self, obs: dict) -> np.ndarray:
@@ -179,7 +164,7 @@ class HybridController:
         step = np.clip(rate * self.control_dt_s, -self.config.max_du_per_step, self.config.max_du_per_step)
         return np.clip(u + step, -1.0, 1.0)
 
-    def predict(self, obs: dict, state=None, episode_start=None, deterministic: bool = True):
+    def predict(self, obs: ControllerInput, state=None, episode_start=None, deterministic: bool = True):
         """SB3-style: (action, state). The action is the next absolute command u ∈ [-1, 1]^6."""
         _, _, u = self._state(obs)
         return self.integrate(u, self.rate(obs)).astype(np.float32), state

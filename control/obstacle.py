@@ -1,25 +1,26 @@
-"""The paper's geometry-aware obstacle avoidance, on top of the hybrid controller.
+"""The paper's geometry-aware obstacle avoidance on top of the hybrid controller (the overall controller).
 
 Per view (image coordinates, px):
-1. The fitted Bézier curve (p0 fixed, p1..p6 from the shape vector) is discretized into K points
-   o_j; the closest point to the obstacle's image centre is p_c = argmin ‖o_j − p_obs‖ and
-   d = ‖p_c − p_obs‖.
+1. Closest point. The fitted Bézier curve (p0 fixed, p1..p6 from the shape vector) is discretized
+   into K = `n_curve_points` points o_j; p_c = argmin_j ‖o_j − p_obs‖ and d = ‖p_c − p_obs‖, with
+   p_obs the obstacle's image centre.
 2. Escape direction v_c = (p_c − p_obs) / d.
-3. Bézier Jacobian. The paper writes J_c = ∂x_s/∂p_c and v_s = J_c v_c. Reading taken: p_c =
-   Σ_k B_k(s_c) p_k is linear in the control points of that view, so ∂p_c/∂x_s is a 2×24 matrix of
-   Bernstein weights (zero for the other view; p0 is fixed and drops out); the control-point
-   velocity of least norm that moves p_c along v_c is v_s = (∂p_c/∂x_s)† v_c. That pseudo-inverse
-   is what the paper's J_c stands for (it maps a closest-point velocity to a shape velocity).
-4. Escape law. The paper writes u̇_e = α (d_w − d) Ĵ_s v_s; dimensionally (Ĵ_s maps command rates
-   to shape rates) this needs the pseudo-inverse: u̇_e = α (d_w − d) Ĵ_s† v_s.
+3. Shape velocity v_s = (∂p_c/∂x_s)† v_c, where ∂p_c/∂x_s (2, 24) holds the Bernstein weights of
+   p_c in that view's control points (zero for the other view; p0 is fixed). This is the reading
+   taken for the paper's J_c = ∂x_s/∂p_c.
+4. Escape rate u̇_e = α max(d_w − d, 0) Ĵ_s† v_s, with α = `alpha` (1/(s·px)) and d_w =
+   `warning_distance_px`. The paper writes Ĵ_s; mapping a shape velocity to a command rate needs
+   Ĵ_s†.
 Two views: u̇_o = u̇_e^(1) if d1 > d2 else u̇_e^(2) (escape in the view nearer to clearing).
-Switching rule: if d1 > d_w or d2 > d_w, u̇ = u̇_s + u̇_p (one clear view proves no 3D contact,
-provided d_w covers the obstacle's image radius, the robot's half-width and a margin); otherwise
-u̇ = u̇_o + u̇_p (the tip term stays on during avoidance, as in the paper's overall controller).
+Switching rule: if d1 > d_w or d2 > d_w, u̇ = the hybrid law (control/hybrid.py; the paper's
+u̇_s + u̇_p); otherwise u̇ = u̇_o + u̇_p, with u̇_p = Ĵ_p† v_p the position controller alone. One
+clear view proves that there is no 3D contact, provided d_w covers the obstacle's image radius, the
+robot's half-width and a margin. Readings and measurements: docs/decisions.md §9 and §10.
 
 The obstacle centre per view comes in `obs["obstacle_px"]` (2, 2), NaN for a view where it is not
 seen; a view where it was seen before keeps its last position (an obstacle hidden behind the
-robot has not gone away), a view where it was never seen counts as clear.
+robot has not gone away), a view where it was never seen counts as clear (d = inf). An obstacle
+centre on the curve (d = 0) defines no direction; that view's u̇_e is 0.
 """
 
 from __future__ import annotations
@@ -30,11 +31,10 @@ import numpy as np
 
 from continuum_bench.control.hybrid import HybridConfig, HybridController
 from continuum_bench.control.jacobians import damped_pinv
-from continuum_bench.selfmodel import bezier
+from continuum_bench.contracts import N_INPUTS, N_VIEWS, POINTS_PER_VIEW, SHAPE_DIM
+from continuum_bench.envs import bezier
 from continuum_bench.selfmodel.node import SelfModels
 
-N_VIEWS = 2
-PTS = bezier.POINTS_PER_VIEW  # 6
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -64,10 +64,10 @@ def closest_point(control_points: np.ndarray, obstacle_px: np.ndarray, weights: 
 
 def closest_point_jacobian(view: int, w: np.ndarray) -> np.ndarray:
     """∂p_c/∂x_s (2, 24) for a curve point with Bernstein weights w (2M+1,) in `view`."""
-    jac = np.zeros((2, bezier.SHAPE_DIM))
-    half = bezier.SHAPE_DIM // 2
+    jac = np.zeros((2, SHAPE_DIM))
+    half = SHAPE_DIM // 2
     for k in range(1, len(w)):  # p0 is fixed
-        n = view * PTS + (k - 1)
+        n = view * POINTS_PER_VIEW + (k - 1)
         jac[0, n] = w[k]
         jac[1, half + n] = w[k]
     return jac
@@ -105,12 +105,12 @@ class ObstacleAwareController(HybridController):
         out = []
         for v in range(N_VIEWS):
             if not np.isfinite(obstacle_px[v]).all():
-                out.append((np.inf, np.zeros(6)))
+                out.append((np.inf, np.zeros(N_INPUTS)))
                 continue
             cp = bezier.with_base(cps[v], self.base_px[v])
             j, pc, d = closest_point(cp, obstacle_px[v], self._weights)
             if d < 1e-9:
-                out.append((d, np.zeros(6)))  # centre on the curve: no defined direction
+                out.append((d, np.zeros(N_INPUTS)))  # centre on the curve: no defined direction
                 continue
             v_c = (pc - obstacle_px[v]) / d
             b = closest_point_jacobian(v, self._weights[j])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from continuum_bench.selfmodel import bezier
+from continuum_bench.envs import bezier
 
 ACTUAL_RGB = (30, 80, 230)
 REFERENCE_RGB = (220, 30, 30)

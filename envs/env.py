@@ -18,11 +18,13 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from continuum_bench.envs.backend import N_INPUTS, Backend
+from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM, Observation
+from continuum_bench.envs.backend import Backend, is_sim_backend
 from continuum_bench.envs.projection import projected_control_points
-from continuum_bench.selfmodel import bezier
-from continuum_bench.selfmodel.encoder import EncoderConfig, Encoding, ShapeEncoder
+from continuum_bench.envs import bezier
+from continuum_bench.envs.encoder import EncoderConfig, Encoding, ShapeEncoder
 
+OBS_MODES = ("image", "projected")  # render and encode | project the simulated backbone (no rendering)
 SHAPE_LOW_PX, SHAPE_HIGH_PX = -1024.0, 1280.0
 TIP_LIMIT_M = 1.0
 
@@ -33,7 +35,7 @@ class EncodingError(RuntimeError):
 
 @dataclass(frozen=True, kw_only=True)
 class EnvConfig:
-    obs_mode: str = "image"  # "image" | "projected"
+    obs_mode: str = "image"  # one of OBS_MODES
     include_images: bool = False  # add "images" (K, H, W, 3) uint8 to the observation
     encoder: EncoderConfig = EncoderConfig()
 
@@ -60,27 +62,116 @@ def make_backend(backend: str | Backend, obs_mode: str, **backend_kwargs) -> Bac
 
 
 class TendonRobotEnv(gym.Env):
+    """A three-segment tendon-driven continuum robot seen by two cameras (`ContinuumBench/TendonRobot-v0`).
+
+    ## Description
+
+    The robot (0.30 m, three segments, hanging from a fixed base) is bent by six coupled cable
+    pairs and seen by two fixed 256×256 cameras. Each view is encoded into the control points
+    p1..p6 of a three-segment quadratic Bézier curve (envs/encoder.py); both views together form
+    the paper's 24-number shape vector. A tip tracker measures the tip position. The env has no
+    task: rewards are 0 and episodes do not terminate (tasks: envs/tasks.py; goal-conditioned
+    variant: `TendonRobotGoalEnv`).
+
+    ## Action Space
+
+    `Box(-1, 1, (6,), float32)`: the normalized absolute servo command u. u[2(s-1)] drives the a/c
+    cable pair and u[2(s-1)+1] the b/d pair of segment s = 1, 2, 3 (u > 0 pulls cable a, resp. b,
+    and releases its opposite). The command is held for one control period (`SimConfig.control_dt_s`,
+    0.05 s by default); in the simulator the servos follow it at their speed limit.
+    Values outside [-1, 1] are clipped and `info["action_clipped"]` is True; NaN, inf or a shape
+    other than (6,) raise `ValueError` before the physics is touched.
+
+    ## Observation Space
+
+    `Dict`:
+
+    | key | space | unit | content |
+    |---|---|---|---|
+    | shape | Box(-1024, 1280, (24,), float32) | px | x_s = vec(S̄), column-major: u of p1..p6 (view1), u of p1..p6 (view2), then the v's in the same order (u right, v down, origin top-left) |
+    | tip | Box(-1, 1, (3,), float32) | m | tip position, world frame, as the tracker measures it (with its noise); zeros when there is no tracker (`info["tip_available"]`) |
+    | u | Box(-1, 1, (6,), float32) | – | the command being held (after clipping) |
+    | images | Box(0, 255, (K, 256, 256, 3), uint8) | – | only with `include_images=True`: the K = 2 camera images the encoder saw (image mode only) |
+
+    `obs_mode="image"` renders and encodes both views; `obs_mode="projected"` projects the
+    simulated backbone through the same camera matrices and fits the same curve, without
+    rendering. The two modes agree within 1 px mean (tested).
+
+    ## Info
+
+    | key | when | content |
+    |---|---|---|
+    | encoder | always | per view (`"view1"`, `"view2"`): image mode: `ok` (bool), `reason` (str, "" when ok), `occluded` (bool: obstacle pixels touch the robot), `n_robot_pixels` (int), `skeleton_length_px` (float), `obstacle_px` ([u, v] px or None), `obstacle_radius_px` (px or None), `held` (bool: this view's encoding failed and the observation keeps its last good control points); projected mode: `ok` True, `reason` "", `held` False, `projected` True |
+    | tip_available | always | bool: False when the backend has no tip tracker |
+    | action_clipped | `step` | bool: the action had values outside [-1, 1] |
+    | ground_truth | simulation only | `backbone_m` (N, 3) m, backbone points base to tip; `camera_matrix` view -> (3, 4), [u, v, 1]^T ~ P [x, y, z, 1]^T; `tip_m` (3,) m, true tip; `contact` bool, robot touches the obstacle; `min_clearance_m` float m (negative: overlap) or None without obstacle; `obstacle_m` (3,) m or None; `servo_u` (6,), the servos' present (rate-limited) command |
+    | reward_terms | `TendonRobotGoalEnv` | `shape`, `tip` (the two reward terms), `shape_err_px_mean` (px), `shape_err_px_max` (per view, px), `tip_err_m` (m) |
+    | is_success | `TendonRobotGoalEnv` | bool (see there) |
+
+    ## Rewards
+
+    0.0 at every step (the goal env's reward: `TendonRobotGoalEnv`).
+
+    ## Starting State
+
+    `reset` returns the robot to the straight, zero-command pose with no obstacle, reseeds the
+    backend's noise from the env's seed and forgets earlier encodings. `options` (others raise
+    `ValueError`):
+
+    - `initial_u`: (6,) command, validated like an action, held for `settle_steps` control periods
+      (default 30) before the first observation; `obs["u"]` is then this command.
+    - `settle_steps`: int, see `initial_u`.
+    - `obstacle_m`: (3,) m, world position of the obstacle's centre, placed after settling (None:
+      no obstacle). The unobstructed pose is encoded first, so a view the obstacle occludes has
+      control points to hold.
+
+    ## Episode End
+
+    `terminated` and `truncated` are always False. The registered ids (envs/__init__.py) truncate
+    after `max_episode_steps = 200` control periods (10 s at 0.05 s). `step` and `reset` raise
+    `SimulationError` when a MuJoCo warning fires (call `reset` to go on) and `EncodingError` when
+    a view cannot be encoded and there is no earlier encoding to hold.
+
+    ## Arguments
+
+    - `backend`: "mujoco" (default), "hardware" (needs `obs_mode="image"`; docs/hardware.md) or a
+      `Backend` instance.
+    - `obs_mode`: "image" (default) or "projected" (simulator only).
+    - `render_mode`: None or "rgb_array": `render()` returns (H, K·W, 3) uint8 ((256, 512, 3) by
+      default), both views side by side with the fitted curves (blue, dashed) and the curves of
+      `set_reference_curves` (red); None without "rgb_array".
+    - `include_images`: add `images` to the observation.
+    - `encoder_config`: `EncoderConfig` of the shape encoder.
+    - `**backend_kwargs`: for "mujoco", `SimConfig` fields (`control_dt_s`, `cable_friction`,
+      `image_noise_std`, `tip_noise_std_m`, ...) or `sim_config=SimConfig(...)`; for "hardware",
+      `make_hardware_backend`'s (`calibration=PATH`, `port`, `rig`).
+
+    ## Version History
+
+    - v0: initial version.
+    """
+
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
     def __init__(self, backend: str | Backend = "mujoco", obs_mode: str = "image",
                  render_mode: str | None = None, include_images: bool = False,
                  encoder_config: EncoderConfig = EncoderConfig(), **backend_kwargs):
-        if obs_mode not in ("image", "projected"):
-            raise ValueError(f"obs_mode must be 'image' or 'projected', got {obs_mode!r}")
+        if obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.config = EnvConfig(obs_mode=obs_mode, include_images=include_images, encoder=encoder_config)
         self.obs_mode = obs_mode
         self.render_mode = render_mode
         self.backend = make_backend(backend, obs_mode, **backend_kwargs)
-        if obs_mode == "projected" and self.backend.ground_truth() is None:
+        if obs_mode == "projected" and not is_sim_backend(self.backend):
             raise ValueError("obs_mode='projected' needs a simulator backend (ground truth)")
         self.views = tuple(self.backend.views)
         self.encoder = ShapeEncoder(self.backend.base_pixels(), encoder_config)
         size = self.backend.image_size_px
         obs = {
-            "shape": spaces.Box(SHAPE_LOW_PX, SHAPE_HIGH_PX, (bezier.SHAPE_DIM,), np.float32),
-            "tip": spaces.Box(-TIP_LIMIT_M, TIP_LIMIT_M, (3,), np.float32),
+            "shape": spaces.Box(SHAPE_LOW_PX, SHAPE_HIGH_PX, (SHAPE_DIM,), np.float32),
+            "tip": spaces.Box(-TIP_LIMIT_M, TIP_LIMIT_M, (TIP_DIM,), np.float32),
             "u": spaces.Box(-1.0, 1.0, (N_INPUTS,), np.float32),
         }
         if include_images:
@@ -91,7 +182,7 @@ class TendonRobotEnv(gym.Env):
         self._last_cp: dict[str, np.ndarray] = {}
         self._last_images: dict[str, np.ndarray] | None = None
         self._last_encodings: dict[str, Encoding] = {}
-        self._last_tip = np.zeros(3)
+        self._last_tip = np.zeros(TIP_DIM)
         self._goal_cp: dict[str, np.ndarray] | None = None
 
     # -- core loop ---------------------------------------------------------------------------
@@ -150,7 +241,7 @@ class TendonRobotEnv(gym.Env):
         return 0.0, False  # the free-running env has no task; see TendonRobotGoalEnv and tasks
 
     # -- observation -------------------------------------------------------------------------
-    def _observe(self) -> tuple[dict, dict]:
+    def _observe(self) -> tuple[Observation, dict]:
         info: dict = {}
         gt = self.backend.ground_truth()
         encoder_info = {}
@@ -180,7 +271,7 @@ class TendonRobotEnv(gym.Env):
                 encoder_info[view] = {"ok": True, "reason": "", "held": False, "projected": True}
         tip = self.backend.tip_position_m()
         tip_ok = tip is not None
-        self._last_tip = np.asarray(tip) if tip_ok else np.zeros(3)
+        self._last_tip = np.asarray(tip) if tip_ok else np.zeros(TIP_DIM)
         shape = bezier.shape_vector([self._last_cp[v] for v in self.views])
         obs = {
             "shape": np.clip(shape, SHAPE_LOW_PX, SHAPE_HIGH_PX).astype(np.float32),
@@ -218,12 +309,7 @@ class TendonRobotEnv(gym.Env):
             return None
         from continuum_bench.envs.drawing import draw_views
 
-        if self._last_images is not None:
-            images = self._last_images
-        elif hasattr(self.backend, "render_clean"):
-            images = self.backend.render_clean()
-        else:
-            images = self.backend.capture()
+        images = self._last_images if self._last_images is not None else self.backend.render_clean()
         return draw_views(images, self._last_cp, self._goal_cp, self.views)
 
     def close(self):
@@ -251,14 +337,65 @@ def shape_errors_px(achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
 
 
 class TendonRobotGoalEnv(TendonRobotEnv):
-    """Goal-conditioned reaching of a reachable (shape, tip) reference."""
+    """Goal-conditioned reaching of a reachable (shape, tip) goal (`ContinuumBench/TendonRobotGoal-v0`).
+
+    ## Description
+
+    `TendonRobotEnv` with the Gymnasium-Robotics goal convention (`observation`, `achieved_goal`,
+    `desired_goal`, vectorized `compute_reward`), so SB3's HER works unchanged. Goals are
+    reachable by construction: at reset the robot is driven to a goal command and its own observed
+    shape and tip become the desired goal.
+
+    ## Action Space
+
+    As `TendonRobotEnv`: `Box(-1, 1, (6,), float32)`, the normalized absolute servo command.
+
+    ## Observation Space
+
+    `Dict`: `observation` `Box((33,), float32)` = concat(shape (24,) px, tip (3,) m, u (6,));
+    `achieved_goal` and `desired_goal` `Box((27,), float32)` = concat(shape, tip). Bounds as in
+    `TendonRobotEnv`.
+
+    ## Info
+
+    `TendonRobotEnv`'s keys plus, at reset and every step, `reward_terms` (`shape`, `tip`: the two
+    reward terms; `shape_err_px_mean` px; `shape_err_px_max` per view, px; `tip_err_m` m) and
+    `is_success`.
+
+    ## Rewards
+
+    r = −(ē_s / `shape_scale_px` + e_p / `tip_scale_m`), with ē_s the mean over the 12 control points
+    of ‖p_k − p_k^d‖ (px) and e_p = ‖x_p − x_p^d‖ (m); `GoalRewardConfig` defaults 10 px and
+    0.01 m. `is_success`: the largest control-point error of every view ≤ `success_shape_px`
+    (2 px) and e_p ≤ `success_tip_m` (1.5 mm).
+
+    ## Starting State
+
+    From the straight pose, the goal command (`options["goal_u"]`, default uniform in [-1, 1]^6
+    from the env's seed) is held for `goal_settle_steps` (30) control periods and the observation
+    recorded as the desired goal; then the robot is reset to the straight pose and
+    `TendonRobotEnv`'s options (`initial_u`, `settle_steps`, `obstacle_m`) apply.
+
+    ## Episode End
+
+    As `TendonRobotEnv`: never terminated (not even on success); the registered id truncates after
+    200 control periods.
+
+    ## Arguments
+
+    `reward_config`: `GoalRewardConfig`; every other argument as `TendonRobotEnv`.
+
+    ## Version History
+
+    - v0: initial version.
+    """
 
     def __init__(self, *args, reward_config: GoalRewardConfig = GoalRewardConfig(), **kwargs):
         super().__init__(*args, **kwargs)
         self.reward_config = reward_config
         inner = self.observation_space
-        goal_low = np.concatenate([np.full(bezier.SHAPE_DIM, SHAPE_LOW_PX), np.full(3, -TIP_LIMIT_M)])
-        goal_high = np.concatenate([np.full(bezier.SHAPE_DIM, SHAPE_HIGH_PX), np.full(3, TIP_LIMIT_M)])
+        goal_low = np.concatenate([np.full(SHAPE_DIM, SHAPE_LOW_PX), np.full(TIP_DIM, -TIP_LIMIT_M)])
+        goal_high = np.concatenate([np.full(SHAPE_DIM, SHAPE_HIGH_PX), np.full(TIP_DIM, TIP_LIMIT_M)])
         goal_space = spaces.Box(goal_low.astype(np.float32), goal_high.astype(np.float32), dtype=np.float32)
         obs_low = np.concatenate([inner["shape"].low, inner["tip"].low, inner["u"].low])
         obs_high = np.concatenate([inner["shape"].high, inner["tip"].high, inner["u"].high])
@@ -267,7 +404,7 @@ class TendonRobotGoalEnv(TendonRobotEnv):
             "achieved_goal": goal_space,
             "desired_goal": goal_space,
         })
-        self._desired = np.zeros(bezier.SHAPE_DIM + 3, dtype=np.float32)
+        self._desired = np.zeros(SHAPE_DIM + TIP_DIM, dtype=np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         gym.Env.reset(self, seed=seed)
@@ -299,9 +436,9 @@ class TendonRobotGoalEnv(TendonRobotEnv):
 
     def _terms(self, achieved: np.ndarray, desired: np.ndarray) -> dict:
         a, d = np.asarray(achieved, np.float64), np.asarray(desired, np.float64)
-        pt = shape_errors_px(a[..., : bezier.SHAPE_DIM], d[..., : bezier.SHAPE_DIM])
+        pt = shape_errors_px(a[..., : SHAPE_DIM], d[..., : SHAPE_DIM])
         per_view = pt.reshape(*pt.shape[:-1], len(self.views), -1)
-        tip = np.linalg.norm(a[..., bezier.SHAPE_DIM :] - d[..., bezier.SHAPE_DIM :], axis=-1)
+        tip = np.linalg.norm(a[..., SHAPE_DIM :] - d[..., SHAPE_DIM :], axis=-1)
         return {"shape_err_px_mean": pt.mean(-1), "shape_err_px_max_per_view": per_view.max(-1), "tip_err_m": tip}
 
     def compute_reward(self, achieved_goal, desired_goal, info):

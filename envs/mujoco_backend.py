@@ -1,9 +1,15 @@
-"""The simulated robot: MuJoCo physics, servo model, two cameras, tip tracker and obstacle."""
+"""The simulated robot: MuJoCo physics, servo model, two cameras, tip tracker and obstacle.
+
+The loaded MJCF is the single source of truth at run time: besides the physics, every robot and
+scene constant the backend needs (servo range and speed, cable travel and pretension, chain size,
+image size) is read from the model's `<custom><numeric>` elements, which assets/generate.py writes
+(see assets/README.md). An MJCF that lacks one is rejected with the element's name.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from pathlib import Path
+import math
+from dataclasses import dataclass, fields
 
 from continuum_bench.envs.gl import ensure_gl_backend, make_renderer
 
@@ -12,11 +18,115 @@ ensure_gl_backend()
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from continuum_bench.assets.generate import ASSET_DIR, CABLE_NAMES, RobotParams, SceneParams  # noqa: E402
-from continuum_bench.envs.backend import N_INPUTS, VIEWS, SimulationError  # noqa: E402
+from continuum_bench.assets.generate import ASSET_DIR, CABLE_NAMES  # noqa: E402
+from continuum_bench.contracts import N_INPUTS, VIEWS, GroundTruth  # noqa: E402
+from continuum_bench.envs.backend import SimulationError  # noqa: E402
 from continuum_bench.envs.camera import camera_matrix, project  # noqa: E402
 
+@dataclass(frozen=True)
+class SimState:
+    """Opaque snapshot of a MujocoBackend (`save_state` / `restore_state`)."""
+
+    data: mujoco.MjData
+    servo_u: np.ndarray
+    broken: bool
+
+
 OBSTACLE_PARKED_M = np.array([0.0, 0.0, -10.0])  # far below the scene, out of every view
+REGENERATE_COMMAND = "python -m continuum_bench.assets.generate"
+
+# What each `<custom><numeric>` the backend reads means (the unit is part of the name).
+NUMERICS = {
+    "n_segments": "number of robot segments (count)",
+    "links_per_segment": "rigid links per segment (count)",
+    "servo_range_deg": "servo horn angle at |u| = 1 (deg)",
+    "servo_speed_deg_s": "servo horn speed limit (deg/s)",
+    "servo_horn_radius_m": "servo horn radius (m)",
+    "max_cable_displacement_m": "cable travel at |u| = 1 (m)",
+    "cable_pretension_m": "stretch of every cable at u = 0 (m)",
+    "image_size_px": "width = height of every camera image (px)",
+}
+
+
+def model_numeric(model: mujoco.MjModel, name: str, source: str = "the MJCF") -> float:
+    """The scalar `<custom><numeric name=name>` of a compiled model.
+
+    Args:
+        model: the compiled model.
+        name: the numeric's name (unit in the name, e.g. `servo_speed_deg_s`).
+        source: the file it came from, for messages.
+    Returns:
+        its value (Python float, bit-exact from the model).
+    Raises:
+        ValueError: the element is missing (the message says how to regenerate the assets) or
+            does not hold exactly one number.
+    """
+    i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_NUMERIC, name)
+    what = NUMERICS.get(name, "a robot constant")
+    if i < 0:
+        raise ValueError(
+            f"{source} (or a file it includes) has no <custom><numeric name='{name}' .../> element "
+            f"({what}); MujocoBackend reads every robot constant from the MJCF. Regenerate "
+            f"robot.xml and scene.xml with `{REGENERATE_COMMAND}`, or add the element by hand."
+        )
+    if model.numeric_size[i] != 1:
+        raise ValueError(f"{source}: <numeric name='{name}'> ({what}) must hold one number, "
+                         f"has {model.numeric_size[i]}")
+    return float(model.numeric_data[model.numeric_adr[i]])
+
+
+def _model_count(model: mujoco.MjModel, name: str, source: str) -> int:
+    v = model_numeric(model, name, source)
+    if not math.isfinite(v) or v != int(v) or v < 1:
+        raise ValueError(f"{source}: <numeric name='{name}'> ({NUMERICS[name]}) must be a positive integer, got {v}")
+    return int(v)
+
+
+@dataclass(frozen=True)
+class RobotConstants:
+    """Robot constants as the loaded model states them (units in the names).
+
+    All come from `<custom><numeric>` elements of the same name except `disk_radius_m`, which is
+    the radius of the spacer-disk geom `seg1_disk1` (what collides).
+    """
+
+    n_segments: int
+    links_per_segment: int
+    servo_range_deg: float
+    servo_speed_deg_s: float
+    servo_horn_radius_m: float
+    max_cable_displacement_m: float
+    cable_pretension_m: float
+    disk_radius_m: float
+
+    @property
+    def n_links(self) -> int:
+        return self.n_segments * self.links_per_segment
+
+    @classmethod
+    def from_model(cls, model: mujoco.MjModel, source: str = "the MJCF") -> RobotConstants:
+        """Read and check the constants.
+
+        Raises:
+            ValueError: a numeric is missing or malformed, the segment count does not match the
+                N_INPUTS = 6 servo inputs, or the numerics contradict each other.
+            KeyError: the model has no geom `seg1_disk1`.
+        """
+        kw = {f.name: (_model_count if f.type == "int" else model_numeric)(model, f.name, source)
+              for f in fields(cls) if f.name != "disk_radius_m"}
+        c = cls(**kw, disk_radius_m=float(model.geom("seg1_disk1").size[0]))
+        if 2 * c.n_segments != N_INPUTS:
+            raise ValueError(f"{source}: n_segments = {c.n_segments}, but the backend drives "
+                             f"{N_INPUTS} servos (two per segment)")
+        if not (c.servo_range_deg > 0 and c.servo_speed_deg_s > 0 and c.cable_pretension_m >= 0):
+            raise ValueError(f"{source}: need servo_range_deg > 0, servo_speed_deg_s > 0 and "
+                             f"cable_pretension_m >= 0, got {c}")
+        if not math.isclose(c.max_cable_displacement_m,
+                            c.servo_horn_radius_m * math.radians(c.servo_range_deg), rel_tol=1e-9):
+            raise ValueError(f"{source}: max_cable_displacement_m = {c.max_cable_displacement_m} is not "
+                             "servo_horn_radius_m × servo_range_deg (in rad); regenerate with "
+                             f"`{REGENERATE_COMMAND}`")
+        return c
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -32,18 +142,29 @@ class SimConfig:
 
 
 class MujocoBackend:
-    """Backend protocol implementation on the MJCF in assets/ (see envs/backend.py)."""
+    """Backend protocol implementation on the MJCF in assets/ (see envs/backend.py).
+
+    Attributes read from the loaded model: `robot` (RobotConstants), `image_size_px` (int, px),
+    `n_substeps` (physics steps per control period, from the model's timestep).
+    """
 
     views = VIEWS
 
-    def __init__(self, config: SimConfig = SimConfig(), robot: RobotParams = RobotParams(),
-                 scene: SceneParams = SceneParams()):
+    def __init__(self, config: SimConfig = SimConfig()):
+        """Load `config.scene_path` and take every constant from it.
+
+        Raises:
+            ValueError: the MJCF lacks a required `<custom><numeric>` (the message names it and the
+                regeneration command) or holds inconsistent ones, or control_dt_s is not a
+                multiple of the model's timestep.
+            RenderingUnavailableError: render=True but no offscreen OpenGL context can be made.
+        """
         self.config = config
-        self.robot = robot
-        self.image_size_px = scene.image_size_px
         self.control_dt_s = config.control_dt_s
         self.model = mujoco.MjModel.from_xml_path(config.scene_path)
         self.data = mujoco.MjData(self.model)
+        self.robot = robot = RobotConstants.from_model(self.model, config.scene_path)
+        self.image_size_px = _model_count(self.model, "image_size_px", config.scene_path)
         ts = self.model.opt.timestep
         self.n_substeps = int(round(config.control_dt_s / ts))
         if self.n_substeps < 1 or abs(self.n_substeps * ts - config.control_dt_s) > 1e-9:
@@ -98,6 +219,25 @@ class MujocoBackend:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+    def save_state(self) -> SimState:
+        """A copy of the full simulator state: MuJoCo data, servo positions and health (no noise stream)."""
+        data = mujoco.MjData(self.model)
+        mujoco.mj_copyData(data, self.model, self.data)
+        return SimState(data=data, servo_u=self.servo_u.copy(), broken=self._broken)
+
+    def restore_state(self, state: SimState, recompute: bool = True) -> None:
+        """Return exactly to `state` (from `save_state`; it stays reusable).
+
+        With `recompute` the derived quantities are recomputed (mj_forward), as after any
+        change of the state from outside; `False` leaves MuJoCo's data exactly as saved (the next
+        `apply` recomputes them anyway), which look-ahead loops use between trial steps.
+        """
+        mujoco.mj_copyData(self.data, self.model, state.data)
+        self.servo_u = state.servo_u.copy()
+        self._broken = state.broken
+        if recompute:
+            mujoco.mj_forward(self.model, self.data)
 
     # -- actuation -------------------------------------------------------------------------
     def _set_ctrl(self) -> None:
@@ -208,7 +348,7 @@ class MujocoBackend:
             for g in self._robot_geoms
         ))
 
-    def ground_truth(self) -> dict:
+    def ground_truth(self) -> GroundTruth:
         return {
             "backbone_m": self.backbone_m(),
             "camera_matrix": self.camera_matrices(),

@@ -1,11 +1,19 @@
-"""The simulator's own one-period Jacobians, for the oracle reference controller (issue 4).
+"""The simulator's own one-period Jacobians, for the oracle reference controller.
 
-`SimulatorJacobian(backend)(u)` returns (J_s (24, 6) px per unit command, J_p (3, 6) m per unit
-command): central differences of the one-period response x(t+) | x(t), u held, computed on a copy
-of the MuJoCo state, so the robot itself is not disturbed. It is the same quantity the learned
-self-models are differentiated for (control/jacobians.py), but exact up to the difference step: the
-upper bound of the Jacobian approach. The shape is taken from the projected backbone (the render-free
-path, noise-free); the tip from the simulated tip site (noise-free).
+`SimulatorJacobian(backend, delta_u=0.02, hold_periods=1)(u)` returns (J_s (24, 6) px per unit
+command, J_p (3, 6) m per unit command), column j by central differences
+
+    J^(j) = (y(u + Δu e_j) − y(u − Δu e_j)) / (2Δu),   y = [x_s; x_p] after `hold_periods` periods,
+
+from the current simulator state (the MuJoCo data and the servo positions), which is copied before
+and restored after every perturbed run, so the robot itself is not disturbed. A perturbed command
+is clipped to [−1, 1] and the difference divided by the clipped span. The shape comes from the
+projected backbone (the render-free path), the tip from the simulated tip site, both noise-free.
+With `hold_periods=1` this is the quantity the learned self-models are differentiated for
+(control/jacobians.py), exact up to the difference step: the upper bound of the Jacobian approach.
+
+Raises ValueError for a backend without simulator state, `delta_u` outside (0, 0.2],
+`hold_periods` < 1, or a `u` that is not 6 finite numbers.
 
 This lives in envs/ because it needs the simulator; the controller that uses it
 (baselines/reference.py) sees only the callable and arrays.
@@ -13,20 +21,20 @@ This lives in envs/ because it needs the simulator; the controller that uses it
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 
-from continuum_bench.envs.backend import N_INPUTS
+from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM
+from continuum_bench.envs.backend import SimBackend, is_sim_backend
 from continuum_bench.envs.projection import projected_control_points
-from continuum_bench.selfmodel import bezier
+from continuum_bench.envs import bezier
 
 
 class SimulatorJacobian:
-    """Callable u -> (J_s, J_p) by 2m perturbed one-period simulations on a copy of the state."""
+    """Callable u -> (J_s, J_p) by 2m perturbed one-period simulations from a saved simulator state."""
 
-    def __init__(self, backend, delta_u: float = 0.02, hold_periods: int = 1):
-        if not hasattr(backend, "model") or not hasattr(backend, "data") or backend.ground_truth() is None:
-            raise ValueError("the oracle Jacobian needs the MuJoCo backend (simulator state to copy)")
+    def __init__(self, backend: SimBackend, delta_u: float = 0.02, hold_periods: int = 1):
+        if not is_sim_backend(backend):
+            raise ValueError("the oracle Jacobian needs the MuJoCo backend (a SimBackend: simulator state to save and restore)")
         if not 0.0 < delta_u <= 0.2:
             raise ValueError(f"delta_u must be in (0, 0.2], got {delta_u}")
         if hold_periods < 1:
@@ -34,7 +42,6 @@ class SimulatorJacobian:
         self.backend = backend
         self.delta_u = float(delta_u)
         self.hold_periods = int(hold_periods)  # 1: the one-period Jacobian; more: toward the static one
-        self._saved = mujoco.MjData(backend.model)
         self.n_calls = 0
 
     def _response(self) -> np.ndarray:
@@ -43,14 +50,19 @@ class SimulatorJacobian:
         return np.concatenate([bezier.shape_vector(cps), self.backend.true_tip_m()])
 
     def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(J_s (24, 6) px per unit command, J_p (3, 6) m per unit command) at the held command u (6,).
+
+        The backend is returned exactly to its state before the call, also when a trial step fails.
+
+        Raises:
+            ValueError: u is not 6 finite numbers.
+        """
         u = np.asarray(u, dtype=np.float64).reshape(-1)
         if u.shape != (N_INPUTS,) or not np.isfinite(u).all():
             raise ValueError(f"u must be {N_INPUTS} finite numbers, got shape {u.shape}")
-        b, m = self.backend, self.backend.model
-        mujoco.mj_copyData(self._saved, m, b.data)
-        servo_saved = b.servo_u.copy()
-        broken_saved = b._broken
-        cols = np.zeros((bezier.SHAPE_DIM + 3, N_INPUTS))
+        b = self.backend
+        saved = b.save_state()
+        cols = np.zeros((SHAPE_DIM + TIP_DIM, N_INPUTS))
         try:
             for j in range(N_INPUTS):
                 hi, lo = min(u[j] + self.delta_u, 1.0), max(u[j] - self.delta_u, -1.0)
@@ -61,13 +73,9 @@ class SimulatorJacobian:
                     for _ in range(self.hold_periods):
                         b.apply(uu)
                     out.append(self._response())
-                    mujoco.mj_copyData(b.data, m, self._saved)
-                    b.servo_u = servo_saved.copy()
+                    b.restore_state(saved, recompute=False)
                 cols[:, j] = (out[0] - out[1]) / (hi - lo)
         finally:
-            mujoco.mj_copyData(b.data, m, self._saved)
-            b.servo_u = servo_saved
-            b._broken = broken_saved  # a perturbed step that failed must not poison the real robot
-            mujoco.mj_forward(m, b.data)
+            b.restore_state(saved)  # a perturbed step that failed must not poison the real robot
         self.n_calls += 1
-        return cols[: bezier.SHAPE_DIM], cols[bezier.SHAPE_DIM :]
+        return cols[:SHAPE_DIM], cols[SHAPE_DIM:]

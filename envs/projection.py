@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from continuum_bench.envs.camera import project
-from continuum_bench.selfmodel import bezier
+from continuum_bench.envs import bezier
 
 
 def projected_control_points(backbone_m: np.ndarray, camera_matrix: np.ndarray) -> np.ndarray:

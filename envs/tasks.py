@@ -1,37 +1,47 @@
 """The four tasks of the paper as concrete, seeded episodes with references recorded from the robot.
 
 Every reference is something the robot itself did, recorded through the same env (so a reference
-shape is reachable and is what the encoder reports for that pose):
-1. regulation: the robot is driven to a random command, left to settle, and its shape and tip are
-   averaged over a few frames; the episode starts from the straight pose. 10 s.
+shape is reachable and is what the encoder reports for that pose). Durations and sizes are
+`TaskConfig` fields:
+1. regulation: the robot is driven to a random command in [−u_max, u_max]^6 (`reference_u_max`),
+   held `settle_steps` periods, and its shape and tip are averaged over `average_frames` frames;
+   the episode starts from the straight pose. 10 s.
 2. tracking: a command path whose tip traces an ∞ (lobes along x) or an 8 (lobes along y) in the
    horizontal plane (a 1:2 Lissajous figure on the two bending pairs of all segments) is driven
    once and the shapes and tips are recorded every control period; the episode starts on the
    reference. 30 s.
 3. obstacle: a regulation reference whose straight command interpolation from the start would
    hit a static obstacle: the obstacle is placed on the body of that naive path half-way, and the
-   draw is kept only if the obstacle is well clear of the start and reference poses (3D and, in
-   at least one view, beyond the warning distance), so the reference is reached only by passing it.
-4. self_motion: the robot starts on a reference pose, holds its tip, and the obstacle moves
-   horizontally toward the middle of its body, ending where the body was. The controller gets the
-   start shape as its shape reference: the paper's overall controller, whose shape term is on
-   whenever one view is clear of the obstacle. (`TaskInstance.shape_objective=False`, tip reference
-   only, was tried: the oracle held its tip either way (drift 1.6 vs 1.3 mm), but the learned
-   self-model drifted 175 mm and touched the obstacle without the shape term.)
+   draw is kept only if the obstacle centre is at least `obstacle_clear_m` plus its radius from the
+   start and reference backbones and, in at least one view, more than `warning_distance_px` + 2 px
+   from each of them, so the reference is reached only by passing it. Simulation only. 15 s.
+4. self_motion: the robot starts on a reference pose, holds its tip, and the obstacle moves toward
+   the middle of its body (a random horizontal heading made perpendicular to the body's local
+   tangent) at `self_motion_speed_m_s`, from
+   `self_motion_approach_m` away to where the body was. The controller also gets the start shape as
+   its shape reference (`TaskInstance.shape_objective=True`): the paper's overall controller, whose
+   shape term is on whenever one view is clear of the obstacle. Simulation only. 10 s.
 References carry `*_ref[k]`, the value expected at the end of control period k, and rates by
-central differences.
+central differences. The controller is given the reference of the current time,
+`TaskInstance.observation_at(k)` = `*_ref[k − 1]`. Readings and measurements: docs/decisions.md
+§11-§13.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM
+from continuum_bench.envs.backend import is_sim_backend
 from continuum_bench.envs.camera import project
-from continuum_bench.selfmodel import bezier
 
-TASKS = ("regulation", "tracking", "obstacle", "self_motion")
+if TYPE_CHECKING:
+    from continuum_bench.envs.env import TendonRobotEnv
+
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -84,13 +94,13 @@ class TaskInstance:
         return out
 
 
-def _require_simulator(env, task: str) -> None:
-    if env.backend.ground_truth() is None:
+def _require_simulator(env: TendonRobotEnv, task: str) -> None:
+    if not is_sim_backend(env.backend):
         raise ValueError(f"the {task} task places the obstacle from the simulated 3D backbone; on a real robot "
                          "run regulation and tracking (place a physical obstacle by hand and judge contact yourself)")
 
 
-def _static_reference(env, u: np.ndarray, seed: int, cfg: TaskConfig) -> dict:
+def _static_reference(env: TendonRobotEnv, u: np.ndarray, seed: int, cfg: TaskConfig) -> dict:
     obs, info = env.reset(seed=seed, options={"initial_u": u, "settle_steps": cfg.settle_steps})
     shapes, tips = [], []
     for _ in range(cfg.average_frames):
@@ -110,20 +120,20 @@ def _static_reference(env, u: np.ndarray, seed: int, cfg: TaskConfig) -> dict:
 def _constant(inst_kwargs: dict, ref: dict, n: int) -> dict:
     inst_kwargs.update(
         shape_ref=np.repeat(ref["shape"][None], n, axis=0),
-        shape_ref_rate=np.zeros((n, bezier.SHAPE_DIM)),
+        shape_ref_rate=np.zeros((n, SHAPE_DIM)),
         tip_ref=np.repeat(ref["tip"][None], n, axis=0),
-        tip_ref_rate=np.zeros((n, 3)),
+        tip_ref_rate=np.zeros((n, TIP_DIM)),
         backbone_ref=ref["backbone"],
         goal_images=ref["images"],
     )
     return inst_kwargs
 
 
-def regulation_tasks(env, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
+def regulation_tasks(env: TendonRobotEnv, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
     n_steps = int(round(cfg.regulation_duration_s / env.backend.control_dt_s))
     out = []
     for i in range(n):
-        u = rng.uniform(-cfg.reference_u_max, cfg.reference_u_max, 6)
+        u = rng.uniform(-cfg.reference_u_max, cfg.reference_u_max, N_INPUTS)
         ref = _static_reference(env, u, int(rng.integers(2**31 - 1)), cfg)
         out.append(TaskInstance(**_constant(dict(task="regulation", name=f"regulation_{i:02d}", n_steps=n_steps,
                                                  initial_u=None, reference_u=u), ref, n_steps)))
@@ -140,14 +150,14 @@ def tracking_command(kind: str, t_s: np.ndarray, cfg: TaskConfig = TaskConfig())
         ac, bd = fast, slow
     else:
         raise ValueError(f"unknown tracking path {kind!r}; use 'infinity' or 'eight'")
-    u = np.zeros((len(t_s), 6))
+    u = np.zeros((len(t_s), N_INPUTS))
     for s, amp in enumerate(cfg.tracking_amplitude_u):
         u[:, 2 * s] = amp * ac
         u[:, 2 * s + 1] = amp * bd
     return u
 
 
-def tracking_tasks(env, rng: np.random.Generator, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
+def tracking_tasks(env: TendonRobotEnv, rng: np.random.Generator, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
     dt = env.backend.control_dt_s
     n_steps = int(round(cfg.tracking_duration_s / dt))
     out = []
@@ -189,10 +199,10 @@ def image_distances(backbone: np.ndarray, point: np.ndarray, cams: dict, views) 
     return out
 
 
-def _naive_backbones(planner_env, u0: np.ndarray | None, u1: np.ndarray, n: int, seed: int) -> list[np.ndarray]:
+def _naive_backbones(planner_env: TendonRobotEnv, u0: np.ndarray | None, u1: np.ndarray, n: int, seed: int) -> list[np.ndarray]:
     opts = {} if u0 is None else {"initial_u": u0}
     _, info = planner_env.reset(seed=seed, options=opts)
-    start = np.zeros(6) if u0 is None else u0
+    start = np.zeros(N_INPUTS) if u0 is None else u0
     out = []
     for k in range(1, n + 1):
         _, _, _, _, info = planner_env.step(start + (u1 - start) * k / n)
@@ -200,7 +210,7 @@ def _naive_backbones(planner_env, u0: np.ndarray | None, u1: np.ndarray, n: int,
     return out
 
 
-def obstacle_tasks(env, planner_env, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
+def obstacle_tasks(env: TendonRobotEnv, planner_env: TendonRobotEnv, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
     """Regulation past a static obstacle; `planner_env` is a projected-mode env (no rendering)."""
     _require_simulator(env, "obstacle")
     dt = env.backend.control_dt_s
@@ -210,7 +220,7 @@ def obstacle_tasks(env, planner_env, rng: np.random.Generator, n: int, cfg: Task
     out = []
     for i in range(n):
         for draw in range(cfg.max_draws):
-            u = rng.uniform(-cfg.reference_u_max, cfg.reference_u_max, 6)
+            u = rng.uniform(-cfg.reference_u_max, cfg.reference_u_max, N_INPUTS)
             seed = int(rng.integers(2**31 - 1))
             path = _naive_backbones(planner_env, None, u, 20, seed)
             start_bb, end_bb = _straight_backbone(planner_env, seed), path[-1]
@@ -233,18 +243,18 @@ def obstacle_tasks(env, planner_env, rng: np.random.Generator, n: int, cfg: Task
     return out
 
 
-def _straight_backbone(planner_env, seed: int) -> np.ndarray:
+def _straight_backbone(planner_env: TendonRobotEnv, seed: int) -> np.ndarray:
     _, info = planner_env.reset(seed=seed)
     return info["ground_truth"]["backbone_m"]
 
 
-def self_motion_tasks(env, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
+def self_motion_tasks(env: TendonRobotEnv, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
     _require_simulator(env, "self_motion")
     dt = env.backend.control_dt_s
     n_steps = int(round(cfg.self_motion_duration_s / dt))
     out = []
     for i in range(n):
-        u = rng.uniform(-0.6 * cfg.reference_u_max, 0.6 * cfg.reference_u_max, 6)
+        u = rng.uniform(-0.6 * cfg.reference_u_max, 0.6 * cfg.reference_u_max, N_INPUTS)
         ref = _static_reference(env, u, int(rng.integers(2**31 - 1)), cfg)
         bb = ref["backbone"]
         j = int(rng.integers(int(0.4 * len(bb)), int(0.7 * len(bb))))
@@ -262,22 +272,57 @@ def self_motion_tasks(env, rng: np.random.Generator, n: int, cfg: TaskConfig = T
     return out
 
 
-def build_tasks(env, planner_env, tasks: tuple[str, ...], rng: np.random.Generator, episodes: dict,
-                cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
-    """All requested task instances. `episodes` maps task -> count (tracking always has its two paths)."""
+@dataclass(frozen=True, kw_only=True)
+class TaskSpec:
+    """One entry of `TASKS`: how to build a task's instances and what it needs.
+
+    build(env, planner_env, rng, n, cfg) -> instances; `planner_env` is a projected-mode env used
+    for cheap look-ahead; n is ignored by tasks with a fixed set of instances (tracking).
+    """
+
+    build: Callable[..., list[TaskInstance]]
+    default_episodes: int
+    fixed_instances: bool  # True: always the same set (tracking's two paths), `episodes` ignored
+    needs_simulator: bool  # places the obstacle from the simulated 3D backbone
+    summary: str
+
+
+# The four tasks of the paper, in the order instances are built (the order the rng is consumed in).
+TASKS: dict[str, TaskSpec] = {
+    "regulation": TaskSpec(build=lambda env, planner, rng, n, cfg: regulation_tasks(env, rng, n, cfg),
+                           default_episodes=4, fixed_instances=False, needs_simulator=False,
+                           summary="shape-position regulation to a reachable reference"),
+    "tracking": TaskSpec(build=lambda env, planner, rng, n, cfg: tracking_tasks(env, rng, cfg),
+                         default_episodes=2, fixed_instances=True, needs_simulator=False,
+                         summary="tracking of references whose tip traces an infinity and an 8"),
+    "obstacle": TaskSpec(build=obstacle_tasks, default_episodes=1, fixed_instances=False, needs_simulator=True,
+                         summary="regulation past a static obstacle on the naive path"),
+    "self_motion": TaskSpec(build=lambda env, planner, rng, n, cfg: self_motion_tasks(env, rng, n, cfg),
+                            default_episodes=1, fixed_instances=False, needs_simulator=True,
+                            summary="tip held while an obstacle sweeps through the body"),
+}
+TASK_NAMES: tuple[str, ...] = tuple(TASKS)
+
+
+def build_tasks(env: TendonRobotEnv, planner_env: TendonRobotEnv, tasks: tuple[str, ...], rng: np.random.Generator,
+                episodes: dict, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
+    """All requested task instances, in `TASKS` order.
+
+    Args:
+        env: the env the episodes run in (its observation mode records the references).
+        planner_env: a projected-mode env for look-ahead (obstacle placement).
+        tasks: names from TASKS.
+        rng: the only source of randomness.
+        episodes: task -> number of instances (default `TaskSpec.default_episodes`).
+
+    Raises:
+        ValueError: an unknown task name.
+    """
     unknown = set(tasks) - set(TASKS)
     if unknown:
-        raise ValueError(f"unknown tasks {sorted(unknown)}; choose from {TASKS}")
+        raise ValueError(f"unknown tasks {sorted(unknown)}; choose from {TASK_NAMES}")
     out: list[TaskInstance] = []
-    for t in TASKS:
-        if t not in tasks:
-            continue
-        if t == "regulation":
-            out += regulation_tasks(env, rng, episodes.get(t, 4), cfg)
-        elif t == "tracking":
-            out += tracking_tasks(env, rng, cfg)
-        elif t == "obstacle":
-            out += obstacle_tasks(env, planner_env, rng, episodes.get(t, 1), cfg)
-        elif t == "self_motion":
-            out += self_motion_tasks(env, rng, episodes.get(t, 1), cfg)
+    for name, spec in TASKS.items():
+        if name in tasks:
+            out += spec.build(env, planner_env, rng, episodes.get(name, spec.default_episodes), cfg)
     return out

@@ -62,30 +62,31 @@ def bench_control(checkpoint: str | None = None, steps: int = 300, seed: int = 0
     import torch
 
     from continuum_bench.control.hybrid import HybridConfig
-    from continuum_bench.control.jacobians import MODES
+    from continuum_bench.control.jacobians import JACOBIAN_MODES
     from continuum_bench.control.obstacle import ObstacleAwareController
-    from continuum_bench.selfmodel import node as N
-    from continuum_bench.selfmodel.bezier import SHAPE_DIM
+    from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM
+    from continuum_bench.selfmodel import node
 
     torch.set_num_threads(1)
     if checkpoint:
-        models = N.load_selfmodels(checkpoint)
+        models = node.load_selfmodels(checkpoint)
     else:
-        cfg = N.NodeConfig()
-        models = N.SelfModels(N.NodeModel(SHAPE_DIM, cfg).eval(), N.NodeModel(3, cfg).eval(), {"control_dt_s": 0.05})
+        cfg = node.NodeConfig()
+        models = node.SelfModels(node.NodeModel(SHAPE_DIM, cfg).eval(), node.NodeModel(TIP_DIM, cfg).eval(),
+                                 {"control_dt_s": 0.05})
     env = TendonRobotEnv(obs_mode="projected")
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
     states = []
     for _ in range(50):
-        obs, *_ = env.step(rng.uniform(-1, 1, 6))
+        obs, *_ = env.step(rng.uniform(-1, 1, N_INPUTS))
         states.append(obs)
     base = env.backend.base_pixels()
     base_px = np.stack([base[v] for v in env.views])
     env.close()
     ref = states[0]
     out = {"modes": {}, "steps": steps, "checkpoint": checkpoint, "torch_threads": 1}
-    for mode in MODES:
+    for mode in JACOBIAN_MODES:
         ctl = ObstacleAwareController(models, base_px, HybridConfig(jacobian=mode))
         times = []
         for k in range(warmup_steps + steps):

@@ -1,4 +1,4 @@
-"""`continuum-bench compare`: every contender on the same references, seeds and time budget (issue 4).
+"""`continuum-bench compare`: every contender on the same references, seeds and time budget.
 
 The paper's comparison: N (default 12) random reachable reference shapes, recorded on the robot at
 random commands like the regulation task, each run for the regulation duration (10 s) from the
@@ -10,9 +10,17 @@ All contenders see the same task instances (recorded once), the same episode see
 (`seed * 1000 + i`) and the same number of control periods. Controllers that need a checkpoint are
 loaded from the cache (`cache_dir`) or trained there with their default budget when missing.
 
+The paper's four comparative claims become tests on the medians of the final max shape error over
+the references (`paper_claims`): (a) node's view-2 error is close to its view-1 error, median
+view 2 ≤ `CLOSE_RATIO` × median view 1 + `CLOSE_SLACK_PX`; (b) DVIK's view-2 error is much larger
+than its view-1 error, median view 2 ≥ `MUCH_LARGER_RATIO` × median view 1; (c) node's view-1
+median is smaller than DVIK's; (d) node has no contact in any obstacle episode and DVIK has contact
+in at least one. A claim whose contenders did not run is "not tested".
+
 Outputs in `out_dir`: comparison.json (per-episode metrics per contender, summary, the paper's
 claims with the numbers and whether each reproduced), comparison.md (the table and the claims),
-boxplot_view1.png and boxplot_view2.png (final shape error per contender).
+boxplot_view1.png and boxplot_view2.png (final shape error per contender, log axis, values below
+`PLOT_FLOOR_PX` drawn at it), and episodes/CONTENDER/*.npz when `save_episodes`.
 """
 
 from __future__ import annotations
@@ -25,12 +33,14 @@ from pathlib import Path
 import numpy as np
 
 from continuum_bench.envs.tasks import TaskConfig, obstacle_tasks, regulation_tasks, self_motion_tasks, tracking_tasks
-from continuum_bench.harness.evaluate import CONTROLLERS, EvalConfig, _jsonable, ensure_selfmodels, make_controller
+from continuum_bench.harness.cache import ensure_selfmodels
+from continuum_bench.harness.contenders import CONTROLLER_NAMES, CONTROLLERS, make_controller
+from continuum_bench.harness.evaluate import EvalConfig, _jsonable
 from continuum_bench.harness.metrics import episode_metrics
 from continuum_bench.harness.runner import run_episode, unsupported_reason
 
 COMPARISON_SCHEMA_VERSION = 1
-DEFAULT_CONTROLLERS = CONTROLLERS
+DEFAULT_CONTROLLERS = CONTROLLER_NAMES
 # Thresholds that turn the paper's words into tests (stated in comparison.md with the outcome).
 CLOSE_RATIO = 1.5  # (a) "close": median view-2 error <= 1.5 x median view-1 error + CLOSE_SLACK_PX
 CLOSE_SLACK_PX = 0.5
@@ -55,7 +65,7 @@ class CompareConfig:
     def __post_init__(self):
         unknown = [c for c in self.controllers if c not in CONTROLLERS]
         if unknown or not self.controllers:
-            raise ValueError(f"unknown controllers {unknown}; choose from {', '.join(CONTROLLERS)}")
+            raise ValueError(f"unknown controllers {unknown}; choose from {', '.join(CONTROLLER_NAMES)}")
         if self.n_references < 1 or self.n_obstacle < 0:
             raise ValueError("need n_references >= 1 and n_obstacle >= 0")
 
@@ -146,7 +156,7 @@ def run_compare(cfg: CompareConfig, log=print) -> dict:
         # Every contender's artefacts first, so a failure to train shows before the long part.
         controllers = {}
         for name in cfg.controllers:
-            models = ensure_selfmodels(ecfg, log)[0] if name == "node" else None
+            models = ensure_selfmodels(ecfg, log)[0] if CONTROLLERS[name].uses_selfmodels else None
             controllers[name] = make_controller(name, models, env, "fd", ecfg, log)
         log("recording the shared references on the robot ...")
         instances = build_instances(env, planner, cfg)

@@ -1,14 +1,22 @@
-"""Episode metrics (DESIGN.md §5) and the bars of the evaluation issue.
+"""Episode metrics (DESIGN.md §5) and the benchmark's bars.
 
 - Shape error of a view at one instant: the largest Euclidean distance between corresponding
-  control points p1..p6 of actual and reference (the paper's "maximum shape error"), px.
-- Tip error: Euclidean distance between the tracker's tip and the reference, m.
+  control points p1..p6 of actual and reference (the paper's "maximum shape error"), px; the mean
+  over p1..p6 is reported too.
+- Tip error: Euclidean distance between the tracker's tip and the reference, m (and, final, in %
+  of the robot length 0.30 m).
 - 3D backbone error: mean distance between actual and reference backbone points at equal arc
   length (the backbone has fixed length and the same discretization), mm.
 - Obstacle: any robot-obstacle contact, smallest 3D clearance, smallest image distance per view.
 - Self-motion: tip drift, the largest distance of the true tip from where it was at the first
   step of the episode (the obstacle starts moving with the episode).
 Regulation is read at the end of the episode, tracking over the whole run.
+
+An episode succeeds when it meets every bar of its task (`BARS`): regulation and obstacle, final
+shape error ≤ 2 px in both views and final tip error ≤ 1.5 mm; tracking, shape error ≤ 2.5 px in
+both views at every step, mean tip error ≤ 2 mm and max ≤ 4 mm; self-motion, tip drift ≤ 3 mm.
+Obstacle and self-motion also need "no contact", which fails where contact is unknown (real robot).
+How the bars relate to the paper's reported numbers: docs/decisions.md §18.
 """
 
 from __future__ import annotations
@@ -16,11 +24,11 @@ from __future__ import annotations
 import numpy as np
 
 from continuum_bench.harness.records import EpisodeRecord
-from continuum_bench.selfmodel import bezier
+from continuum_bench.envs import bezier
 
 ROBOT_LENGTH_M = 0.30
 
-# The bars of the evaluation issue (simulated robot, default non-idealities).
+# The benchmark's bars (simulated robot, default non-idealities).
 BARS = {
     "regulation": {"final_shape_px": 2.0, "final_tip_m": 1.5e-3},
     "tracking": {"max_shape_px": 2.5, "mean_tip_m": 2.0e-3, "max_tip_m": 4.0e-3},
@@ -90,7 +98,7 @@ def episode_metrics(rec: EpisodeRecord) -> dict:
 
 
 def _judge(task: str, m: dict) -> tuple[bool, dict]:
-    """Whether the episode meets the issue's bars, and each check."""
+    """Whether the episode meets the benchmark's bars (`BARS`), and each check by name."""
     b = BARS[task]
     checks = {}
     if task in ("regulation", "obstacle"):

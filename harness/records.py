@@ -11,9 +11,6 @@ from pathlib import Path
 
 import numpy as np
 
-TASKS = ("regulation", "tracking", "obstacle", "self_motion")
-
-
 @dataclass
 class Snapshot:
     """Both camera images at one instant, with the actual and reference control points."""
@@ -27,7 +24,7 @@ class Snapshot:
 
 @dataclass
 class EpisodeRecord:
-    task: str  # one of TASKS
+    task: str  # a name from continuum_bench.envs.tasks.TASKS
     name: str  # e.g. "regulation_00", "tracking_infinity"
     controller: str
     seed: int

@@ -1,10 +1,12 @@
-"""Run one task episode with any controller that has `predict(obs) -> (action, state)`.
+"""Run one task episode: the closed loop between a TendonRobotEnv and a `Controller`.
 
-The controller sees arrays only: the env observation (`shape`, `tip`, `u`), the task's references
-at the current time (`TaskInstance.observation_at`: `shape_ref`, `shape_ref_rate`, `tip_ref`,
-`tip_ref_rate`), the obstacle's image centre per view as the encoder found it (`obstacle_px`
-(2, 2), NaN where not seen) and, for controllers with `needs_images = True`, the camera images
-(`images` (2, H, W, 3)) and the reference pose's images (`goal_images`).
+Every control period k the runner builds the controller's input (`contracts.ControllerInput`):
+the env observation (`shape`, `tip` — None without a tip tracker —, `u`), the task's references
+at the current time (`TaskInstance.observation_at(k)`), the obstacle's image centre per view as
+the encoder found it (`obstacle_px` (2, 2) px, NaN where not seen) and, for a controller with
+`needs_images`, the camera images and the reference pose's images. It then steps the env with
+the controller's action and records observations, simulator truth (when there is one) and the
+controller's obstacle mode (`last_terms["avoid"]`) into an `EpisodeRecord`.
 """
 
 from __future__ import annotations
@@ -15,10 +17,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from continuum_bench.contracts import Controller, ControllerInput
 from continuum_bench.envs.tasks import TaskInstance, image_distances
 from continuum_bench.harness.records import EpisodeRecord, Snapshot
 from continuum_bench.harness.video import VideoWriter
-from continuum_bench.selfmodel import bezier
+from continuum_bench.envs import bezier
 
 SNAPSHOT_FRACTIONS = (0.0, 0.1, 0.3, 1.0)
 
@@ -37,8 +40,9 @@ def _reference_cps(shape_ref: np.ndarray, base_px: dict, views) -> dict:
     return {v: bezier.with_base(pts[i], base_px[v]) for i, v in enumerate(views)}
 
 
-def controller_observation(obs: dict, info: dict, inst: TaskInstance, k: int, env, needs_images: bool) -> dict:
-    out = {"shape": obs["shape"], "tip": obs["tip"] if info.get("tip_available", True) else None, "u": obs["u"]}
+def controller_observation(obs: dict, info: dict, inst: TaskInstance, k: int, env, needs_images: bool) -> ControllerInput:
+    """The ControllerInput before control period k (see the module docstring)."""
+    out: ControllerInput = {"shape": obs["shape"], "tip": obs["tip"] if info.get("tip_available", True) else None, "u": obs["u"]}
     out.update(inst.observation_at(k))
     out["obstacle_px"] = _obstacle_px(info, env.views)
     if needs_images:
@@ -50,16 +54,16 @@ def controller_observation(obs: dict, info: dict, inst: TaskInstance, k: int, en
     return out
 
 
-def unsupported_reason(controller, inst: TaskInstance) -> str | None:
+def unsupported_reason(controller: Controller, inst: TaskInstance) -> str | None:
     """Why this controller cannot run this task instance (None: it can)."""
-    if getattr(controller, "needs_images", False) and inst.goal_images is None:
+    if controller.needs_images and inst.goal_images is None:
         return "needs a static goal image; the task's reference moves (tracking)"
-    if getattr(controller, "needs_shape_reference", False) and not inst.shape_objective:
+    if controller.needs_shape_reference and not inst.shape_objective:
         return "needs a shape goal; the task gives the tip reference only (self-motion)"
     return None
 
 
-def run_episode(env, controller, inst: TaskInstance, seed: int, controller_name: str = "",
+def run_episode(env, controller: Controller, inst: TaskInstance, seed: int, controller_name: str = "",
                 video_path: Path | None = None, progress: bool = True, settle_steps: int = 40) -> EpisodeRecord:
     """Reset the env for the task, run the closed loop for inst.n_steps, return the record."""
     options: dict = {}
@@ -68,9 +72,8 @@ def run_episode(env, controller, inst: TaskInstance, seed: int, controller_name:
     if inst.obstacle_path_m is not None:
         options["obstacle_m"] = inst.obstacle_path_m[0]
     obs, info = env.reset(seed=seed, options=options)
-    if hasattr(controller, "reset"):
-        controller.reset()
-    needs_images = bool(getattr(controller, "needs_images", False))
+    controller.reset()
+    needs_images = controller.needs_images
     base_px = env.backend.base_pixels()
     views = env.views
     dt = env.backend.control_dt_s
@@ -112,7 +115,7 @@ def run_episode(env, controller, inst: TaskInstance, seed: int, controller_name:
                 rows["clearance"].append(np.nan if obst is None else gt["min_clearance_m"])
                 rows["image_dist"].append([np.nan] * len(views) if obst is None else
                                           image_distances(gt["backbone_m"], np.asarray(obst), gt["camera_matrix"], views))
-            rows["avoid"].append(bool(getattr(controller, "last_terms", {}).get("avoid", False)))
+            rows["avoid"].append(bool(controller.last_terms.get("avoid", False)))
             snap = k in snap_steps and env.last_images() is not None
             ref_cp = _reference_cps(inst.shape_ref[k], base_px, views) if snap or video is not None else None
             if snap:

@@ -1,18 +1,21 @@
 """Exploration data for the self-models: samples (x_s(t0), u(t0), x_s(t+)) and (x_p(t0), u(t0), x_p(t+)).
 
-The paper has the robot "explore its workspace" for 1000 samples, with the command held constant
-over each interval [t0, t+]. Here t+ - t0 is one control period of the env, and the exploration is a
-waypoint walk in command space: a waypoint is drawn uniformly in [-1, 1]^6, the command moves toward
-it by a random step (at most `max_step_u` per period, about what the servos can follow in one
-period), and on arrival it is held for a few periods before the next waypoint. This covers the whole
-command cube and, like closed-loop control, visits both moving and settled states, so the one-period
-response x(t+) | x(t0), u(t0) the models learn is the one the controller later differentiates.
+One sample is (x(t0), u(t0), x(t+)) with u held over [t0, t+] and t+ − t0 one control period of
+the env; x_s (24,) px and x_p (3,) m are the env's `shape` and `tip` observations. The commands
+(`exploration_commands`) are a waypoint walk in command space: a waypoint is drawn uniformly in
+[-1, 1]^6, the command moves toward it by random steps of (0.3-1) × `max_step_u` in the max-norm
+per period, and on arrival it is held for 0 to `max_hold_periods` periods before the next
+waypoint. The env is reset (straight pose, u = 0) every `episode_length` samples. The walk visits
+moving and settled states, as closed-loop control does. Why one period and this walk:
+docs/decisions.md §14.
 
 Samples are consecutive: x(t+) of sample i is x(t0) of sample i+1 within one `episode` id, so
 open-loop rollouts can be checked against the data. The command held over the period *before* t0
-(`Dataset.u_prev`, for self-models that take it, selfmodel/node.py `prev_u_input`) follows from
-that: u of sample i-1 within an episode, and the reset command 0 at an episode's first sample
-(`collect` resets the env without options, which holds u = 0). It is derived on load, not stored.
+(`Dataset.u_prev`, for self-models that take it, `NodeConfig.prev_u_input`) follows from that: u of
+sample i-1 within an episode, and the reset command 0 at an episode's first sample (`collect`
+resets the env without options, which holds u = 0). It is derived on load, not stored.
+`split_indices` holds out the last `val_fraction` of every episode, contiguous, for the held-out
+one-step and rollout errors.
 
 Images (image mode only): `view1_t0` and `view1_t1` (N, 128, 128) uint8 hold the view-1 camera frame
 at t0 and t+ as `small_gray` makes it (grayscale, 2×2 block mean), for the image-based baselines
@@ -34,8 +37,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from continuum_bench.envs.backend import N_INPUTS
-from continuum_bench.selfmodel.bezier import SHAPE_DIM
+from continuum_bench.checkpoint import atomic_write
+from continuum_bench.contracts import N_INPUTS, SHAPE_DIM
 
 SCHEMA = "continuum_bench.dataset"
 SCHEMA_VERSION = 2
@@ -128,6 +131,17 @@ def previous_commands(u: np.ndarray, episode: np.ndarray) -> np.ndarray:
     cont = np.flatnonzero(np.asarray(episode)[1:] == np.asarray(episode)[:-1]) + 1
     prev[cont] = u[cont - 1]
     return prev
+
+
+def split_indices(episode: np.ndarray, val_fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """Hold out the last `val_fraction` of every episode (contiguous, so rollouts can be checked)."""
+    train, val = [], []
+    for e in np.unique(episode):
+        idx = np.flatnonzero(episode == e)
+        n_val = int(round(len(idx) * val_fraction))
+        train.append(idx[: len(idx) - n_val])
+        val.append(idx[len(idx) - n_val :])
+    return np.concatenate(train), np.concatenate(val)
 
 
 def exploration_commands(cfg: CollectConfig, rng: np.random.Generator):
@@ -224,13 +238,14 @@ def _env_config(env) -> dict:
 
 
 def save(ds: Dataset, path: str | Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
+    """Write the dataset to `path` (.npz) atomically: a unique temporary file, then a rename."""
     arrays = {k: getattr(ds, k) for k in (*ARRAYS, *IMAGE_ARRAYS) if getattr(ds, k) is not None}
-    np.savez_compressed(tmp, meta_json=np.array(json.dumps(ds.meta)), **arrays)
-    tmp.replace(path)  # never leave a half-written file under the real name
-    return path
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, meta_json=np.array(json.dumps(ds.meta)), **arrays)
+
+    return atomic_write(path, write)
 
 
 def load(path: str | Path) -> Dataset:

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from continuum_bench.selfmodel import bezier
+from continuum_bench.envs import bezier
 
 
 def test_fit_of_points_on_a_straight_line_is_the_line():

@@ -42,12 +42,12 @@ def test_collect_and_train_from_the_command_line(tmp_path, capsys):
     assert main(["train", "selfmodel", "--data", str(data), "--out", str(tmp_path / "m.pt"), "--epochs", "5"]) == 0
     out = capsys.readouterr().out
     assert "held-out one-step error" in out and (tmp_path / "m.json").exists()
-    from continuum_bench.selfmodel import node as N
+    from continuum_bench.selfmodel import node
 
-    assert N.load_selfmodels(tmp_path / "m.pt").shape.uses_prev_u  # the default
+    assert node.load_selfmodels(tmp_path / "m.pt").shape.uses_prev_u  # the default
     assert main(["train", "selfmodel", "--data", str(data), "--out", str(tmp_path / "p.pt"), "--epochs", "5",
                  "--no-prev-u", "--ensemble", "1"]) == 0
-    paper = N.load_selfmodels(tmp_path / "p.pt")
+    paper = node.load_selfmodels(tmp_path / "p.pt")
     assert not paper.shape.uses_prev_u and paper.shape.n_ensemble == 1
     with pytest.raises(SystemExit, match="n_ensemble"):
         main(["train", "selfmodel", "--data", str(data), "--out", str(tmp_path / "q.pt"), "--ensemble", "0"])

@@ -5,6 +5,8 @@ import json
 import numpy as np
 import pytest
 
+from continuum_bench.contracts import BaseController
+
 from continuum_bench.baselines.reference import BroydenConfig, BroydenController, OracleController
 from continuum_bench.envs.env import TendonRobotEnv
 from continuum_bench.envs.oracle import SimulatorJacobian
@@ -108,10 +110,10 @@ def test_tasks_a_contender_cannot_do_are_skipped_with_a_reason():
                             tip_ref=z[:, :3], tip_ref_rate=z[:, :3], backbone_ref=np.zeros((4, 3)),
                             initial_u=None, **kw)
 
-    class NeedsImages:
+    class NeedsImages(BaseController):
         needs_images = True
 
-    class NeedsShapeGoal:
+    class NeedsShapeGoal(BaseController):
         needs_shape_reference = True
 
     moving = _instance()  # no goal images: a tracking reference
@@ -119,7 +121,7 @@ def test_tasks_a_contender_cannot_do_are_skipped_with_a_reason():
     assert unsupported_reason(NeedsShapeGoal(), moving) is None
     tip_only = _instance(shape_objective=False)
     assert "shape goal" in unsupported_reason(NeedsShapeGoal(), tip_only)
-    assert unsupported_reason(object(), tip_only) is None
+    assert unsupported_reason(BaseController(), tip_only) is None
 
 
 def test_unknown_controller_name_is_refused_with_the_choices(proj_env):
@@ -133,10 +135,10 @@ def test_law_option_reaches_every_hybrid_law_controller(proj_env):
     """`eval --law paper` runs the paper's sum law (λ 4 /s) in node, oracle and broyden; default stacked."""
     from continuum_bench.control.hybrid import law_config
     from continuum_bench.harness.evaluate import EvalConfig, make_controller
-    from continuum_bench.selfmodel import node as N
+    from continuum_bench.selfmodel import node
 
-    cfg = N.NodeConfig(hidden=8, n_ensemble=1)
-    models = N.SelfModels(N.NodeModel(24, cfg).eval(), N.NodeModel(3, cfg).eval(), {"control_dt_s": 0.05})
+    cfg = node.NodeConfig(hidden=8, n_ensemble=1)
+    models = node.SelfModels(node.NodeModel(24, cfg).eval(), node.NodeModel(3, cfg).eval(), {"control_dt_s": 0.05})
     for law, combine, lam in (("paper", "sum", 4.0), ("stacked", "stacked", 8.0)):
         for name in ("node", "oracle", "broyden"):
             c = make_controller(name, models, proj_env, "exact", EvalConfig(law=law)).config

@@ -8,25 +8,25 @@ from continuum_bench.control.hybrid import HybridConfig, HybridController
 from continuum_bench.control.jacobians import selfmodel_jacobians
 from continuum_bench.control.obstacle import (ObstacleAwareController, ObstacleConfig, closest_point,
                                               closest_point_jacobian, curve_weights)
-from continuum_bench.selfmodel import bezier
-from continuum_bench.selfmodel import node as N
+from continuum_bench.envs import bezier
+from continuum_bench.selfmodel import node
 
 
 @pytest.fixture(scope="module")
 def models():
-    cfg = N.NodeConfig(hidden=16)
-    return N.SelfModels(N.NodeModel(24, cfg).eval(), N.NodeModel(3, cfg).eval(), {"control_dt_s": 0.05})
+    cfg = node.NodeConfig(hidden=16)
+    return node.SelfModels(node.NodeModel(24, cfg).eval(), node.NodeModel(3, cfg).eval(), {"control_dt_s": 0.05})
 
 
 def _ensemble_models(n_ensemble=3, prev_u_input=False):
     """Untrained ensemble self-models with realistic normalizations (tanh units not saturated)."""
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
-    cfg = N.NodeConfig(hidden=16, n_ensemble=n_ensemble, prev_u_input=prev_u_input)
-    shape, tip = N.NodeModel(24, cfg).eval(), N.NodeModel(3, cfg).eval()
+    cfg = node.NodeConfig(hidden=16, n_ensemble=n_ensemble, prev_u_input=prev_u_input)
+    shape, tip = node.NodeModel(24, cfg).eval(), node.NodeModel(3, cfg).eval()
     shape.set_normalization(rng.normal(120, 20, (50, 24)), rng.normal(0, 3, (50, 24)))
     tip.set_normalization(rng.normal(0, 0.05, (50, 3)) + [0, 0, 0.12], rng.normal(0, 0.01, (50, 3)))
-    return N.SelfModels(shape, tip, {"control_dt_s": 0.05})
+    return node.SelfModels(shape, tip, {"control_dt_s": 0.05})
 
 
 @pytest.mark.parametrize("n_ensemble,prev_u_input", [(1, False), (3, False), (3, True)])

@@ -13,7 +13,7 @@ from gymnasium.utils.env_checker import check_env
 from continuum_bench.envs.backend import SimulationError
 from continuum_bench.envs.env import TendonRobotEnv
 from continuum_bench.envs.projection import projected_control_points
-from continuum_bench.selfmodel import bezier
+from continuum_bench.envs import bezier
 
 IDS = ["ContinuumBench/TendonRobot-v0", "ContinuumBench/TendonRobotGoal-v0"]
 

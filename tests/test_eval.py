@@ -40,6 +40,7 @@ def test_harness_runs_without_ground_truth(tmp_path):
     import numpy as np
     import pytest
 
+    from continuum_bench.contracts import BaseController
     from continuum_bench.envs.env import TendonRobotEnv
     from continuum_bench.envs.mujoco_backend import MujocoBackend
     from continuum_bench.envs.tasks import regulation_tasks, self_motion_tasks
@@ -54,9 +55,9 @@ def test_harness_runs_without_ground_truth(tmp_path):
     try:
         inst = regulation_tasks(env, np.random.default_rng(0), 1, TINY)[0]
 
-        class Hold:
-            def predict(self, obs, deterministic=True):
-                return np.asarray(obs["u"], np.float32), None
+        class Hold(BaseController):
+            def predict(self, obs, state=None, episode_start=None, deterministic=True):
+                return np.asarray(obs["u"], np.float32), state
 
         rec = run_episode(env, Hold(), inst, seed=0, progress=False)
         m = episode_metrics(rec)

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from continuum_bench.envs.env import TendonRobotEnv
-from continuum_bench.envs.hardware import protocol as P
+from continuum_bench.contracts import BaseController
+from continuum_bench.envs.hardware import protocol
 from continuum_bench.envs.hardware.rig import NOISE_FREE, SimRig
 from continuum_bench.envs.mujoco_backend import SimConfig
 
@@ -29,7 +30,7 @@ def test_env_episode_matches_mujoco_within_1px_1mm():
         report = env.backend.report()
         assert info0["tip_available"]
         env.close()
-        assert rig.board.snapshot()["state"] == P.BoardState.SAFE  # close() left the robot safe
+        assert rig.board.snapshot()["state"] == protocol.BoardState.SAFE  # close() left the robot safe
     d_px = max(float(np.abs(a["shape"] - b["shape"]).max()) for a, b in zip(ref, got))
     d_mm = max(float(np.linalg.norm(a["tip"] - b["tip"])) for a, b in zip(ref, got)) * 1e3
     print(f"sim-in-the-loop env episode (41 observations): max shape difference {d_px:.4f} px, "
@@ -39,17 +40,19 @@ def test_env_episode_matches_mujoco_within_1px_1mm():
     assert d_px <= PX_TOL and d_mm <= MM_TOL
 
 
-class Scripted:
+class Scripted(BaseController):
     def __init__(self, actions):
+        super().__init__()
         self.actions, self.k = actions, 0
 
     def reset(self):
+        super().reset()
         self.k = 0
 
-    def predict(self, obs, deterministic=True):
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
         a = self.actions[self.k]
         self.k += 1
-        return a, None
+        return a, state
 
 
 def test_harness_episode_matches_mujoco():

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from continuum_bench.envs.camera import project
-from continuum_bench.selfmodel.encoder import ShapeEncoder
+from continuum_bench.envs.encoder import ShapeEncoder
 
 
 @pytest.fixture()

@@ -8,9 +8,9 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
-from continuum_bench.harness import metrics, report
+from continuum_bench.harness import figures, metrics, report
 from continuum_bench.harness.records import EpisodeRecord, Snapshot
-from continuum_bench.selfmodel import bezier
+from continuum_bench.envs import bezier
 
 T = 40
 DT = 0.05
@@ -160,7 +160,7 @@ def test_write_report_without_optional_sections(tmp_path, records):
 
 
 def test_error_samples_regulation_uses_settled_part(records):
-    s = report.error_samples(records)
+    s = figures.error_samples(records)
     assert list(s) == ["regulation", "tracking", "obstacle"]
     assert s["regulation"]["shape"].shape == (int(np.ceil(0.2 * T)), 2)
     assert s["tracking"]["shape"].shape == (T, 2) and s["tracking"]["tip"].shape == (T,)

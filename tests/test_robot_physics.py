@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import settle
-from continuum_bench.assets.generate import RobotParams, robot_xml, scene_xml, ASSET_DIR
+from continuum_bench.assets.generate import ASSET_DIR, RobotParams, SceneParams, robot_xml, scene_xml
 
 P = RobotParams()
 
@@ -30,6 +30,41 @@ def relative_bend_deg(tangents, seg):
 def test_committed_xml_matches_generator():
     assert (ASSET_DIR / "robot.xml").read_text() == robot_xml()
     assert (ASSET_DIR / "scene.xml").read_text() == scene_xml()
+
+
+def test_backend_reads_every_constant_from_the_model(physics_backend):
+    r = physics_backend.robot
+    for name in ("n_segments", "links_per_segment", "servo_range_deg", "servo_speed_deg_s",
+                 "servo_horn_radius_m", "max_cable_displacement_m", "cable_pretension_m", "disk_radius_m"):
+        assert getattr(r, name) == getattr(P, name), name
+    assert physics_backend.image_size_px == SceneParams().image_size_px
+
+
+def test_home_keyframe_is_the_reset_state(physics_backend):
+    physics_backend.reset(0)
+    key = physics_backend.model.key("home")
+    assert np.array_equal(physics_backend.data.qpos, key.qpos)
+    assert np.array_equal(physics_backend.data.ctrl, key.ctrl)  # bit-exact, as the backend sets it
+    assert np.array_equal(physics_backend.data.mocap_pos.ravel(), key.mpos)
+
+
+def test_mjcf_without_a_numeric_is_rejected_with_its_name(tmp_path):
+    from continuum_bench.envs.mujoco_backend import MujocoBackend, SimConfig
+
+    line = "    <numeric name='servo_speed_deg_s' data='350.0'/>\n"
+    assert line in robot_xml()
+    (tmp_path / "robot.xml").write_text(robot_xml().replace(line, ""))
+    (tmp_path / "scene.xml").write_text(scene_xml())
+    with pytest.raises(ValueError, match=r"servo_speed_deg_s.*continuum_bench\.assets\.generate"):
+        MujocoBackend(SimConfig(render=False, scene_path=str(tmp_path / "scene.xml")))
+
+
+@pytest.mark.parametrize("bad", [dict(links_per_segment=6), dict(disks_per_segment=3), dict(n_segments=0),
+                                 dict(disk_radius_m=5e-3), dict(cable_stiffness_n_m=-1.0),
+                                 dict(servo_speed_deg_s=float("nan")), dict(rod_poisson_ratio=0.5)])
+def test_invalid_robot_params_are_rejected_when_made(bad):
+    with pytest.raises(ValueError, match=next(iter(bad)).split("_")[0]):
+        RobotParams(**bad)
 
 
 @pytest.mark.parametrize("seg", [1, 2, 3])

@@ -5,24 +5,24 @@ import pytest
 import torch
 
 from continuum_bench.control.jacobians import damped_pinv, model_jacobian
-from continuum_bench.selfmodel import dataset as D
-from continuum_bench.selfmodel import node as N
+from continuum_bench import checkpoint
+from continuum_bench.selfmodel import dataset, node, ode, training
 
 
 @pytest.fixture(scope="module")
 def small_dataset():
-    return D.collect(D.CollectConfig(n_samples=240, seed=3, obs_mode="projected", episode_length=240), progress=False)
+    return dataset.collect(dataset.CollectConfig(n_samples=240, seed=3, obs_mode="projected", episode_length=240), progress=False)
 
 
 def test_collect_is_consecutive_and_in_range(small_dataset):
     ds = small_dataset
-    assert len(ds) == 240 and ds.meta["seed"] == 3 and ds.meta["schema_version"] == D.SCHEMA_VERSION
+    assert len(ds) == 240 and ds.meta["seed"] == 3 and ds.meta["schema_version"] == dataset.SCHEMA_VERSION
     same_ep = ds.episode[1:] == ds.episode[:-1]
     # x(t+) of a sample is x(t0) of the next one within an episode (rollouts rely on it)
     np.testing.assert_array_equal(ds.shape_t1[:-1][same_ep], ds.shape_t0[1:][same_ep])
     assert np.abs(ds.u).max() <= 1.0
     step = np.abs(np.diff(ds.u, axis=0))[same_ep].max()
-    assert step <= D.CollectConfig().max_step_u + 1e-6
+    assert step <= dataset.CollectConfig().max_step_u + 1e-6
     assert np.ptp(ds.u, axis=0).min() > 0.5  # the walk explores every input
 
 
@@ -30,7 +30,7 @@ def test_previous_command_is_the_one_held_before_each_sample(small_dataset):
     """u_prev (derived, not stored) is the command of the sample before, 0 where an episode starts."""
     u = np.arange(5 * 6, dtype=np.float32).reshape(5, 6)
     episode = np.array([0, 0, 0, 1, 1], dtype=np.int32)
-    prev = D.previous_commands(u, episode)
+    prev = dataset.previous_commands(u, episode)
     np.testing.assert_array_equal(prev, np.stack([np.zeros(6), u[0], u[1], np.zeros(6), u[3]]))
     ds = small_dataset
     np.testing.assert_array_equal(ds.u_prev[0], np.zeros(6))
@@ -40,8 +40,8 @@ def test_previous_command_is_the_one_held_before_each_sample(small_dataset):
 
 
 def test_save_load_roundtrip_and_schema_checks(small_dataset, tmp_path):
-    path = D.save(small_dataset, tmp_path / "d.npz")
-    back = D.load(path)
+    path = dataset.save(small_dataset, tmp_path / "d.npz")
+    back = dataset.load(path)
     np.testing.assert_array_equal(back.shape_t0, small_dataset.shape_t0)
     np.testing.assert_array_equal(back.u_prev, small_dataset.u_prev)
     assert back.meta == small_dataset.meta
@@ -52,28 +52,28 @@ def test_save_load_roundtrip_and_schema_checks(small_dataset, tmp_path):
     meta["schema_version"] = 999
     z["meta_json"] = np.array(json.dumps(meta))
     np.savez(tmp_path / "old.npz", **z)
-    with pytest.raises(D.DatasetError, match="collect"):
-        D.load(tmp_path / "old.npz")
+    with pytest.raises(dataset.DatasetError, match="collect"):
+        dataset.load(tmp_path / "old.npz")
     z["meta_json"] = np.array(json.dumps(small_dataset.meta))
     z["u"] = z["u"][:, :5]
     np.savez(tmp_path / "bad.npz", **z)
-    with pytest.raises(D.DatasetError, match="'u'"):
-        D.load(tmp_path / "bad.npz")
-    with pytest.raises(D.DatasetError, match="no such dataset"):
-        D.load(tmp_path / "missing.npz")
+    with pytest.raises(dataset.DatasetError, match="'u'"):
+        dataset.load(tmp_path / "bad.npz")
+    with pytest.raises(dataset.DatasetError, match="no such dataset"):
+        dataset.load(tmp_path / "missing.npz")
 
 
 @pytest.fixture(scope="module")
 def trained(small_dataset):
     # a 3-member ensemble of 64-unit nets (the default is 4 x 96) keeps the test short and still
     # exercises the ensemble axis
-    return N.train_selfmodels(small_dataset, N.NodeConfig(epochs=500, n_ensemble=3, hidden=64), progress=False)
+    return training.train_selfmodels(small_dataset, node.NodeConfig(epochs=500, n_ensemble=3, hidden=64), progress=False)
 
 
 def _random_model(n_x, seed=0, **kw):
     """An untrained model with a realistic normalization (so the tanh units are not saturated)."""
     torch.manual_seed(seed)
-    m = N.NodeModel(n_x, N.NodeConfig(**kw)).eval()
+    m = node.NodeModel(n_x, node.NodeConfig(**kw)).eval()
     rng = np.random.default_rng(seed)
     x = rng.normal(120.0, 20.0, (50, n_x))
     m.set_normalization(x, rng.normal(0.0, 3.0, (50, n_x)))
@@ -98,7 +98,7 @@ def test_handwritten_rk4_matches_torchdiffeq(steps):
     torch.testing.assert_close(ja, jb, rtol=0, atol=1e-6 * float(jb.abs().max()))
     # a fourth-order scheme takes dy/dτ = y one step h to exactly (1 + h + h²/2 + h³/6 + h⁴/24) y
     h = 1.0 / steps
-    y1 = N.rk4(lambda t, y: y, torch.ones(1, dtype=torch.float64), steps)
+    y1 = ode.rk4(lambda t, y: y, torch.ones(1, dtype=torch.float64), steps)
     assert float(y1) == pytest.approx((1 + h + h**2 / 2 + h**3 / 6 + h**4 / 24) ** steps, rel=1e-12)
 
 
@@ -121,7 +121,7 @@ def test_ensemble_shapes_and_mean():
     # and the Jacobian of the mean is the mean of the members' Jacobians
     jacs = []
     for e in range(5):
-        single = N.NodeModel(3, N.NodeConfig(n_ensemble=1, hidden=16, prev_u_input=False))
+        single = node.NodeModel(3, node.NodeConfig(n_ensemble=1, hidden=16, prev_u_input=False))
         single.load_state_dict({k: (v[e : e + 1] if k.startswith(("field.weights", "field.biases")) else v)
                                 for k, v in m.state_dict().items()})
         with torch.no_grad():
@@ -165,12 +165,12 @@ def test_previous_command_input():
 
 def test_training_fits_the_one_period_response(trained, small_dataset):
     models, rep = trained
-    tr, _ = N.split_indices(small_dataset.episode, N.NodeConfig().val_fraction)
+    tr, _ = dataset.split_indices(small_dataset.episode, node.NodeConfig().val_fraction)
     for which, model in (("shape", models.shape), ("tip", models.tip)):
-        fit = N.one_step_errors(model, small_dataset, which, tr).mean()
+        fit = training.one_step_errors(model, small_dataset, which, tr).mean()
         x0 = small_dataset.shape_t0 if which == "shape" else small_dataset.tip_t0
         x1 = small_dataset.shape_t1 if which == "shape" else small_dataset.tip_t1
-        still = N._point_errors((x1 - x0)[tr].astype(np.float64), which).mean()
+        still = training._point_errors((x1 - x0)[tr].astype(np.float64), which).mean()
         assert fit < 0.5 * still, (which, fit, still)  # it learned the motion, not "stay put"
     for which in ("shape", "tip"):  # the report carries held-out numbers for the CLI
         assert rep[which]["rollout_windows"] > 0
@@ -178,9 +178,9 @@ def test_training_fits_the_one_period_response(trained, small_dataset):
 
 def test_checkpoint_roundtrip_uses_weights_only(trained, tmp_path):
     models, _ = trained
-    path = N.save_selfmodels(models, tmp_path / "sm.pt")
+    path = node.save_selfmodels(models, tmp_path / "sm.pt")
     assert path.with_suffix(".json").exists()
-    back = N.load_selfmodels(path)
+    back = node.load_selfmodels(path)
     x = torch.randn(4, 24) * 10 + 120
     u = torch.rand(4, 6) * 2 - 1
     up = torch.rand(4, 6) * 2 - 1
@@ -193,16 +193,16 @@ def test_checkpoint_roundtrip_uses_weights_only(trained, tmp_path):
     assert back.meta["node_config"]["n_ensemble"] == 3
     blob = torch.load(path, weights_only=True)
     for old_version in (1, 7):  # version 1 is the single-MLP format
-        old = dict(blob, meta_json=blob["meta_json"].replace(f'"schema_version": {N.CHECKPOINT_VERSION}',
+        old = dict(blob, meta_json=blob["meta_json"].replace(f'"schema_version": {node.CHECKPOINT_VERSION}',
                                                              f'"schema_version": {old_version}'))
         torch.save(old, tmp_path / "old.pt")
-        with pytest.raises(N.CheckpointError, match="Train again"):
-            N.load_selfmodels(tmp_path / "old.pt")
+        with pytest.raises(checkpoint.CheckpointError, match="Train again"):
+            node.load_selfmodels(tmp_path / "old.pt")
     # weights that do not fit the config are refused, not half-loaded
     bad = dict(blob, meta_json=blob["meta_json"].replace('"n_ensemble": 3', '"n_ensemble": 2'))
     torch.save(bad, tmp_path / "bad.pt")
-    with pytest.raises(N.CheckpointError, match="does not match"):
-        N.load_selfmodels(tmp_path / "bad.pt")
+    with pytest.raises(checkpoint.CheckpointError, match="does not match"):
+        node.load_selfmodels(tmp_path / "bad.pt")
 
 
 @pytest.mark.parametrize("which", ["shape", "tip"])

@@ -24,8 +24,8 @@ from typing import Protocol
 
 import numpy as np
 
-from continuum_bench.envs.backend import N_INPUTS, VIEWS
-from continuum_bench.envs.hardware import protocol as P
+from continuum_bench.contracts import N_INPUTS, VIEWS
+from continuum_bench.envs.hardware import protocol
 from continuum_bench.envs.hardware.calibration import Calibration, load
 from continuum_bench.envs.hardware.cameras import CameraConfig, CameraSet, open_opencv_camera, threshold_lut
 from continuum_bench.envs.hardware.link import LinkConfig, LinkError, SerialLink
@@ -112,7 +112,7 @@ class HardwareBackend:
         self.link: SerialLink | None = None
         self.cameras: CameraSet | None = None
         self.tip_tracker: TipTracker = tip_tracker if tip_tracker is not None else make_tracker(cal.tip_tracker)
-        self.limiter = P.CommandLimiter(cal.min_deg, cal.max_deg, cal.max_step_deg_per_period, cal.safe_pose_deg)
+        self.limiter = protocol.CommandLimiter(cal.min_deg, cal.max_deg, cal.max_step_deg_per_period, cal.safe_pose_deg)
         self.stats = {"applies": 0, "host_clamped": 0}
         self._fresh_after = -np.inf
         self.seed: int | None = None
@@ -143,7 +143,7 @@ class HardwareBackend:
         return cls(load(path), **kwargs)
 
     def _board_cdeg(self, deg_inputs) -> np.ndarray:
-        return P.deg_to_cdeg(self.calibration.to_board_order(np.asarray(deg_inputs, dtype=np.float64)))
+        return protocol.deg_to_cdeg(self.calibration.to_board_order(np.asarray(deg_inputs, dtype=np.float64)))
 
     def _check_open(self) -> None:
         if self._closed:
@@ -162,7 +162,7 @@ class HardwareBackend:
         self._check_open()
         self.seed = seed
         try:
-            if self.link.board_state != P.BoardState.ACTIVE:
+            if self.link.board_state != protocol.BoardState.ACTIVE:
                 self.link.safe()  # clears a watchdog latch; the board now holds the safe pose
                 self.limiter.reset(self.calibration.safe_pose_deg)
         except LinkError:
@@ -195,6 +195,10 @@ class HardwareBackend:
     def capture(self) -> dict[str, np.ndarray]:
         self._check_open()
         return self.cameras.capture(self._fresh_after)
+
+    def render_clean(self) -> dict[str, np.ndarray]:
+        """Images for display: a real camera has no noise-free view, so the latest capture."""
+        return self.capture()
 
     def tip_position_m(self) -> np.ndarray | None:
         self._check_open()

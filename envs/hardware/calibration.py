@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from continuum_bench.envs.backend import N_INPUTS, VIEWS
+from continuum_bench.contracts import N_INPUTS, VIEWS
 
 SCHEMA = "continuum_bench.hardware_calibration"
 SCHEMA_VERSION = 1

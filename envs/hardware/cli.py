@@ -113,7 +113,7 @@ def run_check(calibration: str | None, port: str | None, fake: bool, out_dir: Pa
     import cv2
 
     from continuum_bench.envs.drawing import draw_views
-    from continuum_bench.selfmodel.encoder import ShapeEncoder
+    from continuum_bench.envs.encoder import ShapeEncoder
 
     if not 0 < jog_u <= 0.3:
         raise ValueError(f"--jog-u must be in (0, 0.3], got {jog_u}")

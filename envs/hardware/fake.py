@@ -21,23 +21,23 @@ from collections.abc import Callable
 
 import numpy as np
 
-from continuum_bench.envs.hardware import protocol as P
+from continuum_bench.envs.hardware import protocol
 
 
 class BoardCore:
     """Python mirror of protocol_core.c (same states, counters and replies)."""
 
     def __init__(self, now_ms: int = 0):
-        self.parser = P.FrameParser(now_ms)
+        self.parser = protocol.FrameParser(now_ms)
         self.handshake_ok = False
-        self.min_cdeg = np.full(P.N_SERVOS, 9000, np.int64)
-        self.max_cdeg = np.full(P.N_SERVOS, 9000, np.int64)
-        self.safe_cdeg = np.full(P.N_SERVOS, 9000, np.int64)
+        self.min_cdeg = np.full(protocol.N_SERVOS, 9000, np.int64)
+        self.max_cdeg = np.full(protocol.N_SERVOS, 9000, np.int64)
+        self.safe_cdeg = np.full(protocol.N_SERVOS, 9000, np.int64)
         self.max_step_cdeg = 0
-        self.state = P.BoardState.UNCONFIGURED
+        self.state = protocol.BoardState.UNCONFIGURED
         self.tripped = False
         self.outputs_enabled = False
-        self.out_cdeg = np.full(P.N_SERVOS, 9000, np.int64)
+        self.out_cdeg = np.full(protocol.N_SERVOS, 9000, np.int64)
         self.outputs_version = 0
         self.last_valid_ms = now_ms
         self.rx_ok = 0
@@ -56,16 +56,16 @@ class BoardCore:
         return self.parser.noise_bytes
 
     def _reply(self, seq: int, t: int, payload: bytes) -> None:
-        frame = P.encode_frame(seq, t, payload)
+        frame = protocol.encode_frame(seq, t, payload)
         if len(self.tx) + len(frame) <= 128:
             self.tx += frame
 
-    def _nack(self, seq: int, reason: P.Nack) -> None:
+    def _nack(self, seq: int, reason: protocol.Nack) -> None:
         self._nacked += 1
-        self._reply(seq, P.Msg.NACK, bytes([reason, self.state]))
+        self._reply(seq, protocol.Msg.NACK, bytes([reason, self.state]))
 
     def _ack(self, seq: int, t: int, flags: int) -> None:
-        self._reply(seq, P.Msg.ACK, bytes([t, flags, self.state]))
+        self._reply(seq, protocol.Msg.ACK, bytes([t, flags, self.state]))
 
     def _outputs_changed(self) -> None:
         self.outputs_version += 1
@@ -75,77 +75,77 @@ class BoardCore:
     def _go_safe(self) -> None:
         self.out_cdeg = self.safe_cdeg.copy()
         self.outputs_enabled = True
-        self.state = P.BoardState.SAFE
+        self.state = protocol.BoardState.SAFE
         self._outputs_changed()
 
-    def _handle(self, f: P.Frame) -> None:
+    def _handle(self, f: protocol.Frame) -> None:
         n, seq, t, p = len(f.payload), f.seq, f.type, f.payload
-        if t == P.Msg.HELLO:
+        if t == protocol.Msg.HELLO:
             if n != 2:
-                return self._nack(seq, P.Nack.BAD_LENGTH)
-            self.handshake_ok = p[0] == P.VERSION_MAJOR
+                return self._nack(seq, protocol.Nack.BAD_LENGTH)
+            self.handshake_ok = p[0] == protocol.VERSION_MAJOR
             self.rx_ok += 1
-            self._reply(seq, P.Msg.HELLO_REPLY, struct.pack("<BBBH", P.VERSION_MAJOR, P.VERSION_MINOR, P.N_SERVOS, P.WATCHDOG_MS))
-        elif t == P.Msg.CONFIG:
-            if n != P.CONFIG_LEN:
-                return self._nack(seq, P.Nack.BAD_LENGTH)
+            self._reply(seq, protocol.Msg.HELLO_REPLY, struct.pack("<BBBH", protocol.VERSION_MAJOR, protocol.VERSION_MINOR, protocol.N_SERVOS, protocol.WATCHDOG_MS))
+        elif t == protocol.Msg.CONFIG:
+            if n != protocol.CONFIG_LEN:
+                return self._nack(seq, protocol.Nack.BAD_LENGTH)
             if not self.handshake_ok:
-                return self._nack(seq, P.Nack.VERSION)
-            vals = struct.unpack(f"<{3 * P.N_SERVOS}H", p[: 6 * P.N_SERVOS])
+                return self._nack(seq, protocol.Nack.VERSION)
+            vals = struct.unpack(f"<{3 * protocol.N_SERVOS}H", p[: 6 * protocol.N_SERVOS])
             lo, hi, safe = (np.array(vals[i::3], np.int64) for i in range(3))
-            if not ((lo <= safe) & (safe <= hi) & (hi <= P.ABS_MAX_CDEG)).all():
-                return self._nack(seq, P.Nack.BAD_VALUE)
-            step = struct.unpack("<H", p[6 * P.N_SERVOS :])[0]
-            if step == 0 or step > P.ABS_MAX_CDEG:
-                return self._nack(seq, P.Nack.BAD_VALUE)
+            if not ((lo <= safe) & (safe <= hi) & (hi <= protocol.ABS_MAX_CDEG)).all():
+                return self._nack(seq, protocol.Nack.BAD_VALUE)
+            step = struct.unpack("<H", p[6 * protocol.N_SERVOS :])[0]
+            if step == 0 or step > protocol.ABS_MAX_CDEG:
+                return self._nack(seq, protocol.Nack.BAD_VALUE)
             self.min_cdeg, self.max_cdeg, self.safe_cdeg, self.max_step_cdeg = lo, hi, safe, step
             self.tripped = False
             self._go_safe()
             self.rx_ok += 1
             self._ack(seq, t, 0)
-        elif t == P.Msg.SET_TARGETS:
-            if n != P.TARGETS_LEN:
-                return self._nack(seq, P.Nack.BAD_LENGTH)
-            if self.state == P.BoardState.UNCONFIGURED:
-                return self._nack(seq, P.Nack.NOT_CONFIGURED)
+        elif t == protocol.Msg.SET_TARGETS:
+            if n != protocol.TARGETS_LEN:
+                return self._nack(seq, protocol.Nack.BAD_LENGTH)
+            if self.state == protocol.BoardState.UNCONFIGURED:
+                return self._nack(seq, protocol.Nack.NOT_CONFIGURED)
             if self.tripped:
-                return self._nack(seq, P.Nack.TRIPPED)
-            target = P.parse_targets(p)
+                return self._nack(seq, protocol.Nack.TRIPPED)
+            target = protocol.parse_targets(p)
             flags = 0
             clipped = np.clip(target, self.min_cdeg, self.max_cdeg)
             if (clipped != target).any():
-                flags |= P.FLAG_RANGE_CLAMPED
+                flags |= protocol.FLAG_RANGE_CLAMPED
             stepped = self.out_cdeg + np.clip(clipped - self.out_cdeg, -self.max_step_cdeg, self.max_step_cdeg)
             if (stepped != clipped).any():
-                flags |= P.FLAG_STEP_LIMITED
+                flags |= protocol.FLAG_STEP_LIMITED
             self.out_cdeg = stepped
-            self.state = P.BoardState.ACTIVE
+            self.state = protocol.BoardState.ACTIVE
             self.outputs_enabled = True
             self.actuations += 1
             self.rx_ok += 1
             self._outputs_changed()
             self._ack(seq, t, flags)
-        elif t == P.Msg.HEARTBEAT:
+        elif t == protocol.Msg.HEARTBEAT:
             if n != 0:
-                return self._nack(seq, P.Nack.BAD_LENGTH)
+                return self._nack(seq, protocol.Nack.BAD_LENGTH)
             self.rx_ok += 1
             self._ack(seq, t, 0)
-        elif t == P.Msg.SAFE:
+        elif t == protocol.Msg.SAFE:
             if n != 0:
-                return self._nack(seq, P.Nack.BAD_LENGTH)
-            if self.state != P.BoardState.UNCONFIGURED:
+                return self._nack(seq, protocol.Nack.BAD_LENGTH)
+            if self.state != protocol.BoardState.UNCONFIGURED:
                 self._go_safe()
             self.tripped = False
             self.rx_ok += 1
             self._ack(seq, t, 0)
-        elif t == P.Msg.GET_STATUS:
+        elif t == protocol.Msg.GET_STATUS:
             if n != 0:
-                return self._nack(seq, P.Nack.BAD_LENGTH)
+                return self._nack(seq, protocol.Nack.BAD_LENGTH)
             self.rx_ok += 1
-            self._reply(seq, P.Msg.STATUS, struct.pack("<BIIIIH", self.state, self.rx_ok, self.rx_rejected,
+            self._reply(seq, protocol.Msg.STATUS, struct.pack("<BIIIIH", self.state, self.rx_ok, self.rx_rejected,
                                                        self.noise_bytes, self.actuations, self.watchdog_trips))
         else:
-            return self._nack(seq, P.Nack.UNKNOWN_TYPE)
+            return self._nack(seq, protocol.Nack.UNKNOWN_TYPE)
         self.last_valid_ms = self.parser.last_byte_ms
 
     def feed(self, data: bytes, now_ms: int) -> None:
@@ -156,7 +156,7 @@ class BoardCore:
 
     def tick(self, now_ms: int) -> None:
         self.parser.tick(now_ms)
-        if self.state == P.BoardState.ACTIVE and ((now_ms - self.last_valid_ms) & 0xFFFFFFFF) >= P.WATCHDOG_MS:
+        if self.state == protocol.BoardState.ACTIVE and ((now_ms - self.last_valid_ms) & 0xFFFFFFFF) >= protocol.WATCHDOG_MS:
             self._go_safe()
             self.tripped = True
             self.watchdog_trips += 1
@@ -184,7 +184,7 @@ class FakeBoard:
         self.port = os.ttyname(self._slave)
         self.core = BoardCore(_now_ms())
         self._lock = threading.Lock()
-        self.events: list[tuple[float, P.BoardState, np.ndarray]] = []
+        self.events: list[tuple[float, protocol.BoardState, np.ndarray]] = []
         self._user_cb = on_outputs
         self.core.on_outputs = self._record
         self.rx_log = bytearray()
@@ -205,10 +205,10 @@ class FakeBoard:
                 # wake exactly at the next deadline (watchdog or inter-byte timeout), at most 10 ms
                 wait_ms = 10.0
                 now = _now_ms()
-                if core.state == P.BoardState.ACTIVE:
-                    wait_ms = min(wait_ms, P.WATCHDOG_MS - ((now - core.last_valid_ms) & 0xFFFFFFFF))
+                if core.state == protocol.BoardState.ACTIVE:
+                    wait_ms = min(wait_ms, protocol.WATCHDOG_MS - ((now - core.last_valid_ms) & 0xFFFFFFFF))
                 if core.parser.state != core.parser.HUNT:
-                    wait_ms = min(wait_ms, P.INTERBYTE_TIMEOUT_MS + 1 - ((now - core.parser.last_byte_ms) & 0xFFFFFFFF))
+                    wait_ms = min(wait_ms, protocol.INTERBYTE_TIMEOUT_MS + 1 - ((now - core.parser.last_byte_ms) & 0xFFFFFFFF))
             if self._vanished:  # no link any more, but the board is powered: keep its watchdog running
                 time.sleep(max(wait_ms, 0.5) / 1000.0)
                 with self._lock:

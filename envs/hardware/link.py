@@ -12,7 +12,7 @@ import threading
 import time
 from dataclasses import dataclass
 
-from continuum_bench.envs.hardware import protocol as P
+from continuum_bench.envs.hardware import protocol
 
 
 class LinkError(RuntimeError):
@@ -65,13 +65,13 @@ class SerialLink:
         self._ser = None
         self._lock = threading.Lock()
         self._seq = 0
-        self._parser = P.FrameParser(self._now_ms())
+        self._parser = protocol.FrameParser(self._now_ms())
         self._last_tx = 0.0
         self._fault: LinkError | None = None
         self._hb_stop = threading.Event()
         self._hb_thread: threading.Thread | None = None
-        self.board_state: P.BoardState | None = None
-        self.hello: P.HelloReply | None = None
+        self.board_state: protocol.BoardState | None = None
+        self.hello: protocol.HelloReply | None = None
         self.stats = {"requests": 0, "retries": 0, "heartbeats": 0, "board_clamped": 0, "nacks": 0}
 
     @staticmethod
@@ -79,7 +79,7 @@ class SerialLink:
         return int(time.monotonic() * 1000.0) & 0xFFFFFFFF
 
     # -- lifecycle ---------------------------------------------------------------------------
-    def open(self) -> P.HelloReply:
+    def open(self) -> protocol.HelloReply:
         c = self.config
         try:
             self._ser = self._serial.Serial(c.port, c.baud_rate, timeout=0.005, write_timeout=c.write_timeout_s)
@@ -90,7 +90,7 @@ class SerialLink:
         last_exc: Exception | None = None
         while time.monotonic() < deadline:
             try:
-                frame = self.request(P.Msg.HELLO, P.hello_payload(), expect=P.Msg.HELLO_REPLY, retries=0)
+                frame = self.request(protocol.Msg.HELLO, protocol.hello_payload(), expect=protocol.Msg.HELLO_REPLY, retries=0)
                 break
             except LinkTimeoutError as exc:
                 last_exc = exc
@@ -98,14 +98,14 @@ class SerialLink:
             self.close_port()
             raise LinkTimeoutError(f"no HELLO reply from {c.port!r} within {c.handshake_timeout_s} s ({last_exc}); "
                                    "is the continuum_servo sketch flashed (docs/hardware.md, 'Flashing')?")
-        hello = P.parse_hello_reply(frame.payload)
-        if hello.major != P.VERSION_MAJOR:
+        hello = protocol.parse_hello_reply(frame.payload)
+        if hello.major != protocol.VERSION_MAJOR:
             self.close_port()
-            raise P.ProtocolError(f"board speaks protocol {hello.major}.{hello.minor}, host speaks "
-                                  f"{P.VERSION_MAJOR}.{P.VERSION_MINOR}; flash the sketch from this version")
-        if hello.n_servos != P.N_SERVOS:
+            raise protocol.ProtocolError(f"board speaks protocol {hello.major}.{hello.minor}, host speaks "
+                                  f"{protocol.VERSION_MAJOR}.{protocol.VERSION_MINOR}; flash the sketch from this version")
+        if hello.n_servos != protocol.N_SERVOS:
             self.close_port()
-            raise P.ProtocolError(f"board drives {hello.n_servos} servos, the robot needs {P.N_SERVOS}")
+            raise protocol.ProtocolError(f"board drives {hello.n_servos} servos, the robot needs {protocol.N_SERVOS}")
         self.hello = hello
         if c.heartbeat_period_s > 0:
             self._hb_thread = threading.Thread(target=self._heartbeat, name="servo-heartbeat", daemon=True)
@@ -137,7 +137,7 @@ class SerialLink:
         safe_sent = False
         try:
             if self._ser is not None:
-                self._ser.write(P.encode_frame(self._next_seq(), P.Msg.SAFE))
+                self._ser.write(protocol.encode_frame(self._next_seq(), protocol.Msg.SAFE))
                 self._ser.flush()
                 safe_sent = True
         except Exception:  # noqa: BLE001 - the port is already broken
@@ -151,13 +151,13 @@ class SerialLink:
         err = LinkLostError(
             f"the serial link to the servo board on {self.config.port!r} was lost ({exc}). "
             + ("A safe-pose frame was written. " if safe_sent else "The safe-pose frame could not be sent. ")
-            + f"The board moves the servos to its safe pose by itself within {P.SAFE_BOUND_MS} ms of the last "
+            + f"The board moves the servos to its safe pose by itself within {protocol.SAFE_BOUND_MS} ms of the last "
             "valid frame. Reconnect the board and create a new backend."
         )
         self._fault = err
         return err
 
-    def request(self, msg: int, payload: bytes = b"", expect: int = P.Msg.ACK, retries: int | None = None) -> P.Frame:
+    def request(self, msg: int, payload: bytes = b"", expect: int = protocol.Msg.ACK, retries: int | None = None) -> protocol.Frame:
         """Send one request and return the matching reply (same seq); bounded in time."""
         if self._fault is not None:
             raise self._fault
@@ -167,12 +167,12 @@ class SerialLink:
         with self._lock:
             return self._request_locked(msg, payload, expect, retries)
 
-    def _request_locked(self, msg: int, payload: bytes, expect: int, retries: int) -> P.Frame:
+    def _request_locked(self, msg: int, payload: bytes, expect: int, retries: int) -> protocol.Frame:
         ser = self._ser
         if ser is None:
             raise self._fault or LinkError("the servo link is closed")
         seq = self._next_seq()
-        frame = P.encode_frame(seq, msg, payload)
+        frame = protocol.encode_frame(seq, msg, payload)
         self.stats["requests"] += 1
         for attempt in range(retries + 1):
             if attempt:
@@ -185,25 +185,25 @@ class SerialLink:
                 raise self._lost(exc) from exc
             if reply is None:
                 continue
-            if reply.type == P.Msg.NACK:
-                reason, state = P.parse_nack(reply.payload)
+            if reply.type == protocol.Msg.NACK:
+                reason, state = protocol.parse_nack(reply.payload)
                 self.board_state = state
                 self.stats["nacks"] += 1
-                text = P.NACK_TEXT.get(reason, f"reason {reason}")
-                cls = WatchdogTrippedError if reason == P.Nack.TRIPPED else BoardRejectedError
-                raise cls(f"the board rejected {P.Msg(msg).name}: {text}", reason)
+                text = protocol.NACK_TEXT.get(reason, f"reason {reason}")
+                cls = WatchdogTrippedError if reason == protocol.Nack.TRIPPED else BoardRejectedError
+                raise cls(f"the board rejected {protocol.Msg(msg).name}: {text}", reason)
             if reply.type != expect:
-                raise P.ProtocolError(f"expected {P.Msg(expect).name} for {P.Msg(msg).name}, got type 0x{reply.type:02x}")
-            if reply.type == P.Msg.ACK:
-                ack = P.parse_ack(reply.payload)
+                raise protocol.ProtocolError(f"expected {protocol.Msg(expect).name} for {protocol.Msg(msg).name}, got type 0x{reply.type:02x}")
+            if reply.type == protocol.Msg.ACK:
+                ack = protocol.parse_ack(reply.payload)
                 self.board_state = ack.state
                 if ack.clamped:
                     self.stats["board_clamped"] += 1
             return reply
-        raise LinkTimeoutError(f"no reply to {P.Msg(msg).name} from the board on {self.config.port!r} after "
+        raise LinkTimeoutError(f"no reply to {protocol.Msg(msg).name} from the board on {self.config.port!r} after "
                                f"{retries + 1} tries of {self.config.reply_timeout_s * 1000:.0f} ms")
 
-    def _read_reply(self, ser, seq: int, deadline: float) -> P.Frame | None:
+    def _read_reply(self, ser, seq: int, deadline: float) -> protocol.Frame | None:
         while True:
             data = ser.read(max(1, ser.in_waiting))
             if data:
@@ -215,17 +215,17 @@ class SerialLink:
 
     # -- messages ----------------------------------------------------------------------------
     def configure(self, min_cdeg, max_cdeg, safe_cdeg, max_step_cdeg: int) -> None:
-        self.request(P.Msg.CONFIG, P.config_payload(min_cdeg, max_cdeg, safe_cdeg, max_step_cdeg))
+        self.request(protocol.Msg.CONFIG, protocol.config_payload(min_cdeg, max_cdeg, safe_cdeg, max_step_cdeg))
 
-    def set_targets(self, targets_cdeg) -> P.Ack:
-        reply = self.request(P.Msg.SET_TARGETS, P.targets_payload(targets_cdeg))
-        return P.parse_ack(reply.payload)
+    def set_targets(self, targets_cdeg) -> protocol.Ack:
+        reply = self.request(protocol.Msg.SET_TARGETS, protocol.targets_payload(targets_cdeg))
+        return protocol.parse_ack(reply.payload)
 
-    def safe(self) -> P.Ack:
-        return P.parse_ack(self.request(P.Msg.SAFE).payload)
+    def safe(self) -> protocol.Ack:
+        return protocol.parse_ack(self.request(protocol.Msg.SAFE).payload)
 
-    def status(self) -> P.BoardStatus:
-        return P.parse_status(self.request(P.Msg.GET_STATUS, expect=P.Msg.STATUS).payload)
+    def status(self) -> protocol.BoardStatus:
+        return protocol.parse_status(self.request(protocol.Msg.GET_STATUS, expect=protocol.Msg.STATUS).payload)
 
     def _heartbeat(self) -> None:
         period = self.config.heartbeat_period_s
@@ -239,7 +239,7 @@ class SerialLink:
             try:
                 if self._ser is None or time.monotonic() - self._last_tx < period:
                     continue
-                self._request_locked(P.Msg.HEARTBEAT, b"", P.Msg.ACK, 0)
+                self._request_locked(protocol.Msg.HEARTBEAT, b"", protocol.Msg.ACK, 0)
                 self.stats["heartbeats"] += 1
             except LinkLostError:
                 return  # recorded in self._fault; the next request raises it

@@ -23,8 +23,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from continuum_bench.envs.backend import VIEWS
-from continuum_bench.envs.hardware import protocol as P
+from continuum_bench.contracts import VIEWS
+from continuum_bench.envs.hardware import protocol
 from continuum_bench.envs.hardware.backend import HardwareBackend, HardwareConfig
 from continuum_bench.envs.hardware.calibration import Calibration, CameraCalibration, template
 from continuum_bench.envs.hardware.cameras import CameraConfig
@@ -158,5 +158,5 @@ class SimRig:
         self.close()
 
 
-def board_state(rig: SimRig) -> P.BoardState:
+def board_state(rig: SimRig) -> protocol.BoardState:
     return rig.board.snapshot()["state"]

@@ -18,10 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-N_SEGMENTS = 3
-N_VIEWS = 2
-POINTS_PER_VIEW = 2 * N_SEGMENTS  # p1..p6, p0 is fixed and dropped
-SHAPE_DIM = 2 * POINTS_PER_VIEW * N_VIEWS  # 24
+from continuum_bench.contracts import N_SEGMENTS, N_VIEWS, POINTS_PER_VIEW, SHAPE_DIM  # noqa: F401  (re-exported)
 
 
 def evaluate(control_points: np.ndarray, samples_per_segment: int = 20) -> np.ndarray:

@@ -1,19 +1,28 @@
 """Image -> Bézier control points, one view at a time (the paper's "Shape Encoding", DESIGN.md §4).
 
-Pipeline per view:
-1. Binarize. The paper thresholds a grayscale image; we threshold the HSV value (max of R, G, B)
-   instead, so that the red obstacle (dark in plain grayscale) is never taken for the dark robot,
-   and exclude strongly red pixels explicitly.
-2. Keep the largest connected component (the robot), close it morphologically.
+Pipeline per view (pixels (u, v), u right, v down):
+1. Binarize: robot pixels have max(R, G, B) < `value_threshold` and are not red; obstacle pixels
+   have R − max(G, B) > `red_excess_threshold`. (The paper thresholds grayscale, in which the red
+   obstacle is dark too.)
+2. Keep the largest 8-connected dark component (the robot); close it morphologically
+   (`closing_kernel_px`).
 3. Thin it to a one-pixel skeleton (scikit-image's skeletonize).
 4. Order the skeleton from the base: start at the skeleton pixel nearest the fixed base point p0,
    follow the geodesically farthest path (this drops the short spurs thinning leaves at disks).
-5. Smooth the ordered pixel path slightly (sub-pixel centre line), prepend p0, and fit the
-   three-segment quadratic Bézier curve with `bezier.fit`.
+5. Centre line: every skeleton pixel moves to the silhouette's centroid in a
+   (2r+1)² window (r = `centroid_window_radius_px`), the path is Gaussian-smoothed
+   (`smoothing_sigma_px`), and its last `tip_trim_px` points are replaced by the cap centre,
+   reconstructed along the tangent over `tip_tangent_points` points.
+6. Prepend p0 and fit the three-segment quadratic Bézier curve with `bezier.fit` (equal arc-length
+   split, closed-form least squares of p1, p3, p5).
+Readings and departures from the paper's pipeline: docs/decisions.md §15.
 
-The encoder never raises on bad images; it returns an `Encoding` whose `ok` is False with a
-`reason` (no robot, robot split into pieces, too short a skeleton). Obstacle detection (red blob
-centre and radius) is part of the same pass.
+The encoder never raises on bad images. It returns an `Encoding` whose `ok` is False with a
+`reason`: no robot pixels, a largest blob under `min_robot_pixels`, a silhouette split into pieces
+(a second blob over `split_fraction` of the largest), a skeleton under two pixels or shorter than
+`min_skeleton_length_px`. The obstacle (largest red blob of at least `min_obstacle_pixels`: centre
+and equal-area radius, px) is detected in the same pass; `occluded` says its pixels touch the
+robot's silhouette.
 """
 
 from __future__ import annotations
@@ -25,7 +34,7 @@ import cv2
 import numpy as np
 from skimage.morphology import skeletonize
 
-from continuum_bench.selfmodel import bezier
+from continuum_bench.envs import bezier
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -43,7 +52,7 @@ class EncoderConfig:
     # The last skeleton points are replaced by the reconstructed cap centre (see _centre_line).
     # Few, and a short tangent: a tip that curls in the image (a tip segment foreshortened along
     # the camera axis) turns within the last 4-8 skeleton points, and a longer trim or tangent
-    # cuts that hook off and extends in the pre-hook direction (issue 2: 3-8 px tip errors).
+    # cuts that hook off and extends in the pre-hook direction (docs/decisions.md §15).
     tip_trim_px: int = 2
     tip_tangent_points: int = 3  # tangent at the tip: from this many points back to the last kept one
     min_obstacle_pixels: int = 4
@@ -70,7 +79,9 @@ class Encoding:
     n_robot_pixels: int = 0
 
     def diagnostics(self) -> dict:
-        """JSON-friendly summary for env info."""
+        """JSON-friendly summary for env info: ok, reason, occluded, n_robot_pixels,
+        skeleton_length_px (0.0 without a skeleton), obstacle_px ([u, v] or None) and
+        obstacle_radius_px (px or None)."""
         return {
             "ok": self.ok,
             "reason": self.reason,

@@ -1,0 +1,125 @@
+"""The evaluation cache: exploration data and trained contenders, per seed, trained when missing.
+
+Files under `cache_dir` (default results/cache):
+    dataset_v{schema}_n{samples}_seed{seed}.npz   exploration data (selfmodel/dataset.py)
+    selfmodel_n{samples}_seed{seed}.pt (+ .json)   shape and tip self-models
+    dvik_n{samples}_seed{seed}.pt (+ .json)        DVIK
+    rl_{algo}_seed{seed}/                          SB3 model.zip + model.json
+A cached file that cannot be used (`CheckpointError`, `DatasetError`: older schema, corrupt) is
+replaced by a fresh one; a checkpoint the user named (`checkpoints`) is never replaced: its
+errors are raised.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Protocol
+
+from continuum_bench.checkpoint import CheckpointError
+
+
+class CacheSettings(Protocol):
+    """What the cache needs to know (EvalConfig has these fields)."""
+
+    cache_dir: str
+    n_samples: int
+    seed: int
+    node_epochs: int | None
+    checkpoints: dict
+
+
+def dataset_path(cfg: CacheSettings) -> Path:
+    """Cache file of the exploration data; the schema version is in the name, so switching code
+    versions does not re-collect over the other version's file."""
+    from continuum_bench.selfmodel.dataset import SCHEMA_VERSION
+
+    return Path(cfg.cache_dir) / f"dataset_v{SCHEMA_VERSION}_n{cfg.n_samples}_seed{cfg.seed}.npz"
+
+
+def ensure_dataset(cfg: CacheSettings, log=print):
+    """The cached exploration dataset for this seed, or a freshly collected (and cached) one."""
+    from continuum_bench.selfmodel import dataset
+
+    path = dataset_path(cfg)
+    if path.exists():
+        try:
+            ds = dataset.load(path)
+            log(f"dataset: loaded {path} ({len(ds)} samples)")
+            return ds
+        except dataset.DatasetError as exc:
+            log(f"dataset: {exc}; collecting again")
+    ds = dataset.collect(dataset.CollectConfig(n_samples=cfg.n_samples, seed=cfg.seed))
+    dataset.save(ds, path)
+    log(f"dataset: collected {len(ds)} samples -> {path}")
+    return ds
+
+
+def ensure_selfmodels(cfg: CacheSettings, log=print):
+    """Load the cached checkpoint for this seed, or train one (on the cached or a new dataset) and cache it."""
+    from continuum_bench.selfmodel import node, training
+
+    ckpt_path = Path(cfg.cache_dir) / f"selfmodel_n{cfg.n_samples}_seed{cfg.seed}.pt"
+    if ckpt_path.exists():
+        try:
+            models = node.load_selfmodels(ckpt_path)
+            log(f"self-models: loaded {ckpt_path}")
+            return models, ckpt_path
+        except CheckpointError as exc:
+            log(f"self-models: {exc}; training again")
+    ds = ensure_dataset(cfg, log)
+    node_cfg = node.NodeConfig(seed=cfg.seed) if cfg.node_epochs is None else node.NodeConfig(seed=cfg.seed, epochs=cfg.node_epochs)
+    models, report = training.train_selfmodels(ds, node_cfg)
+    node.save_selfmodels(models, ckpt_path)
+    log(f"self-models: trained in {report['train_s_total']:.0f} s -> {ckpt_path}")
+    log(format_training_report(report))
+    return models, ckpt_path
+
+
+def format_training_report(rep: dict) -> str:
+    s, p = rep["shape"], rep["tip"]
+    return (f"held-out one-step error: shape {s['one_step_mean_px']:.2f} px mean (hold-still baseline "
+            f"{s['hold_baseline_mean_px']:.2f} px), tip {p['one_step_mean_mm']:.2f} mm mean (baseline "
+            f"{p['hold_baseline_mean_mm']:.2f} mm); 20-step open-loop rollout: shape "
+            f"{s['rollout20_mean_px'] or float('nan'):.2f} px, tip {p['rollout20_mean_mm'] or float('nan'):.2f} mm "
+            f"({s['rollout_windows']} windows)")
+
+
+def ensure_dvik(cfg: CacheSettings, log=print) -> Path:
+    """The DVIK checkpoint for this seed (cached), trained on the same exploration data when missing."""
+    from continuum_bench.baselines import dvik
+
+    path = Path(cfg.checkpoints.get("dvik") or Path(cfg.cache_dir) / f"dvik_n{cfg.n_samples}_seed{cfg.seed}.pt")
+    if path.exists():
+        try:
+            dvik.load_dvik_net(path)
+            log(f"dvik: loaded {path}")
+            return path
+        except CheckpointError as exc:
+            if "dvik" in cfg.checkpoints:
+                raise
+            log(f"dvik: {exc}; training again")
+    elif "dvik" in cfg.checkpoints:
+        raise CheckpointError(f"{path}: no such DVIK checkpoint; train one with `continuum-bench train dvik`")
+    ds = ensure_dataset(cfg, log)
+    net, meta = dvik.train_dvik(ds, dvik.DvikConfig(seed=cfg.seed))
+    dvik.save_dvik(net, path, meta)
+    log(f"dvik: trained -> {path}; {dvik.format_report(meta['report'])}")
+    return path
+
+
+def ensure_rl(cfg: CacheSettings, algo: str, log=print) -> Path:
+    """The SB3 checkpoint folder for algo and this seed (cached), trained with the default budget when missing."""
+    from continuum_bench.baselines import rl
+
+    rl_cfg = rl.RlConfig(algo=algo, seed=cfg.seed)
+    out = Path(cfg.checkpoints.get(algo) or Path(cfg.cache_dir) / f"rl_{algo}_seed{cfg.seed}")
+    try:
+        rl.resolve_checkpoint(out)  # the same lookup load_rl_controller does (folder, model.zip or model.json)
+        log(f"{algo}: loaded {out}")
+        return out
+    except CheckpointError:
+        if algo in cfg.checkpoints:
+            raise
+    log(f"{algo}: no checkpoint at {out}; training with the default budget ({rl_cfg.total_timesteps} steps)")
+    rl.train_rl(rl_cfg, out)
+    return out
