@@ -123,8 +123,10 @@ class RobotParams:
     def link_mass_kg(self) -> float:
         """Rod plus sleeve mass of one link (disks are separate geoms with their own mass)."""
         rod = self.rod_density_kg_m3 * math.pi * (self.rod_diameter_m / 2) ** 2
-        sleeve = self.sleeve_density_kg_m3 * math.pi * (
-            (self.sleeve_outer_diameter_m / 2) ** 2 - (self.sleeve_inner_diameter_m / 2) ** 2
+        sleeve = (
+            self.sleeve_density_kg_m3
+            * math.pi
+            * ((self.sleeve_outer_diameter_m / 2) ** 2 - (self.sleeve_inner_diameter_m / 2) ** 2)
         )
         return (rod + sleeve) * self.link_length_m
 
@@ -156,8 +158,13 @@ class RobotParams:
             v, zero_ok = getattr(self, f.name), f.name in _MAY_BE_ZERO
             if f.type == "int" and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise ValueError(f"{f.name} must be a positive integer, got {v!r}")
-            if f.type == "float" and (isinstance(v, bool) or not isinstance(v, (int, float))
-                                      or not math.isfinite(v) or v < 0 or (v == 0 and not zero_ok)):
+            if f.type == "float" and (
+                isinstance(v, bool)
+                or not isinstance(v, (int, float))
+                or not math.isfinite(v)
+                or v < 0
+                or (v == 0 and not zero_ok)
+            ):
                 raise ValueError(f"{f.name} must be a finite number {'>= 0' if zero_ok else '> 0'}, got {v!r}")
         if self.rod_poisson_ratio >= 0.5:
             raise ValueError(f"rod_poisson_ratio must be < 0.5, got {self.rod_poisson_ratio!r}")
@@ -172,8 +179,9 @@ class RobotParams:
 
 
 # Float parameters that may be 0 (ideal, undamped, slack); every other float must be > 0.
-_MAY_BE_ZERO = frozenset({"joint_damping_nms_rad", "joint_armature_kgm2", "cable_friction_n",
-                          "cable_pretension_m", "base_height_m"})
+_MAY_BE_ZERO = frozenset(
+    {"joint_damping_nms_rad", "joint_armature_kgm2", "cable_friction_n", "cable_pretension_m", "base_height_m"}
+)
 
 
 def _f(x: float) -> str:
@@ -218,24 +226,32 @@ def robot_xml(p: RobotParams = RobotParams()) -> str:
     lines.extend(_custom(robot_numerics(p)))
     add("  <default>")
     add("    <default class='backbone'>")
-    add(f"      <joint type='hinge' stiffness='{_f(p.joint_bending_stiffness_nm_rad)}'"
-        f" damping='{_f(p.joint_damping_nms_rad)}' armature='{_f(p.joint_armature_kgm2)}'/>")
+    add(
+        f"      <joint type='hinge' stiffness='{_f(p.joint_bending_stiffness_nm_rad)}'"
+        f" damping='{_f(p.joint_damping_nms_rad)}' armature='{_f(p.joint_armature_kgm2)}'/>"
+    )
     add("      <default class='torsion'>")
     add(f"        <joint axis='0 0 1' stiffness='{_f(p.joint_torsion_stiffness_nm_rad)}'/>")
     add("      </default>")
-    add(f"      <geom type='capsule' size='{_f(r_sleeve)}' fromto='0 0 0 0 0 {_f(-L)}'"
-        f" mass='{_f(p.link_mass_kg)}' material='robot' contype='1' conaffinity='0' group='0'/>")
+    add(
+        f"      <geom type='capsule' size='{_f(r_sleeve)}' fromto='0 0 0 0 0 {_f(-L)}'"
+        f" mass='{_f(p.link_mass_kg)}' material='robot' contype='1' conaffinity='0' group='0'/>"
+    )
     add("      <site type='sphere' size='0.001' group='4'/>")
     add("    </default>")
     add("    <default class='disk'>")
-    add(f"      <geom type='cylinder' size='{_f(p.disk_radius_m)} {_f(p.disk_thickness_m / 2)}'"
-        f" mass='{_f(p.disk_mass_kg)}' material='robot' contype='1' conaffinity='0'/>")
+    add(
+        f"      <geom type='cylinder' size='{_f(p.disk_radius_m)} {_f(p.disk_thickness_m / 2)}'"
+        f" mass='{_f(p.disk_mass_kg)}' material='robot' contype='1' conaffinity='0'/>"
+    )
     add("    </default>")
     add("    <default class='cable'>")
     add(f"      <tendon frictionloss='{_f(p.cable_friction_n)}' width='0.0006' rgba='0.9 0.9 0.2 1' group='4'/>")
-    add(f"      <general dyntype='none' gaintype='fixed' biastype='affine'"
+    add(
+        f"      <general dyntype='none' gaintype='fixed' biastype='affine'"
         f" gainprm='{_f(p.cable_stiffness_n_m)}' biasprm='0 {_f(-p.cable_stiffness_n_m)} 0'"
-        f" forcelimited='true' forcerange='{_f(-p.cable_max_tension_n)} 0' ctrllimited='false'/>")
+        f" forcelimited='true' forcerange='{_f(-p.cable_max_tension_n)} 0' ctrllimited='false'/>"
+    )
     add("    </default>")
     add("  </default>")
     add("  <asset>")
@@ -245,8 +261,10 @@ def robot_xml(p: RobotParams = RobotParams()) -> str:
     add("  <worldbody>")
     z0 = p.base_height_m
     add(f"    <body name='base' pos='0 0 {_f(z0)}'>")
-    add("      <geom name='base_mount' type='cylinder' size='0.022 0.012' pos='0 0 0.012'"
-        " material='mount' contype='0' conaffinity='0'/>")
+    add(
+        "      <geom name='base_mount' type='cylinder' size='0.022 0.012' pos='0 0 0.012'"
+        " material='mount' contype='0' conaffinity='0'/>"
+    )
     add("      <site name='base_center' class='backbone' pos='0 0 0'/>")
     for name, ang in zip(CABLE_NAMES, CABLE_ANGLES_DEG):
         for seg in range(p.n_segments):
@@ -274,7 +292,7 @@ def robot_xml(p: RobotParams = RobotParams()) -> str:
         if i == p.n_links - 1:
             add(f"{indent}  <site name='tip' pos='0 0 {_f(-L)}'/>")
         indent += "  "
-    for i in range(p.n_links):
+    for _ in range(p.n_links):
         indent = indent[:-2]
         add(f"{indent}</body>")
     add("    </body>")

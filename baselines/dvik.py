@@ -40,9 +40,9 @@ import torch
 from torch import nn
 from torch.nn import functional
 
+from continuum_bench.baselines.dvik_data import DvikError, Frames, augment, draw_pairs, frames_from_dataset
 from continuum_bench.checkpoint import CheckpointError, config_from_dict, load_torch, save_torch
 from continuum_bench.contracts import N_INPUTS, VIEWS, ControllerInput
-from continuum_bench.baselines.dvik_data import DvikError, Frames, augment, draw_pairs, frames_from_dataset
 from continuum_bench.selfmodel.dataset import IMAGE_PX, Dataset, small_gray
 
 CHECKPOINT_SCHEMA = "continuum_bench.dvik"
@@ -89,8 +89,13 @@ class DvikConfig:
             raise ValueError(f"{len(self.channels)} conv/pool blocks leave nothing of a {self.image_px}px image")
         if not 0.0 < self.beta <= 1.0:
             raise ValueError(f"beta must be in (0, 1], got {self.beta}")
-        for name in ("settled_goal_fraction", "same_pair_fraction", "near_goal_fraction", "occlusion_prob",
-                     "val_fraction"):
+        for name in (
+            "settled_goal_fraction",
+            "same_pair_fraction",
+            "near_goal_fraction",
+            "occlusion_prob",
+            "val_fraction",
+        ):
             v = getattr(self, name)
             if not 0.0 <= v < 1.0 or (name == "val_fraction" and v == 0.0):
                 raise ValueError(f"{name} must be in [0, 1) (val_fraction > 0), got {v}")
@@ -121,8 +126,9 @@ class DvikNet(nn.Module):
         super().__init__()
         self.config = config
         ch = config.channels
-        self.convs = nn.ModuleList([nn.Conv2d(self.N_IMAGES + N_INPUTS, ch[0], 2)] +
-                                   [nn.Conv2d(a, b, 2) for a, b in zip(ch[:-1], ch[1:])])
+        self.convs = nn.ModuleList(
+            [nn.Conv2d(self.N_IMAGES + N_INPUTS, ch[0], 2)] + [nn.Conv2d(a, b, 2) for a, b in zip(ch[:-1], ch[1:])]
+        )
         n = _feature_px(config.image_px, len(ch))
         self.fc = nn.Linear(ch[-1] * n * n, N_INPUTS)
         self.to(memory_format=torch.channels_last)  # about 2x faster 2x2 conv and pooling on a CPU
@@ -156,8 +162,15 @@ class DvikNet(nn.Module):
         return torch.tanh(self.fc(h.flatten(1)))
 
 
-def _batch(frames: Frames, inputs: np.ndarray, cur: np.ndarray, goal: np.ndarray, config: DvikConfig,
-           rng: np.random.Generator | None = None, gen: torch.Generator | None = None):
+def _batch(
+    frames: Frames,
+    inputs: np.ndarray,
+    cur: np.ndarray,
+    goal: np.ndarray,
+    config: DvikConfig,
+    rng: np.random.Generator | None = None,
+    gen: torch.Generator | None = None,
+):
     if rng is None:
         x = torch.from_numpy(np.stack([inputs[cur], inputs[goal]], axis=1))
     else:
@@ -166,8 +179,9 @@ def _batch(frames: Frames, inputs: np.ndarray, cur: np.ndarray, goal: np.ndarray
 
 
 @torch.no_grad()
-def pair_mse(net: DvikNet, frames: Frames, inputs: np.ndarray, cur: np.ndarray, goal: np.ndarray,
-             batch_size: int = 128) -> float:
+def pair_mse(
+    net: DvikNet, frames: Frames, inputs: np.ndarray, cur: np.ndarray, goal: np.ndarray, batch_size: int = 128
+) -> float:
     """Mean squared command error (per input) of the net on the given pairs, no augmentation."""
     net.eval()
     se = 0.0
@@ -198,8 +212,9 @@ def train_dvik(ds: Dataset, config: DvikConfig = DvikConfig(), progress: bool = 
         net = DvikNet(config)
     opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     n_batches = -(-config.pairs_per_epoch // config.batch_size)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=config.epochs * n_batches,
-                                                       eta_min=config.lr * config.lr_final_fraction)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(
+        opt, T_max=config.epochs * n_batches, eta_min=config.lr * config.lr_final_fraction
+    )
     history = {"train_mse": [], "val_mse": []}
     t0 = time.perf_counter()
     bar = trange(config.epochs, desc="train DVIK", unit="epoch", disable=not progress)
@@ -238,8 +253,12 @@ def train_dvik(ds: Dataset, config: DvikConfig = DvikConfig(), progress: bool = 
         "schema_version": CHECKPOINT_VERSION,
         "dvik_config": asdict(config),
         "dataset_meta": ds.meta,
-        "image": {"view_index": VIEW_INDEX, "preprocess": "continuum_bench.selfmodel.dataset.small_gray",
-                  "size_px": IMAGE_PX, "input": "(255 - gray) / 255"},
+        "image": {
+            "view_index": VIEW_INDEX,
+            "preprocess": "continuum_bench.selfmodel.dataset.small_gray",
+            "size_px": IMAGE_PX,
+            "input": "(255 - gray) / 255",
+        },
         "report": report,
         "versions": {"torch": torch.__version__, "numpy": np.__version__, "python": platform.python_version()},
     }
@@ -248,11 +267,13 @@ def train_dvik(ds: Dataset, config: DvikConfig = DvikConfig(), progress: bool = 
 
 
 def format_report(report: dict) -> str:
-    return (f"DVIK validation ({report['val_pairs']} held-out pairs, settled goals): command MSE "
-            f"{report['val_mse']:.4f} (holding the current command: {report['val_hold_mse']:.4f}); "
-            f"final training MSE {report['final_train_mse']:.4f} (augmented); "
-            f"{report['n_frames_train']} training frames ({report['n_settled_train']} settled), "
-            f"{report['n_frames_val']} held out; {report['train_s']:.0f} s on {report['torch_threads']} thread(s)")
+    return (
+        f"DVIK validation ({report['val_pairs']} held-out pairs, settled goals): command MSE "
+        f"{report['val_mse']:.4f} (holding the current command: {report['val_hold_mse']:.4f}); "
+        f"final training MSE {report['final_train_mse']:.4f} (augmented); "
+        f"{report['n_frames_train']} training frames ({report['n_settled_train']} settled), "
+        f"{report['n_frames_val']} held out; {report['train_s']:.0f} s on {report['torch_threads']} thread(s)"
+    )
 
 
 # -- checkpoint ------------------------------------------------------------------------------------
@@ -274,8 +295,14 @@ def load_dvik_net(path: str | Path) -> DvikNet:
         CheckpointError: missing, unreadable, another schema or version, altered or non-finite
             weights, or weights that do not match the stored DvikConfig.
     """
-    meta, states = load_torch(path, schema=CHECKPOINT_SCHEMA, version=CHECKPOINT_VERSION, parts=("state_dict",),
-                              hint=RETRAIN_HINT, label="DVIK")
+    meta, states = load_torch(
+        path,
+        schema=CHECKPOINT_SCHEMA,
+        version=CHECKPOINT_VERSION,
+        parts=("state_dict",),
+        hint=RETRAIN_HINT,
+        label="DVIK",
+    )
     config = config_from_dict(DvikConfig, meta.get("dvik_config"), where=f"{path}: dvik_config")
     net = DvikNet(config)
     try:
@@ -286,7 +313,7 @@ def load_dvik_net(path: str | Path) -> DvikNet:
     return net.eval()
 
 
-def load_dvik(path: str | Path, beta: float | None = None) -> "DvikController":
+def load_dvik(path: str | Path, beta: float | None = None) -> DvikController:
     """A closed-loop DVIK controller from a checkpoint (beta overrides the trained config's)."""
     net = load_dvik_net(path)
     cfg = net.config if beta is None else replace(net.config, beta=beta)

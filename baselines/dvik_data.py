@@ -69,8 +69,9 @@ def frames_from_dataset(ds: Dataset, config: DvikConfig | None = None) -> Frames
 
     config = config if config is not None else DvikConfig()
     if not getattr(ds, "has_images", False):
-        raise DvikError("this dataset has no view-1 images; collect one in image mode "
-                        "(`continuum-bench collect --obs-mode image`)")
+        raise DvikError(
+            "this dataset has no view-1 images; collect one in image mode (`continuum-bench collect --obs-mode image`)"
+        )
     ep = np.asarray(ds.episode)
     u = np.asarray(ds.u, dtype=np.float32)
     n = len(u)
@@ -93,8 +94,14 @@ def frames_from_dataset(ds: Dataset, config: DvikConfig | None = None) -> Frames
     )
 
 
-def draw_pairs(frames: Frames, pool: np.ndarray, n: int, rng: np.random.Generator, config: DvikConfig,
-               settled_only_goals: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def draw_pairs(
+    frames: Frames,
+    pool: np.ndarray,
+    n: int,
+    rng: np.random.Generator,
+    config: DvikConfig,
+    settled_only_goals: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
     """n (current, goal) frame index pairs from the frame indices in `pool`."""
     if len(pool) == 0:
         raise DvikError("no frames to draw training pairs from")
@@ -122,8 +129,9 @@ def draw_pairs(frames: Frames, pool: np.ndarray, n: int, rng: np.random.Generato
     return cur, goal
 
 
-def augment(cur: np.ndarray, goal: np.ndarray, rng: np.random.Generator, config: DvikConfig,
-            gen: torch.Generator) -> torch.Tensor:
+def augment(
+    cur: np.ndarray, goal: np.ndarray, rng: np.random.Generator, config: DvikConfig, gen: torch.Generator
+) -> torch.Tensor:
     """(B, H, W) inputs in [0, 1] -> (B, 2, H, W) augmented (see module docstring).
 
     Shifts and occlusions come from `rng`, the pixel noise from `gen` (torch draws normals faster).

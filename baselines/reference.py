@@ -37,14 +37,19 @@ from continuum_bench.control.hybrid import HybridConfig
 from continuum_bench.control.obstacle import ObstacleAwareController, ObstacleConfig
 
 
-
 class OracleController(ObstacleAwareController):
     """The hybrid law with the simulator's exact one-period Jacobians."""
 
     name = "oracle"
 
-    def __init__(self, jacobian_fn, base_px: np.ndarray, config: HybridConfig = HybridConfig(),
-                 obstacle: ObstacleConfig = ObstacleConfig(), control_dt_s: float = 0.05):
+    def __init__(
+        self,
+        jacobian_fn,
+        base_px: np.ndarray,
+        config: HybridConfig = HybridConfig(),
+        obstacle: ObstacleConfig = ObstacleConfig(),
+        control_dt_s: float = 0.05,
+    ):
         super().__init__(None, base_px, config, obstacle, control_dt_s)
         self.jacobian_fn = jacobian_fn
 
@@ -73,9 +78,14 @@ class BroydenController(ObstacleAwareController):
 
     name = "broyden"
 
-    def __init__(self, base_px: np.ndarray, config: HybridConfig = HybridConfig(),
-                 broyden: BroydenConfig = BroydenConfig(), obstacle: ObstacleConfig = ObstacleConfig(),
-                 control_dt_s: float = 0.05):
+    def __init__(
+        self,
+        base_px: np.ndarray,
+        config: HybridConfig = HybridConfig(),
+        broyden: BroydenConfig = BroydenConfig(),
+        obstacle: ObstacleConfig = ObstacleConfig(),
+        control_dt_s: float = 0.05,
+    ):
         super().__init__(None, base_px, config, obstacle, control_dt_s)
         self.broyden = broyden
         self.reset()

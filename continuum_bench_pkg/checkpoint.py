@@ -95,7 +95,11 @@ def check_schema(meta: Any, where: str, schema: str, version: int, hint: str, *,
     if not isinstance(meta, dict):
         raise CheckpointError(f"{where}: the metadata is not a JSON object; {hint}")
     found_v = meta.get("schema_version")
-    ok_v = found_v == version if exact else isinstance(found_v, int) and not isinstance(found_v, bool) and found_v <= version
+    ok_v = (
+        found_v == version
+        if exact
+        else isinstance(found_v, int) and not isinstance(found_v, bool) and found_v <= version
+    )
     if meta.get("schema") != schema or not ok_v:
         raise CheckpointError(
             f"{where}: schema {meta.get('schema')!r} version {found_v!r}; this code reads {schema!r} version "
@@ -104,8 +108,9 @@ def check_schema(meta: Any, where: str, schema: str, version: int, hint: str, *,
     return meta
 
 
-def load_torch(path: str | Path, *, schema: str, version: int, parts: tuple[str, ...], hint: str,
-               label: str = "") -> tuple[dict, dict]:
+def load_torch(
+    path: str | Path, *, schema: str, version: int, parts: tuple[str, ...], hint: str, label: str = ""
+) -> tuple[dict, dict]:
     """Load a checkpoint written by `save_torch`: (meta, {part: state_dict}); `label` names the kind in errors.
 
     Raises:
@@ -142,8 +147,9 @@ def load_torch(path: str | Path, *, schema: str, version: int, parts: tuple[str,
     if digest is None:
         raise CheckpointError(f"{path}: no sha256 in the metadata (written by an older version); {hint}")
     if tensors_digest(states) != digest:
-        raise CheckpointError(f"{path}: the weights do not match their sha256 (the file was altered or is "
-                              f"corrupt); {hint}")
+        raise CheckpointError(
+            f"{path}: the weights do not match their sha256 (the file was altered or is corrupt); {hint}"
+        )
     return meta, states
 
 
@@ -186,8 +192,9 @@ def config_from_dict(cls: type[ConfigT], data: Any, *, where: str = "config") ->
         args = typing.get_args(hint)
         if dataclasses.is_dataclass(hint) and isinstance(value, dict):
             value = config_from_dict(hint, value, where=f"{where}.{name}")
-        elif isinstance(value, list) and (origin is tuple or any(typing.get_origin(a) is tuple or a is tuple
-                                                                 for a in args)):
+        elif isinstance(value, list) and (
+            origin is tuple or any(typing.get_origin(a) is tuple or a is tuple for a in args)
+        ):
             value = tuple(value)
         kwargs[name] = value
     try:

@@ -127,8 +127,9 @@ class Controller(Protocol):
     def reset(self) -> None:
         """Forget the episode's state; called before every episode."""
 
-    def predict(self, observation: ControllerInput, state: Any = None, episode_start: Any = None,
-                deterministic: bool = True) -> tuple[np.ndarray, Any]:
+    def predict(
+        self, observation: ControllerInput, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, Any]:
         """SB3's signature: returns (action (6,) float in [-1, 1], the next recurrent state).
 
         Raises:
@@ -166,6 +167,7 @@ class BaseController:
     def reset(self) -> None:
         self.last_terms = {}
 
-    def predict(self, observation: ControllerInput, state: Any = None, episode_start: Any = None,
-                deterministic: bool = True) -> tuple[np.ndarray, Any]:
+    def predict(
+        self, observation: ControllerInput, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, Any]:
         raise NotImplementedError

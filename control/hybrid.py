@@ -43,7 +43,6 @@ from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM, ControllerIn
 from continuum_bench.control.jacobians import JACOBIAN_MODES, damped_pinv, selfmodel_jacobians
 from continuum_bench.selfmodel.node import SelfModels
 
-
 COMBINE = ("sum", "stacked")
 
 
@@ -94,8 +93,9 @@ class HybridController:
     needs_images = False
     needs_shape_reference = False
 
-    def __init__(self, models: SelfModels | None, config: HybridConfig = HybridConfig(),
-                 control_dt_s: float | None = None):
+    def __init__(
+        self, models: SelfModels | None, config: HybridConfig = HybridConfig(), control_dt_s: float | None = None
+    ):
         if models is None and control_dt_s is None:
             raise ValueError("control_dt_s is needed when no self-models are given")
         self.models = models  # None for subclasses that bring their own Jacobians (baselines/reference.py)
@@ -113,8 +113,10 @@ class HybridController:
         if shape is None or u is None:
             raise ValueError(f"the observation needs 'shape' ({SHAPE_DIM},) and 'u' ({N_INPUTS},)")
         if tip is None and self.config.use_tip and self.config.require_tip:
-            raise ValueError("position control needs a tip measurement (obs['tip']); connect a tip tracker "
-                             "or use HybridConfig(use_tip=False)")
+            raise ValueError(
+                "position control needs a tip measurement (obs['tip']); connect a tip tracker "
+                "or use HybridConfig(use_tip=False)"
+            )
         return shape, tip, u
 
     def task_velocities(self, obs: dict) -> tuple[np.ndarray | None, np.ndarray | None]:

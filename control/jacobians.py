@@ -29,8 +29,14 @@ from continuum_bench.selfmodel.node import NodeModel, SelfModels
 JACOBIAN_MODES = ("fd", "exact", "func")
 
 
-def model_jacobian(model: NodeModel, x: np.ndarray, u: np.ndarray, mode: str = "fd",
-                   delta_u: float = 1e-2, u_prev: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def model_jacobian(
+    model: NodeModel,
+    x: np.ndarray,
+    u: np.ndarray,
+    mode: str = "fd",
+    delta_u: float = 1e-2,
+    u_prev: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """The one-period prediction and its Jacobian with respect to u for one state.
 
     Args:
@@ -62,8 +68,15 @@ def model_jacobian(model: NodeModel, x: np.ndarray, u: np.ndarray, mode: str = "
     return pred.numpy().astype(np.float64), jac.numpy().astype(np.float64)
 
 
-def selfmodel_jacobians(models: SelfModels, shape: np.ndarray, tip: np.ndarray, u: np.ndarray,
-                        mode: str = "fd", delta_u: float = 1e-2, fused: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def selfmodel_jacobians(
+    models: SelfModels,
+    shape: np.ndarray,
+    tip: np.ndarray,
+    u: np.ndarray,
+    mode: str = "fd",
+    delta_u: float = 1e-2,
+    fused: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
     """Shape Jacobian Ĵ_s (24, 6) px and tip Jacobian Ĵ_p (3, 6) m per unit command at the current state.
 
     Args:

@@ -29,12 +29,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from continuum_bench.contracts import N_INPUTS, N_VIEWS, POINTS_PER_VIEW, SHAPE_DIM
 from continuum_bench.control.hybrid import HybridConfig, HybridController
 from continuum_bench.control.jacobians import damped_pinv
-from continuum_bench.contracts import N_INPUTS, N_VIEWS, POINTS_PER_VIEW, SHAPE_DIM
 from continuum_bench.envs import bezier
 from continuum_bench.selfmodel.node import SelfModels
-
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -54,7 +53,9 @@ def curve_weights(n_points: int, n_segments: int = bezier.N_SEGMENTS) -> np.ndar
     return np.array(rows)
 
 
-def closest_point(control_points: np.ndarray, obstacle_px: np.ndarray, weights: np.ndarray) -> tuple[int, np.ndarray, float]:
+def closest_point(
+    control_points: np.ndarray, obstacle_px: np.ndarray, weights: np.ndarray
+) -> tuple[int, np.ndarray, float]:
     """(index j, p_c (2,), d) of the discretized curve point nearest the obstacle centre."""
     pts = weights @ control_points
     dist = np.linalg.norm(pts - obstacle_px, axis=1)
@@ -78,8 +79,14 @@ class ObstacleAwareController(HybridController):
 
     name = "node"
 
-    def __init__(self, models: SelfModels, base_px: np.ndarray, config: HybridConfig = HybridConfig(),
-                 obstacle: ObstacleConfig = ObstacleConfig(), control_dt_s: float | None = None):
+    def __init__(
+        self,
+        models: SelfModels,
+        base_px: np.ndarray,
+        config: HybridConfig = HybridConfig(),
+        obstacle: ObstacleConfig = ObstacleConfig(),
+        control_dt_s: float | None = None,
+    ):
         super().__init__(models, config, control_dt_s)
         self.base_px = np.asarray(base_px, dtype=np.float64).reshape(N_VIEWS, 2)
         self.obstacle = obstacle

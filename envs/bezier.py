@@ -27,10 +27,7 @@ def evaluate(control_points: np.ndarray, samples_per_segment: int = 20) -> np.nd
     n_seg = (len(cp) - 1) // 2
     s = np.linspace(0.0, 1.0, samples_per_segment, endpoint=False)
     b0, b1, b2 = (1 - s) ** 2, 2 * (1 - s) * s, s**2
-    parts = [
-        b0[:, None] * cp[2 * i] + b1[:, None] * cp[2 * i + 1] + b2[:, None] * cp[2 * i + 2]
-        for i in range(n_seg)
-    ]
+    parts = [b0[:, None] * cp[2 * i] + b1[:, None] * cp[2 * i + 1] + b2[:, None] * cp[2 * i + 2] for i in range(n_seg)]
     parts.append(cp[-1][None, :])
     return np.concatenate(parts, axis=0)
 

@@ -20,8 +20,9 @@ def _polyline(img: np.ndarray, pts: np.ndarray, color, dashed: bool, scale: int)
         cv2.polylines(img, [p[i : i + 3].reshape(-1, 1, 2)], False, color, 1, cv2.LINE_AA)
 
 
-def draw_view(image: np.ndarray, actual_cp: np.ndarray | None, reference_cp: np.ndarray | None,
-              label: str = "", scale: int = 1) -> np.ndarray:
+def draw_view(
+    image: np.ndarray, actual_cp: np.ndarray | None, reference_cp: np.ndarray | None, label: str = "", scale: int = 1
+) -> np.ndarray:
     img = np.ascontiguousarray(image)
     if scale != 1:
         img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
@@ -38,11 +39,15 @@ def draw_view(image: np.ndarray, actual_cp: np.ndarray | None, reference_cp: np.
     return img
 
 
-def draw_views(images: dict[str, np.ndarray], actual: dict[str, np.ndarray],
-               reference: dict[str, np.ndarray] | None, views, scale: int = 1) -> np.ndarray:
+def draw_views(
+    images: dict[str, np.ndarray],
+    actual: dict[str, np.ndarray],
+    reference: dict[str, np.ndarray] | None,
+    views,
+    scale: int = 1,
+) -> np.ndarray:
     """Both views side by side, (H, K*W, 3) uint8."""
     panels = [
-        draw_view(images[v], actual.get(v), None if reference is None else reference.get(v), v, scale)
-        for v in views
+        draw_view(images[v], actual.get(v), None if reference is None else reference.get(v), v, scale) for v in views
     ]
     return np.concatenate(panels, axis=1)

@@ -87,7 +87,9 @@ class Encoding:
             "reason": self.reason,
             "occluded": self.occluded,
             "n_robot_pixels": self.n_robot_pixels,
-            "skeleton_length_px": float(bezier.arc_length(self.skeleton)[-1]) if self.skeleton is not None and len(self.skeleton) > 1 else 0.0,
+            "skeleton_length_px": float(bezier.arc_length(self.skeleton)[-1])
+            if self.skeleton is not None and len(self.skeleton) > 1
+            else 0.0,
             "obstacle_px": None if self.obstacle is None else self.obstacle.center_px.tolist(),
             "obstacle_radius_px": None if self.obstacle is None else self.obstacle.radius_px,
         }
@@ -173,7 +175,6 @@ class ShapeEncoder:
             n_pixels=area,
         )
 
-
     def _centre_line(self, comp: np.ndarray, path_rc: np.ndarray) -> np.ndarray:
         """Sub-pixel centre line (u, v) in crop coordinates from the ordered skeleton pixels.
 
@@ -191,7 +192,10 @@ class ShapeEncoder:
         hh, ww = comp.shape
         xs = np.arange(ww, dtype=np.float32)[None, :] * maskf
         ys = np.arange(hh, dtype=np.float32)[:, None] * maskf
-        box = lambda a: cv2.boxFilter(a, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+
+        def box(a):
+            return cv2.boxFilter(a, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+
         s0, sx, sy = box(maskf), box(xs), box(ys)
         rr, cc = path_rc[:, 0].astype(int), path_rc[:, 1].astype(int)
         n0 = np.maximum(s0[rr, cc], 1e-6)
@@ -213,8 +217,14 @@ class ShapeEncoder:
 
         def extent(direction: np.ndarray) -> float:
             q = start[None, :] + steps[:, None] * direction[None, :]
-            val = cv2.remap(maskf, q[:, 0:1].astype(np.float32), q[:, 1:2].astype(np.float32),
-                            cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)[:, 0]
+            val = cv2.remap(
+                maskf,
+                q[:, 0:1].astype(np.float32),
+                q[:, 1:2].astype(np.float32),
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=0,
+            )[:, 0]
             outside = np.nonzero(val < 0.5)[0]
             if len(outside) == 0:
                 return float(steps[-1])
@@ -240,8 +250,16 @@ class ShapeEncoder:
         obstacle = self.detect_obstacle(red)
 
         def fail(reason: str, n_pix: int = 0, occluded: bool = False) -> Encoding:
-            return Encoding(ok=False, reason=reason, control_points=None, curve=None, skeleton=None,
-                            obstacle=obstacle, occluded=occluded, n_robot_pixels=n_pix)
+            return Encoding(
+                ok=False,
+                reason=reason,
+                control_points=None,
+                curve=None,
+                skeleton=None,
+                obstacle=obstacle,
+                occluded=occluded,
+                n_robot_pixels=n_pix,
+            )
 
         n, labels, stats, _ = cv2.connectedComponentsWithStats(robot, connectivity=8)
         if n <= 1:
@@ -266,7 +284,8 @@ class ShapeEncoder:
             return fail(
                 f"robot silhouette is split into pieces ({area} px and {second} px); "
                 + ("the obstacle occludes it" if obstacle is not None else "occlusion or a foreign dark object"),
-                area, occluded,
+                area,
+                occluded,
             )
         comp = cv2.morphologyEx(comp, cv2.MORPH_CLOSE, self._kernel)
         skel = skeletonize(comp.astype(bool))
@@ -288,8 +307,14 @@ class ShapeEncoder:
             return fail(f"skeleton is only {length:.1f} px long", area, occluded)
         cp = bezier.fit(path)
         return Encoding(
-            ok=True, reason="", control_points=cp, curve=bezier.evaluate(cp), skeleton=path,
-            obstacle=obstacle, occluded=occluded, n_robot_pixels=area,
+            ok=True,
+            reason="",
+            control_points=cp,
+            curve=bezier.evaluate(cp),
+            skeleton=path,
+            obstacle=obstacle,
+            occluded=occluded,
+            n_robot_pixels=area,
         )
 
     def encode_views(self, images: dict[str, np.ndarray]) -> dict[str, Encoding]:

@@ -19,10 +19,10 @@ import numpy as np
 from gymnasium import spaces
 
 from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM, Observation
-from continuum_bench.envs.backend import Backend, is_sim_backend
-from continuum_bench.envs.projection import projected_control_points
 from continuum_bench.envs import bezier
+from continuum_bench.envs.backend import Backend, is_sim_backend
 from continuum_bench.envs.encoder import EncoderConfig, Encoding, ShapeEncoder
+from continuum_bench.envs.projection import projected_control_points
 
 OBS_MODES = ("image", "projected")  # render and encode | project the simulated backbone (no rendering)
 SHAPE_LOW_PX, SHAPE_HIGH_PX = -1024.0, 1280.0
@@ -86,12 +86,14 @@ class TendonRobotEnv(gym.Env):
 
     `Dict`:
 
-    | key | space | unit | content |
-    |---|---|---|---|
-    | shape | Box(-1024, 1280, (24,), float32) | px | x_s = vec(S̄), column-major: u of p1..p6 (view1), u of p1..p6 (view2), then the v's in the same order (u right, v down, origin top-left) |
-    | tip | Box(-1, 1, (3,), float32) | m | tip position, world frame, as the tracker measures it (with its noise); zeros when there is no tracker (`info["tip_available"]`) |
-    | u | Box(-1, 1, (6,), float32) | – | the command being held (after clipping) |
-    | images | Box(0, 255, (K, 256, 256, 3), uint8) | – | only with `include_images=True`: the K = 2 camera images the encoder saw (image mode only) |
+    - `shape`: Box(-1024, 1280, (24,), float32), px. x_s = vec(S̄), column-major: u of p1..p6
+      (view1), u of p1..p6 (view2), then the v's in the same order (u right, v down, origin
+      top-left).
+    - `tip`: Box(-1, 1, (3,), float32), m. Tip position, world frame, as the tracker measures it
+      (with its noise); zeros when there is no tracker (`info["tip_available"]`).
+    - `u`: Box(-1, 1, (6,), float32). The command being held (after clipping).
+    - `images`: Box(0, 255, (K, 256, 256, 3), uint8). Only with `include_images=True`: the K = 2
+      camera images the encoder saw (image mode only).
 
     `obs_mode="image"` renders and encodes both views; `obs_mode="projected"` projects the
     simulated backbone through the same camera matrices and fits the same curve, without
@@ -99,14 +101,22 @@ class TendonRobotEnv(gym.Env):
 
     ## Info
 
-    | key | when | content |
-    |---|---|---|
-    | encoder | always | per view (`"view1"`, `"view2"`): image mode: `ok` (bool), `reason` (str, "" when ok), `occluded` (bool: obstacle pixels touch the robot), `n_robot_pixels` (int), `skeleton_length_px` (float), `obstacle_px` ([u, v] px or None), `obstacle_radius_px` (px or None), `held` (bool: this view's encoding failed and the observation keeps its last good control points); projected mode: `ok` True, `reason` "", `held` False, `projected` True |
-    | tip_available | always | bool: False when the backend has no tip tracker |
-    | action_clipped | `step` | bool: the action had values outside [-1, 1] |
-    | ground_truth | simulation only | `backbone_m` (N, 3) m, backbone points base to tip; `camera_matrix` view -> (3, 4), [u, v, 1]^T ~ P [x, y, z, 1]^T; `tip_m` (3,) m, true tip; `contact` bool, robot touches the obstacle; `min_clearance_m` float m (negative: overlap) or None without obstacle; `obstacle_m` (3,) m or None; `servo_u` (6,), the servos' present (rate-limited) command |
-    | reward_terms | `TendonRobotGoalEnv` | `shape`, `tip` (the two reward terms), `shape_err_px_mean` (px), `shape_err_px_max` (per view, px), `tip_err_m` (m) |
-    | is_success | `TendonRobotGoalEnv` | bool (see there) |
+    - `encoder` (always): per view (`"view1"`, `"view2"`). Image mode: `ok` (bool), `reason`
+      (str, "" when ok), `occluded` (bool: obstacle pixels touch the robot), `n_robot_pixels`
+      (int), `skeleton_length_px` (float), `obstacle_px` ([u, v] px or None),
+      `obstacle_radius_px` (px or None), `held` (bool: this view's encoding failed and the
+      observation keeps its last good control points). Projected mode: `ok` True, `reason` "",
+      `held` False, `projected` True.
+    - `tip_available` (always): bool, False when the backend has no tip tracker.
+    - `action_clipped` (`step`): bool, the action had values outside [-1, 1].
+    - `ground_truth` (simulation only, `contracts.GroundTruth`): `backbone_m` (N, 3) m, backbone
+      points base to tip; `camera_matrix` view -> (3, 4), [u, v, 1]^T ~ P [x, y, z, 1]^T;
+      `tip_m` (3,) m, true tip; `contact` bool, robot touches the obstacle; `min_clearance_m`
+      float m (negative: overlap) or None without obstacle; `obstacle_m` (3,) m or None;
+      `servo_u` (6,), the servos' present (rate-limited) command.
+    - `reward_terms` (`TendonRobotGoalEnv`): `shape`, `tip` (the two reward terms),
+      `shape_err_px_mean` (px), `shape_err_px_max` (per view, px), `tip_err_m` (m).
+    - `is_success` (`TendonRobotGoalEnv`): bool (see there).
 
     ## Rewards
 
@@ -153,9 +163,15 @@ class TendonRobotEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
-    def __init__(self, backend: str | Backend = "mujoco", obs_mode: str = "image",
-                 render_mode: str | None = None, include_images: bool = False,
-                 encoder_config: EncoderConfig = EncoderConfig(), **backend_kwargs):
+    def __init__(
+        self,
+        backend: str | Backend = "mujoco",
+        obs_mode: str = "image",
+        render_mode: str | None = None,
+        include_images: bool = False,
+        encoder_config: EncoderConfig = EncoderConfig(),
+        **backend_kwargs,
+    ):
         if obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
         if render_mode not in (None, "rgb_array"):
@@ -399,11 +415,13 @@ class TendonRobotGoalEnv(TendonRobotEnv):
         goal_space = spaces.Box(goal_low.astype(np.float32), goal_high.astype(np.float32), dtype=np.float32)
         obs_low = np.concatenate([inner["shape"].low, inner["tip"].low, inner["u"].low])
         obs_high = np.concatenate([inner["shape"].high, inner["tip"].high, inner["u"].high])
-        self.observation_space = spaces.Dict({
-            "observation": spaces.Box(obs_low, obs_high, dtype=np.float32),
-            "achieved_goal": goal_space,
-            "desired_goal": goal_space,
-        })
+        self.observation_space = spaces.Dict(
+            {
+                "observation": spaces.Box(obs_low, obs_high, dtype=np.float32),
+                "achieved_goal": goal_space,
+                "desired_goal": goal_space,
+            }
+        )
         self._desired = np.zeros(SHAPE_DIM + TIP_DIM, dtype=np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -436,9 +454,9 @@ class TendonRobotGoalEnv(TendonRobotEnv):
 
     def _terms(self, achieved: np.ndarray, desired: np.ndarray) -> dict:
         a, d = np.asarray(achieved, np.float64), np.asarray(desired, np.float64)
-        pt = shape_errors_px(a[..., : SHAPE_DIM], d[..., : SHAPE_DIM])
+        pt = shape_errors_px(a[..., :SHAPE_DIM], d[..., :SHAPE_DIM])
         per_view = pt.reshape(*pt.shape[:-1], len(self.views), -1)
-        tip = np.linalg.norm(a[..., SHAPE_DIM :] - d[..., SHAPE_DIM :], axis=-1)
+        tip = np.linalg.norm(a[..., SHAPE_DIM:] - d[..., SHAPE_DIM:], axis=-1)
         return {"shape_err_px_mean": pt.mean(-1), "shape_err_px_max_per_view": per_view.max(-1), "tip_err_m": tip}
 
     def compute_reward(self, achieved_goal, desired_goal, info):

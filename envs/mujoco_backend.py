@@ -23,6 +23,7 @@ from continuum_bench.contracts import N_INPUTS, VIEWS, GroundTruth  # noqa: E402
 from continuum_bench.envs.backend import SimulationError  # noqa: E402
 from continuum_bench.envs.camera import camera_matrix, project  # noqa: E402
 
+
 @dataclass(frozen=True)
 class SimState:
     """Opaque snapshot of a MujocoBackend (`save_state` / `restore_state`)."""
@@ -70,8 +71,9 @@ def model_numeric(model: mujoco.MjModel, name: str, source: str = "the MJCF") ->
             f"robot.xml and scene.xml with `{REGENERATE_COMMAND}`, or add the element by hand."
         )
     if model.numeric_size[i] != 1:
-        raise ValueError(f"{source}: <numeric name='{name}'> ({what}) must hold one number, "
-                         f"has {model.numeric_size[i]}")
+        raise ValueError(
+            f"{source}: <numeric name='{name}'> ({what}) must hold one number, has {model.numeric_size[i]}"
+        )
     return float(model.numeric_data[model.numeric_adr[i]])
 
 
@@ -112,20 +114,28 @@ class RobotConstants:
                 N_INPUTS = 6 servo inputs, or the numerics contradict each other.
             KeyError: the model has no geom `seg1_disk1`.
         """
-        kw = {f.name: (_model_count if f.type == "int" else model_numeric)(model, f.name, source)
-              for f in fields(cls) if f.name != "disk_radius_m"}
+        kw = {
+            f.name: (_model_count if f.type == "int" else model_numeric)(model, f.name, source)
+            for f in fields(cls)
+            if f.name != "disk_radius_m"
+        }
         c = cls(**kw, disk_radius_m=float(model.geom("seg1_disk1").size[0]))
         if 2 * c.n_segments != N_INPUTS:
-            raise ValueError(f"{source}: n_segments = {c.n_segments}, but the backend drives "
-                             f"{N_INPUTS} servos (two per segment)")
+            raise ValueError(
+                f"{source}: n_segments = {c.n_segments}, but the backend drives {N_INPUTS} servos (two per segment)"
+            )
         if not (c.servo_range_deg > 0 and c.servo_speed_deg_s > 0 and c.cable_pretension_m >= 0):
-            raise ValueError(f"{source}: need servo_range_deg > 0, servo_speed_deg_s > 0 and "
-                             f"cable_pretension_m >= 0, got {c}")
-        if not math.isclose(c.max_cable_displacement_m,
-                            c.servo_horn_radius_m * math.radians(c.servo_range_deg), rel_tol=1e-9):
-            raise ValueError(f"{source}: max_cable_displacement_m = {c.max_cable_displacement_m} is not "
-                             "servo_horn_radius_m × servo_range_deg (in rad); regenerate with "
-                             f"`{REGENERATE_COMMAND}`")
+            raise ValueError(
+                f"{source}: need servo_range_deg > 0, servo_speed_deg_s > 0 and cable_pretension_m >= 0, got {c}"
+            )
+        if not math.isclose(
+            c.max_cable_displacement_m, c.servo_horn_radius_m * math.radians(c.servo_range_deg), rel_tol=1e-9
+        ):
+            raise ValueError(
+                f"{source}: max_cable_displacement_m = {c.max_cable_displacement_m} is not "
+                "servo_horn_radius_m × servo_range_deg (in rad); regenerate with "
+                f"`{REGENERATE_COMMAND}`"
+            )
         return c
 
 
@@ -169,8 +179,7 @@ class MujocoBackend:
         self.n_substeps = int(round(config.control_dt_s / ts))
         if self.n_substeps < 1 or abs(self.n_substeps * ts - config.control_dt_s) > 1e-9:
             raise ValueError(
-                f"control_dt_s={config.control_dt_s} must be a positive multiple of the physics "
-                f"timestep {ts} s"
+                f"control_dt_s={config.control_dt_s} must be a positive multiple of the physics timestep {ts} s"
             )
         if not config.cable_friction:
             self.model.tendon_frictionloss[:] = 0.0
@@ -180,12 +189,13 @@ class MujocoBackend:
         self._obstacle_mocap = int(m.body_mocapid[self._obstacle_body])
         self._obstacle_geom = m.geom("obstacle_geom").id
         self._link_bodies = np.array(
-            [m.body(f"seg{s}_link{k}").id for s in range(1, robot.n_segments + 1)
-             for k in range(1, robot.links_per_segment + 1)]
+            [
+                m.body(f"seg{s}_link{k}").id
+                for s in range(1, robot.n_segments + 1)
+                for k in range(1, robot.links_per_segment + 1)
+            ]
         )
-        self._robot_geoms = np.array(
-            [g for g in range(m.ngeom) if m.geom_bodyid[g] in set(self._link_bodies.tolist())]
-        )
+        self._robot_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in set(self._link_bodies.tolist())])
         # Actuator k drives cable (segment s, name n); servo j = 2*(s-1) + (0 for a/c, 1 for b/d).
         self._cable_servo = np.zeros(m.nu, dtype=int)
         self._cable_sign = np.zeros(m.nu)
@@ -343,10 +353,12 @@ class MujocoBackend:
             return None
         fromto = np.zeros(6)
         dmax = 1.0
-        return float(min(
-            mujoco.mj_geomDistance(self.model, self.data, int(g), self._obstacle_geom, dmax, fromto)
-            for g in self._robot_geoms
-        ))
+        return float(
+            min(
+                mujoco.mj_geomDistance(self.model, self.data, int(g), self._obstacle_geom, dmax, fromto)
+                for g in self._robot_geoms
+            )
+        )
 
     def ground_truth(self) -> GroundTruth:
         return {

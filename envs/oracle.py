@@ -24,9 +24,9 @@ from __future__ import annotations
 import numpy as np
 
 from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM
+from continuum_bench.envs import bezier
 from continuum_bench.envs.backend import SimBackend, is_sim_backend
 from continuum_bench.envs.projection import projected_control_points
-from continuum_bench.envs import bezier
 
 
 class SimulatorJacobian:
@@ -34,7 +34,9 @@ class SimulatorJacobian:
 
     def __init__(self, backend: SimBackend, delta_u: float = 0.02, hold_periods: int = 1):
         if not is_sim_backend(backend):
-            raise ValueError("the oracle Jacobian needs the MuJoCo backend (a SimBackend: simulator state to save and restore)")
+            raise ValueError(
+                "the oracle Jacobian needs the MuJoCo backend (a SimBackend: simulator state to save and restore)"
+            )
         if not 0.0 < delta_u <= 0.2:
             raise ValueError(f"delta_u must be in (0, 0.2], got {delta_u}")
         if hold_periods < 1:

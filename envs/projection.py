@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from continuum_bench.envs.camera import project
 from continuum_bench.envs import bezier
+from continuum_bench.envs.camera import project
 
 
 def projected_control_points(backbone_m: np.ndarray, camera_matrix: np.ndarray) -> np.ndarray:

@@ -43,7 +43,6 @@ if TYPE_CHECKING:
     from continuum_bench.envs.env import TendonRobotEnv
 
 
-
 @dataclass(frozen=True, kw_only=True)
 class TaskConfig:
     regulation_duration_s: float = 10.0
@@ -96,8 +95,10 @@ class TaskInstance:
 
 def _require_simulator(env: TendonRobotEnv, task: str) -> None:
     if not is_sim_backend(env.backend):
-        raise ValueError(f"the {task} task places the obstacle from the simulated 3D backbone; on a real robot "
-                         "run regulation and tracking (place a physical obstacle by hand and judge contact yourself)")
+        raise ValueError(
+            f"the {task} task places the obstacle from the simulated 3D backbone; on a real robot "
+            "run regulation and tracking (place a physical obstacle by hand and judge contact yourself)"
+        )
 
 
 def _static_reference(env: TendonRobotEnv, u: np.ndarray, seed: int, cfg: TaskConfig) -> dict:
@@ -129,14 +130,23 @@ def _constant(inst_kwargs: dict, ref: dict, n: int) -> dict:
     return inst_kwargs
 
 
-def regulation_tasks(env: TendonRobotEnv, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
+def regulation_tasks(
+    env: TendonRobotEnv, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()
+) -> list[TaskInstance]:
     n_steps = int(round(cfg.regulation_duration_s / env.backend.control_dt_s))
     out = []
     for i in range(n):
         u = rng.uniform(-cfg.reference_u_max, cfg.reference_u_max, N_INPUTS)
         ref = _static_reference(env, u, int(rng.integers(2**31 - 1)), cfg)
-        out.append(TaskInstance(**_constant(dict(task="regulation", name=f"regulation_{i:02d}", n_steps=n_steps,
-                                                 initial_u=None, reference_u=u), ref, n_steps)))
+        out.append(
+            TaskInstance(
+                **_constant(
+                    dict(task="regulation", name=f"regulation_{i:02d}", n_steps=n_steps, initial_u=None, reference_u=u),
+                    ref,
+                    n_steps,
+                )
+            )
+        )
     return out
 
 
@@ -164,8 +174,9 @@ def tracking_tasks(env: TendonRobotEnv, rng: np.random.Generator, cfg: TaskConfi
     for kind in ("infinity", "eight"):
         t = np.arange(n_steps + 1) * dt
         cmds = tracking_command(kind, t, cfg)
-        obs, info = env.reset(seed=int(rng.integers(2**31 - 1)),
-                              options={"initial_u": cmds[0], "settle_steps": cfg.settle_steps})
+        obs, info = env.reset(
+            seed=int(rng.integers(2**31 - 1)), options={"initial_u": cmds[0], "settle_steps": cfg.settle_steps}
+        )
         shapes, tips, bbs = [], [], []
         for k in range(1, n_steps + 1):
             obs, _, _, _, info = env.step(cmds[k])
@@ -173,12 +184,20 @@ def tracking_tasks(env: TendonRobotEnv, rng: np.random.Generator, cfg: TaskConfi
             tips.append(obs["tip"])
             bbs.append(info["ground_truth"]["backbone_m"] if "ground_truth" in info else np.zeros((1, 3)))
         shapes, tips = np.asarray(shapes, np.float64), np.asarray(tips, np.float64)
-        out.append(TaskInstance(
-            task="tracking", name=f"tracking_{kind}", n_steps=n_steps,
-            shape_ref=shapes, shape_ref_rate=np.gradient(shapes, dt, axis=0),
-            tip_ref=tips, tip_ref_rate=np.gradient(tips, dt, axis=0),
-            backbone_ref=np.asarray(bbs), initial_u=cmds[0], reference_u=cmds[1:],
-        ))
+        out.append(
+            TaskInstance(
+                task="tracking",
+                name=f"tracking_{kind}",
+                n_steps=n_steps,
+                shape_ref=shapes,
+                shape_ref_rate=np.gradient(shapes, dt, axis=0),
+                tip_ref=tips,
+                tip_ref_rate=np.gradient(tips, dt, axis=0),
+                backbone_ref=np.asarray(bbs),
+                initial_u=cmds[0],
+                reference_u=cmds[1:],
+            )
+        )
     return out
 
 
@@ -199,7 +218,9 @@ def image_distances(backbone: np.ndarray, point: np.ndarray, cams: dict, views) 
     return out
 
 
-def _naive_backbones(planner_env: TendonRobotEnv, u0: np.ndarray | None, u1: np.ndarray, n: int, seed: int) -> list[np.ndarray]:
+def _naive_backbones(
+    planner_env: TendonRobotEnv, u0: np.ndarray | None, u1: np.ndarray, n: int, seed: int
+) -> list[np.ndarray]:
     opts = {} if u0 is None else {"initial_u": u0}
     _, info = planner_env.reset(seed=seed, options=opts)
     start = np.zeros(N_INPUTS) if u0 is None else u0
@@ -210,7 +231,9 @@ def _naive_backbones(planner_env: TendonRobotEnv, u0: np.ndarray | None, u1: np.
     return out
 
 
-def obstacle_tasks(env: TendonRobotEnv, planner_env: TendonRobotEnv, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
+def obstacle_tasks(
+    env: TendonRobotEnv, planner_env: TendonRobotEnv, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()
+) -> list[TaskInstance]:
     """Regulation past a static obstacle; `planner_env` is a projected-mode env (no rendering)."""
     _require_simulator(env, "obstacle")
     dt = env.backend.control_dt_s
@@ -219,7 +242,7 @@ def obstacle_tasks(env: TendonRobotEnv, planner_env: TendonRobotEnv, rng: np.ran
     r_obs = env.backend.obstacle_radius_m
     out = []
     for i in range(n):
-        for draw in range(cfg.max_draws):
+        for draw in range(cfg.max_draws):  # noqa: B007  (the count is recorded below)
             u = rng.uniform(-cfg.reference_u_max, cfg.reference_u_max, N_INPUTS)
             seed = int(rng.integers(2**31 - 1))
             path = _naive_backbones(planner_env, None, u, 20, seed)
@@ -227,8 +250,10 @@ def obstacle_tasks(env: TendonRobotEnv, planner_env: TendonRobotEnv, rng: np.ran
             mid = path[len(path) // 2]
             j = int(rng.integers(int(0.45 * len(mid)), int(0.85 * len(mid))))
             p = mid[j]
-            ok = (_point_polyline_distance(p, start_bb) >= cfg.obstacle_clear_m + r_obs
-                  and _point_polyline_distance(p, end_bb) >= cfg.obstacle_clear_m + r_obs)
+            ok = (
+                _point_polyline_distance(p, start_bb) >= cfg.obstacle_clear_m + r_obs
+                and _point_polyline_distance(p, end_bb) >= cfg.obstacle_clear_m + r_obs
+            )
             margin = cfg.warning_distance_px + 2.0
             ok = ok and max(image_distances(start_bb, p, cams, env.views)) > margin
             ok = ok and max(image_distances(end_bb, p, cams, env.views)) > margin
@@ -237,9 +262,23 @@ def obstacle_tasks(env: TendonRobotEnv, planner_env: TendonRobotEnv, rng: np.ran
         else:
             raise RuntimeError(f"no obstacle placement found in {cfg.max_draws} draws; relax TaskConfig")
         ref = _static_reference(env, u, seed, cfg)
-        out.append(TaskInstance(**_constant(dict(
-            task="obstacle", name=f"obstacle_{i:02d}", n_steps=n_steps, initial_u=None, reference_u=u,
-            obstacle_path_m=np.repeat(p[None], n_steps, axis=0), info={"draws": draw + 1}), ref, n_steps)))
+        out.append(
+            TaskInstance(
+                **_constant(
+                    dict(
+                        task="obstacle",
+                        name=f"obstacle_{i:02d}",
+                        n_steps=n_steps,
+                        initial_u=None,
+                        reference_u=u,
+                        obstacle_path_m=np.repeat(p[None], n_steps, axis=0),
+                        info={"draws": draw + 1},
+                    ),
+                    ref,
+                    n_steps,
+                )
+            )
+        )
     return out
 
 
@@ -248,7 +287,9 @@ def _straight_backbone(planner_env: TendonRobotEnv, seed: int) -> np.ndarray:
     return info["ground_truth"]["backbone_m"]
 
 
-def self_motion_tasks(env: TendonRobotEnv, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
+def self_motion_tasks(
+    env: TendonRobotEnv, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()
+) -> list[TaskInstance]:
     _require_simulator(env, "self_motion")
     dt = env.backend.control_dt_s
     n_steps = int(round(cfg.self_motion_duration_s / dt))
@@ -266,9 +307,22 @@ def self_motion_tasks(env: TendonRobotEnv, rng: np.random.Generator, n: int, cfg
         d /= np.linalg.norm(d)
         travel = np.minimum(np.arange(1, n_steps + 1) * dt * cfg.self_motion_speed_m_s, cfg.self_motion_approach_m)
         path = target + d * (cfg.self_motion_approach_m - travel)[:, None]
-        out.append(TaskInstance(**_constant(dict(
-            task="self_motion", name=f"self_motion_{i:02d}", n_steps=n_steps, initial_u=u, reference_u=u,
-            obstacle_path_m=path), ref, n_steps)))
+        out.append(
+            TaskInstance(
+                **_constant(
+                    dict(
+                        task="self_motion",
+                        name=f"self_motion_{i:02d}",
+                        n_steps=n_steps,
+                        initial_u=u,
+                        reference_u=u,
+                        obstacle_path_m=path,
+                    ),
+                    ref,
+                    n_steps,
+                )
+            )
+        )
     return out
 
 
@@ -289,23 +343,46 @@ class TaskSpec:
 
 # The four tasks of the paper, in the order instances are built (the order the rng is consumed in).
 TASKS: dict[str, TaskSpec] = {
-    "regulation": TaskSpec(build=lambda env, planner, rng, n, cfg: regulation_tasks(env, rng, n, cfg),
-                           default_episodes=4, fixed_instances=False, needs_simulator=False,
-                           summary="shape-position regulation to a reachable reference"),
-    "tracking": TaskSpec(build=lambda env, planner, rng, n, cfg: tracking_tasks(env, rng, cfg),
-                         default_episodes=2, fixed_instances=True, needs_simulator=False,
-                         summary="tracking of references whose tip traces an infinity and an 8"),
-    "obstacle": TaskSpec(build=obstacle_tasks, default_episodes=1, fixed_instances=False, needs_simulator=True,
-                         summary="regulation past a static obstacle on the naive path"),
-    "self_motion": TaskSpec(build=lambda env, planner, rng, n, cfg: self_motion_tasks(env, rng, n, cfg),
-                            default_episodes=1, fixed_instances=False, needs_simulator=True,
-                            summary="tip held while an obstacle sweeps through the body"),
+    "regulation": TaskSpec(
+        build=lambda env, planner, rng, n, cfg: regulation_tasks(env, rng, n, cfg),
+        default_episodes=4,
+        fixed_instances=False,
+        needs_simulator=False,
+        summary="shape-position regulation to a reachable reference",
+    ),
+    "tracking": TaskSpec(
+        build=lambda env, planner, rng, n, cfg: tracking_tasks(env, rng, cfg),
+        default_episodes=2,
+        fixed_instances=True,
+        needs_simulator=False,
+        summary="tracking of references whose tip traces an infinity and an 8",
+    ),
+    "obstacle": TaskSpec(
+        build=obstacle_tasks,
+        default_episodes=1,
+        fixed_instances=False,
+        needs_simulator=True,
+        summary="regulation past a static obstacle on the naive path",
+    ),
+    "self_motion": TaskSpec(
+        build=lambda env, planner, rng, n, cfg: self_motion_tasks(env, rng, n, cfg),
+        default_episodes=1,
+        fixed_instances=False,
+        needs_simulator=True,
+        summary="tip held while an obstacle sweeps through the body",
+    ),
 }
 TASK_NAMES: tuple[str, ...] = tuple(TASKS)
 
 
-def build_tasks(env: TendonRobotEnv, planner_env: TendonRobotEnv, tasks: tuple[str, ...], rng: np.random.Generator,
-                episodes: dict, cfg: TaskConfig = TaskConfig()) -> list[TaskInstance]:
+def build_tasks(
+    env: TendonRobotEnv,
+    planner_env: TendonRobotEnv,
+    tasks: tuple[str, ...],
+    rng: np.random.Generator,
+    episodes: dict,
+    cfg: TaskConfig = TaskConfig(),
+) -> list[TaskInstance]:
     """All requested task instances, in `TASKS` order.
 
     Args:

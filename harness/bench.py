@@ -61,10 +61,10 @@ def bench_control(checkpoint: str | None = None, steps: int = 300, seed: int = 0
     """
     import torch
 
+    from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM
     from continuum_bench.control.hybrid import HybridConfig
     from continuum_bench.control.jacobians import JACOBIAN_MODES
     from continuum_bench.control.obstacle import ObstacleAwareController
-    from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM
     from continuum_bench.selfmodel import node
 
     torch.set_num_threads(1)
@@ -72,8 +72,9 @@ def bench_control(checkpoint: str | None = None, steps: int = 300, seed: int = 0
         models = node.load_selfmodels(checkpoint)
     else:
         cfg = node.NodeConfig()
-        models = node.SelfModels(node.NodeModel(SHAPE_DIM, cfg).eval(), node.NodeModel(TIP_DIM, cfg).eval(),
-                                 {"control_dt_s": 0.05})
+        models = node.SelfModels(
+            node.NodeModel(SHAPE_DIM, cfg).eval(), node.NodeModel(TIP_DIM, cfg).eval(), {"control_dt_s": 0.05}
+        )
     env = TendonRobotEnv(obs_mode="projected")
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
@@ -90,8 +91,7 @@ def bench_control(checkpoint: str | None = None, steps: int = 300, seed: int = 0
         ctl = ObstacleAwareController(models, base_px, HybridConfig(jacobian=mode))
         times = []
         for k in range(warmup_steps + steps):
-            o = dict(states[k % len(states)], shape_ref=ref["shape"], tip_ref=ref["tip"],
-                     obstacle_px=base_px + 60.0)
+            o = dict(states[k % len(states)], shape_ref=ref["shape"], tip_ref=ref["tip"], obstacle_px=base_px + 60.0)
             t0 = time.perf_counter()
             ctl.predict(o)
             if k >= warmup_steps:

@@ -67,7 +67,11 @@ def ensure_selfmodels(cfg: CacheSettings, log=print):
         except CheckpointError as exc:
             log(f"self-models: {exc}; training again")
     ds = ensure_dataset(cfg, log)
-    node_cfg = node.NodeConfig(seed=cfg.seed) if cfg.node_epochs is None else node.NodeConfig(seed=cfg.seed, epochs=cfg.node_epochs)
+    node_cfg = (
+        node.NodeConfig(seed=cfg.seed)
+        if cfg.node_epochs is None
+        else node.NodeConfig(seed=cfg.seed, epochs=cfg.node_epochs)
+    )
     models, report = training.train_selfmodels(ds, node_cfg)
     node.save_selfmodels(models, ckpt_path)
     log(f"self-models: trained in {report['train_s_total']:.0f} s -> {ckpt_path}")
@@ -77,11 +81,13 @@ def ensure_selfmodels(cfg: CacheSettings, log=print):
 
 def format_training_report(rep: dict) -> str:
     s, p = rep["shape"], rep["tip"]
-    return (f"held-out one-step error: shape {s['one_step_mean_px']:.2f} px mean (hold-still baseline "
-            f"{s['hold_baseline_mean_px']:.2f} px), tip {p['one_step_mean_mm']:.2f} mm mean (baseline "
-            f"{p['hold_baseline_mean_mm']:.2f} mm); 20-step open-loop rollout: shape "
-            f"{s['rollout20_mean_px'] or float('nan'):.2f} px, tip {p['rollout20_mean_mm'] or float('nan'):.2f} mm "
-            f"({s['rollout_windows']} windows)")
+    return (
+        f"held-out one-step error: shape {s['one_step_mean_px']:.2f} px mean (hold-still baseline "
+        f"{s['hold_baseline_mean_px']:.2f} px), tip {p['one_step_mean_mm']:.2f} mm mean (baseline "
+        f"{p['hold_baseline_mean_mm']:.2f} mm); 20-step open-loop rollout: shape "
+        f"{s['rollout20_mean_px'] or float('nan'):.2f} px, tip {p['rollout20_mean_mm'] or float('nan'):.2f} mm "
+        f"({s['rollout_windows']} windows)"
+    )
 
 
 def ensure_dvik(cfg: CacheSettings, log=print) -> Path:

@@ -22,10 +22,13 @@ from continuum_bench.harness.contenders import CONTROLLER_NAMES
 
 
 def _add_demo(sub) -> None:
-    p = sub.add_parser("demo", help="run a short demo episode; write both views with fitted curves to MP4 and PNG",
-                       description="Drive the simulated robot along a smooth command path for a few "
-                       "seconds with the obstacle in the scene, encode both camera views every control "
-                       "period and write DEMO/demo.mp4, DEMO/demo.png (three instants) and DEMO/demo.json.")
+    p = sub.add_parser(
+        "demo",
+        help="run a short demo episode; write both views with fitted curves to MP4 and PNG",
+        description="Drive the simulated robot along a smooth command path for a few "
+        "seconds with the obstacle in the scene, encode both camera views every control "
+        "period and write DEMO/demo.mp4, DEMO/demo.png (three instants) and DEMO/demo.json.",
+    )
     p.add_argument("--out", default="results/demo", help="output folder (default: results/demo)")
     p.add_argument("--duration-s", type=float, default=6.0, help="episode length in seconds (default 6)")
     p.add_argument("--seed", type=int, default=0, help="seed of the env's noise (default 0)")
@@ -34,88 +37,142 @@ def _add_demo(sub) -> None:
 
 
 def _add_collect(sub) -> None:
-    p = sub.add_parser("collect", help="explore the workspace and save self-model training samples",
-                       description="Drive the simulated robot along a random waypoint walk in command space "
-                       "(command held over each control period) and save samples (x_s(t0), u(t0), x_s(t+)) and "
-                       "(x_p(t0), u(t0), x_p(t+)) to an .npz with schema version, env config and seed.")
+    p = sub.add_parser(
+        "collect",
+        help="explore the workspace and save self-model training samples",
+        description="Drive the simulated robot along a random waypoint walk in command space "
+        "(command held over each control period) and save samples (x_s(t0), u(t0), x_s(t+)) and "
+        "(x_p(t0), u(t0), x_p(t+)) to an .npz with schema version, env config and seed.",
+    )
     p.add_argument("--samples", type=int, default=1000, help="number of samples (default 1000, the paper's)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--obs-mode", choices=OBS_MODES, default="image",
-                   help="image: render and encode (what the controller sees, default); projected: no rendering")
+    p.add_argument(
+        "--obs-mode",
+        choices=OBS_MODES,
+        default="image",
+        help="image: render and encode (what the controller sees, default); projected: no rendering",
+    )
     p.add_argument("--out", default="results/cache/dataset.npz", help="output file (default results/cache/dataset.npz)")
     p.set_defaults(func=commands.cmd_collect)
 
 
 def _add_train(sub) -> None:
-    p = sub.add_parser("train", help="train models (selfmodel, rl, dvik)", description="Train models from collected data.")
+    p = sub.add_parser(
+        "train", help="train models (selfmodel, rl, dvik)", description="Train models from collected data."
+    )
     tsub = p.add_subparsers(dest="what", required=True, metavar="WHAT")
-    t = tsub.add_parser("selfmodel", help="train the shape and tip neural ODEs",
-                        description="Train the shape NODE and the tip NODE (torchdiffeq, RK4 over one control "
-                        "period, command held) on a dataset; print held-out one-step errors (px, mm) and a "
-                        "20-step open-loop rollout error; save a checkpoint (state_dict + JSON metadata).")
+    t = tsub.add_parser(
+        "selfmodel",
+        help="train the shape and tip neural ODEs",
+        description="Train the shape NODE and the tip NODE (torchdiffeq, RK4 over one control "
+        "period, command held) on a dataset; print held-out one-step errors (px, mm) and a "
+        "20-step open-loop rollout error; save a checkpoint (state_dict + JSON metadata).",
+    )
     t.add_argument("--data", default="results/cache/dataset.npz", help="dataset from `continuum-bench collect`")
-    t.add_argument("--out", default="results/cache/selfmodel.pt", help="checkpoint path (a .json sidecar is written too)")
+    t.add_argument(
+        "--out", default="results/cache/selfmodel.pt", help="checkpoint path (a .json sidecar is written too)"
+    )
     t.add_argument("--epochs", type=int, default=None, help="training iterations (default: NodeConfig's)")
-    t.add_argument("--ensemble", type=int, default=None, help="NODEs per model, averaged (default: NodeConfig's; "
-                   "1 = the paper's single NODE)")
-    t.add_argument("--no-prev-u", action="store_true", help="the paper's f_NN(x, u, t): do not give the nets the "
-                   "command held over the previous period (docs/decisions.md explains the default)")
+    t.add_argument(
+        "--ensemble",
+        type=int,
+        default=None,
+        help="NODEs per model, averaged (default: NodeConfig's; 1 = the paper's single NODE)",
+    )
+    t.add_argument(
+        "--no-prev-u",
+        action="store_true",
+        help="the paper's f_NN(x, u, t): do not give the nets the "
+        "command held over the previous period (docs/decisions.md explains the default)",
+    )
     t.add_argument("--seed", type=int, default=0)
     t.set_defaults(func=commands.cmd_train_selfmodel)
-    t = tsub.add_parser("dvik", help="train the DVIK baseline (single-view CNN inverse kinematics)",
-                        description="Train deep visual inverse kinematics (after Almanzor et al., T-RO 2023): a CNN "
-                        "from (current view-1 image, current command, goal view-1 image) to the command that reaches "
-                        "the goal, on the view-1 frames of an image-mode dataset; print the held-out command MSE; "
-                        "save a checkpoint (state_dict + JSON metadata).")
-    t.add_argument("--data", default="results/cache/dataset.npz",
-                   help="image-mode dataset from `continuum-bench collect` (schema v2, with view-1 frames)")
+    t = tsub.add_parser(
+        "dvik",
+        help="train the DVIK baseline (single-view CNN inverse kinematics)",
+        description="Train deep visual inverse kinematics (after Almanzor et al., T-RO 2023): a CNN "
+        "from (current view-1 image, current command, goal view-1 image) to the command that reaches "
+        "the goal, on the view-1 frames of an image-mode dataset; print the held-out command MSE; "
+        "save a checkpoint (state_dict + JSON metadata).",
+    )
+    t.add_argument(
+        "--data",
+        default="results/cache/dataset.npz",
+        help="image-mode dataset from `continuum-bench collect` (schema v2, with view-1 frames)",
+    )
     t.add_argument("--out", default="results/cache/dvik.pt", help="checkpoint path (a .json sidecar is written too)")
     t.add_argument("--epochs", type=int, default=None, help="training epochs (default: DvikConfig's)")
     t.add_argument("--pairs-per-epoch", type=int, default=None, help="training pairs per epoch (default: DvikConfig's)")
     t.add_argument("--seed", type=int, default=0)
     t.set_defaults(func=commands.cmd_train_dvik)
-    t = tsub.add_parser("rl", help="train an RL baseline (stable-baselines3 SAC or PPO) on the goal-conditioned env",
-                        description="Train SAC or PPO (stable-baselines3, `pip install -e .[rl]`) on "
-                        "ContinuumBench/TendonRobotGoal-v0 with projected observations (no rendering), reward "
-                        "-(mean control-point error/10 px + tip error/10 mm). Evaluates on fixed goals during "
-                        "training and writes OUT/model.zip (SB3 save), OUT/model.json (config, observation "
-                        "scale, versions, learning curve data) and OUT/learning_curve.png.")
+    t = tsub.add_parser(
+        "rl",
+        help="train an RL baseline (stable-baselines3 SAC or PPO) on the goal-conditioned env",
+        description="Train SAC or PPO (stable-baselines3, `pip install -e .[rl]`) on "
+        "ContinuumBench/TendonRobotGoal-v0 with projected observations (no rendering), reward "
+        "-(mean control-point error/10 px + tip error/10 mm). Evaluates on fixed goals during "
+        "training and writes OUT/model.zip (SB3 save), OUT/model.json (config, observation "
+        "scale, versions, learning curve data) and OUT/learning_curve.png.",
+    )
     t.add_argument("--algo", choices=tuple(ALGOS), default="sac", help="algorithm (default sac)")
-    t.add_argument("--timesteps", type=int, default=None,
-                   help="env steps (default: the documented budget, 25000 for sac, 100000 for ppo)")
+    t.add_argument(
+        "--timesteps",
+        type=int,
+        default=None,
+        help="env steps (default: the documented budget, 25000 for sac, 100000 for ppo)",
+    )
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--her", action="store_true", help="SAC with HER (HerReplayBuffer, 'future' relabelling)")
     t.add_argument("--episode-steps", type=int, default=None, help="control periods per training episode (default 50)")
     t.add_argument("--eval-episodes", type=int, default=None, help="fixed goals per periodic evaluation (default 8)")
     t.add_argument("--out", default=None, help="output folder (default results/rl/ALGO[_her]_seedS)")
-    t.add_argument("--tensorboard", default=None, metavar="DIR", help="also write TensorBoard logs to DIR (needs tensorboard)")
-    t.add_argument("--max-wall-min", type=float, default=None,
-                   help="stop training early after this many minutes (recorded in the sidecar)")
+    t.add_argument(
+        "--tensorboard", default=None, metavar="DIR", help="also write TensorBoard logs to DIR (needs tensorboard)"
+    )
+    t.add_argument(
+        "--max-wall-min",
+        type=float,
+        default=None,
+        help="stop training early after this many minutes (recorded in the sidecar)",
+    )
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.set_defaults(func=commands.cmd_train_rl)
 
 
 def _add_eval(sub) -> None:
-    p = sub.add_parser("eval", help="run the paper's four tasks with a controller; write metrics, report, figures, videos",
-                       description="Evaluate a controller on the four tasks of the paper (regulation, tracking, "
-                       "obstacle-aware regulation, self-motion) on the simulated robot in image mode. Collects "
-                       "data and trains the self-models first when the cache has none for this seed. Writes "
-                       "OUT/metrics.json, OUT/report.md, OUT/figures/*.png, OUT/videos/*.mp4, OUT/episodes/*.npz.")
-    p.add_argument("--controller", default="node", choices=CONTROLLER_NAMES,
-                   help="controller to evaluate (default node: the paper's method; dvik, sac, ppo: baselines, trained "
-                   "into the cache when missing; oracle: the simulator's Jacobian; broyden: model-free)")
+    p = sub.add_parser(
+        "eval",
+        help="run the paper's four tasks with a controller; write metrics, report, figures, videos",
+        description="Evaluate a controller on the four tasks of the paper (regulation, tracking, "
+        "obstacle-aware regulation, self-motion) on the simulated robot in image mode. Collects "
+        "data and trains the self-models first when the cache has none for this seed. Writes "
+        "OUT/metrics.json, OUT/report.md, OUT/figures/*.png, OUT/videos/*.mp4, OUT/episodes/*.npz.",
+    )
+    p.add_argument(
+        "--controller",
+        default="node",
+        choices=CONTROLLER_NAMES,
+        help="controller to evaluate (default node: the paper's method; dvik, sac, ppo: baselines, trained "
+        "into the cache when missing; oracle: the simulator's Jacobian; broyden: model-free)",
+    )
     p.add_argument("--checkpoint", default=None, help="checkpoint for dvik/sac/ppo instead of the cached one")
     p.add_argument("--tasks", default="all", help=f"'all' or a comma list of {','.join(TASK_NAMES)}")
     p.add_argument("--seed", type=int, default=0, help="seed of data, training, references and noise (default 0)")
     p.add_argument("--episodes", type=int, default=4, help="regulation episodes (default 4, the paper's count)")
     p.add_argument("--obstacle-episodes", type=int, default=1, help="obstacle-aware regulation episodes (default 1)")
     p.add_argument("--self-motion-episodes", type=int, default=1, help="self-motion episodes (default 1)")
-    p.add_argument("--samples", type=int, default=1000, help="exploration samples if no dataset is cached (default 1000)")
+    p.add_argument(
+        "--samples", type=int, default=1000, help="exploration samples if no dataset is cached (default 1000)"
+    )
     p.add_argument("--epochs", type=int, default=None, help="self-model training iterations if none is cached")
     p.add_argument("--jacobian", choices=JACOBIAN_MODES, default="fd", help="Jacobian of the self-models (default fd)")
-    p.add_argument("--law", choices=tuple(LAWS), default="stacked",
-                   help="hybrid law of node/oracle/broyden: stacked (default: one least-squares solve of the shape and "
-                   "tip tasks, lambda 8/s) or paper (the paper's sum of the two terms, lambda 4/s); control/hybrid.py")
+    p.add_argument(
+        "--law",
+        choices=tuple(LAWS),
+        default="stacked",
+        help="hybrid law of node/oracle/broyden: stacked (default: one least-squares solve of the shape and "
+        "tip tasks, lambda 8/s) or paper (the paper's sum of the two terms, lambda 4/s); control/hybrid.py",
+    )
     p.add_argument("--out", default="results/eval", help="results folder (default results/eval)")
     p.add_argument("--cache", default="results/cache", help="where datasets and checkpoints are cached")
     p.add_argument("--no-video", action="store_true", help="skip the per-episode videos")
@@ -123,23 +180,36 @@ def _add_eval(sub) -> None:
 
 
 def _add_compare(sub) -> None:
-    p = sub.add_parser("compare", help="run every contender on the same references and obstacle case; write the comparison",
-                       description="The paper's comparison: N random reachable reference shapes (final shape error "
-                       "per view) and the obstacle case (contact, minimum clearance), plus tracking and self-motion "
-                       "for the contenders that can do them; the same references, seeds and time budget for every "
-                       "controller, image observations. Trains missing baselines into the cache with their default "
-                       "budgets first (README.md gives the training times). Writes "
-                       "OUT/comparison.json, OUT/comparison.md (table and the paper's claims, reproduced or not) and "
-                       "OUT/boxplot_view1.png, OUT/boxplot_view2.png.")
-    p.add_argument("--controllers", default=",".join(CONTROLLER_NAMES),
-                   help=f"comma list (default all: {','.join(CONTROLLER_NAMES)})")
+    p = sub.add_parser(
+        "compare",
+        help="run every contender on the same references and obstacle case; write the comparison",
+        description="The paper's comparison: N random reachable reference shapes (final shape error "
+        "per view) and the obstacle case (contact, minimum clearance), plus tracking and self-motion "
+        "for the contenders that can do them; the same references, seeds and time budget for every "
+        "controller, image observations. Trains missing baselines into the cache with their default "
+        "budgets first (README.md gives the training times). Writes "
+        "OUT/comparison.json, OUT/comparison.md (table and the paper's claims, reproduced or not) and "
+        "OUT/boxplot_view1.png, OUT/boxplot_view2.png.",
+    )
+    p.add_argument(
+        "--controllers",
+        default=",".join(CONTROLLER_NAMES),
+        help=f"comma list (default all: {','.join(CONTROLLER_NAMES)})",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of references, noise and cached models (default 0)")
     p.add_argument("--references", type=int, default=12, help="random reference shapes (default 12, the paper's)")
     p.add_argument("--obstacle-episodes", type=int, default=1, help="obstacle cases (default 1)")
     p.add_argument("--no-tasks", action="store_true", help="skip the tracking and self-motion tasks")
-    p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
-                   help="use this checkpoint for a contender (repeatable), e.g. dvik=my_dvik.pt")
-    p.add_argument("--samples", type=int, default=1000, help="exploration samples if no dataset is cached (default 1000)")
+    p.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        metavar="NAME=PATH",
+        help="use this checkpoint for a contender (repeatable), e.g. dvik=my_dvik.pt",
+    )
+    p.add_argument(
+        "--samples", type=int, default=1000, help="exploration samples if no dataset is cached (default 1000)"
+    )
     p.add_argument("--out", default="results/compare", help="results folder (default results/compare)")
     p.add_argument("--cache", default="results/cache", help="where datasets and checkpoints are cached")
     p.set_defaults(func=commands.cmd_compare)
@@ -148,19 +218,27 @@ def _add_compare(sub) -> None:
 def _add_bench(sub) -> None:
     p = sub.add_parser("bench", help="speed benchmarks", description="Speed benchmarks (wall-clock; not tests).")
     bsub = p.add_subparsers(dest="target", required=True, metavar="TARGET")
-    b = bsub.add_parser("env", help="env control steps/s and real-time factor in both obs modes, encoder ms/view",
-                        description="Step the env with random commands in obs_mode=image and "
-                        "obs_mode=projected; print control steps per second, the real-time factor "
-                        "(simulated seconds per wall second) and the encoder's time per view.")
+    b = bsub.add_parser(
+        "env",
+        help="env control steps/s and real-time factor in both obs modes, encoder ms/view",
+        description="Step the env with random commands in obs_mode=image and "
+        "obs_mode=projected; print control steps per second, the real-time factor "
+        "(simulated seconds per wall second) and the encoder's time per view.",
+    )
     b.add_argument("--steps", type=int, default=200, help="timed control steps per mode (default 200)")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--repeats", type=int, default=5, help="timed runs per mode; the median is reported (default 5)")
     b.add_argument("--json", action="store_true", help="print the results as JSON")
     b.set_defaults(func=commands.cmd_bench_env)
-    b = bsub.add_parser("control", help="controller step time for each Jacobian mode",
-                        description="Time one step of the node controller (both Jacobians, pseudo-inverses, "
-                        "integration) for jacobian=fd, exact and func on recorded states.")
-    b.add_argument("--checkpoint", default=None, help="self-model checkpoint (default: an untrained model of the default size)")
+    b = bsub.add_parser(
+        "control",
+        help="controller step time for each Jacobian mode",
+        description="Time one step of the node controller (both Jacobians, pseudo-inverses, "
+        "integration) for jacobian=fd, exact and func on recorded states.",
+    )
+    b.add_argument(
+        "--checkpoint", default=None, help="self-model checkpoint (default: an untrained model of the default size)"
+    )
     b.add_argument("--steps", type=int, default=300, help="timed steps per mode (default 300)")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--json", action="store_true")

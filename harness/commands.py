@@ -17,11 +17,12 @@ from continuum_bench.harness.contenders import CONTROLLER_NAMES
 def cmd_demo(args: argparse.Namespace) -> int:
     from continuum_bench.harness.demo import run_demo
 
-    summary = run_demo(Path(args.out), duration_s=args.duration_s, seed=args.seed,
-                       obstacle=not args.no_obstacle)
+    summary = run_demo(Path(args.out), duration_s=args.duration_s, seed=args.seed, obstacle=not args.no_obstacle)
     print(f"wrote {summary['video']} ({summary['steps']} frames) and {summary['png']}")
-    print(f"encodings held (untrusted) over the episode: {summary['held_encodings']}; "
-          f"steps in contact with the obstacle: {summary['steps_in_contact']}")
+    print(
+        f"encodings held (untrusted) over the episode: {summary['held_encodings']}; "
+        f"steps in contact with the obstacle: {summary['steps_in_contact']}"
+    )
     return 0
 
 
@@ -34,10 +35,12 @@ def cmd_bench_env(args: argparse.Namespace) -> int:
         return 0
     for mode in ("image", "projected"):
         r = res[mode]
-        print(f"{mode:9s}: {r['steps_per_s']:7.1f} control steps/s, real-time factor "
-              f"{r['real_time_factor']:5.2f}x (range {r['real_time_factor_range'][0]:.2f}-"
-              f"{r['real_time_factor_range'][1]:.2f} over {r['repeats']} runs; {r['ms_per_step']:.2f} ms/step, "
-              f"control_dt_s={r['control_dt_s']})")
+        print(
+            f"{mode:9s}: {r['steps_per_s']:7.1f} control steps/s, real-time factor "
+            f"{r['real_time_factor']:5.2f}x (range {r['real_time_factor_range'][0]:.2f}-"
+            f"{r['real_time_factor_range'][1]:.2f} over {r['repeats']} runs; {r['ms_per_step']:.2f} ms/step, "
+            f"control_dt_s={r['control_dt_s']})"
+        )
     e = res["encoder_ms_per_view"]
     print(f"encoder  : {e['median']:.2f} ms per view (median), {e['p95']:.2f} ms (95th percentile)")
     return 0
@@ -48,15 +51,16 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
     ds = dataset.collect(dataset.CollectConfig(n_samples=args.samples, seed=args.seed, obs_mode=args.obs_mode))
     path = dataset.save(ds, args.out)
-    print(f"wrote {path}: {len(ds)} samples (schema {dataset.SCHEMA} v{dataset.SCHEMA_VERSION}, seed {args.seed}, "
-          f"{args.obs_mode} observations, control period {ds.control_dt_s} s)")
+    print(
+        f"wrote {path}: {len(ds)} samples (schema {dataset.SCHEMA} v{dataset.SCHEMA_VERSION}, seed {args.seed}, "
+        f"{args.obs_mode} observations, control period {ds.control_dt_s} s)"
+    )
     return 0
 
 
 def cmd_train_selfmodel(args: argparse.Namespace) -> int:
     from continuum_bench.harness.cache import format_training_report
-    from continuum_bench.selfmodel import dataset
-    from continuum_bench.selfmodel import node, training
+    from continuum_bench.selfmodel import dataset, node, training
 
     ds = dataset.load(args.data)
     kw = {"seed": args.seed}
@@ -73,8 +77,10 @@ def cmd_train_selfmodel(args: argparse.Namespace) -> int:
     models, report = training.train_selfmodels(ds, config)
     path = node.save_selfmodels(models, args.out)
     print(format_training_report(report))
-    print(f"trained on {report['n_train']} samples, held out {report['n_val']}, in {report['train_s_total']:.0f} s; "
-          f"wrote {path} and {path.with_suffix('.json')}")
+    print(
+        f"trained on {report['n_train']} samples, held out {report['n_val']}, in {report['train_s_total']:.0f} s; "
+        f"wrote {path} and {path.with_suffix('.json')}"
+    )
     return 0
 
 
@@ -103,8 +109,10 @@ def cmd_train_rl(args: argparse.Namespace) -> int:
     try:
         import stable_baselines3  # noqa: F401
     except ImportError:
-        print("`train rl` needs stable-baselines3, which is not installed; install it with "
-              "`pip install -e .[rl]`", file=sys.stderr)
+        print(
+            "`train rl` needs stable-baselines3, which is not installed; install it with `pip install -e .[rl]`",
+            file=sys.stderr,
+        )
         return 2
     from continuum_bench.baselines import rl
 
@@ -127,9 +135,11 @@ def cmd_train_rl(args: argparse.Namespace) -> int:
         return 2
     f = meta["final_eval"]
     v = f["final_shape_err_px_max_per_view"]
-    print(f"trained {cfg.algo}{' + HER' if cfg.her else ''} for {meta['timesteps_done']} steps in {meta['wall_s']:.0f} s "
-          f"({meta['steps_per_s']:.0f} steps/s); final eval on {f['episodes']} goals: shape {v[0]:.2f} / {v[1]:.2f} px "
-          f"(view 1 / view 2), tip {1e3 * f['final_tip_err_m']:.2f} mm, success {f['success_rate']:.0%}")
+    print(
+        f"trained {cfg.algo}{' + HER' if cfg.her else ''} for {meta['timesteps_done']} steps in {meta['wall_s']:.0f} s "
+        f"({meta['steps_per_s']:.0f} steps/s); final eval on {f['episodes']} goals: shape {v[0]:.2f} / {v[1]:.2f} px "
+        f"(view 1 / view 2), tip {1e3 * f['final_tip_err_m']:.2f} mm, success {f['success_rate']:.0%}"
+    )
     if meta["stopped_by_wall_limit"]:
         print(f"stopped by --max-wall-min after {meta['timesteps_done']} of {cfg.total_timesteps} steps")
     print(f"wrote {meta['paths']['model']}, {meta['paths']['sidecar']} and {meta['paths']['curve']}")
@@ -145,11 +155,25 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if bad:
         print(f"unknown task(s) {sorted(bad)}; choose from {', '.join(TASK_NAMES)} or 'all'", file=sys.stderr)
         return 2
-    episodes = {"regulation": args.episodes, "obstacle": args.obstacle_episodes, "self_motion": args.self_motion_episodes}
-    cfg = EvalConfig(controller=args.controller, tasks=tasks, seed=args.seed, episodes=episodes,
-                     out_dir=args.out, cache_dir=args.cache, n_samples=args.samples, node_epochs=args.epochs,
-                     jacobian=args.jacobian, law=args.law, video=not args.no_video,
-                     checkpoints={args.controller: args.checkpoint} if args.checkpoint else {})
+    episodes = {
+        "regulation": args.episodes,
+        "obstacle": args.obstacle_episodes,
+        "self_motion": args.self_motion_episodes,
+    }
+    cfg = EvalConfig(
+        controller=args.controller,
+        tasks=tasks,
+        seed=args.seed,
+        episodes=episodes,
+        out_dir=args.out,
+        cache_dir=args.cache,
+        n_samples=args.samples,
+        node_epochs=args.epochs,
+        jacobian=args.jacobian,
+        law=args.law,
+        video=not args.no_video,
+        checkpoints={args.controller: args.checkpoint} if args.checkpoint else {},
+    )
     res = run_eval(cfg)
     s = res["summary"]
     for task, v in s.items():
@@ -176,19 +200,33 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if bad or not names:
         print(f"unknown controller(s) {bad}; choose from {', '.join(CONTROLLER_NAMES)}", file=sys.stderr)
         return 2
-    cfg = CompareConfig(controllers=names, seed=args.seed, n_references=args.references,
-                        n_obstacle=args.obstacle_episodes, include_tasks=not args.no_tasks, out_dir=args.out,
-                        cache_dir=args.cache, n_samples=args.samples, checkpoints=_parse_checkpoints(args.checkpoint))
+    cfg = CompareConfig(
+        controllers=names,
+        seed=args.seed,
+        n_references=args.references,
+        n_obstacle=args.obstacle_episodes,
+        include_tasks=not args.no_tasks,
+        out_dir=args.out,
+        cache_dir=args.cache,
+        n_samples=args.samples,
+        checkpoints=_parse_checkpoints(args.checkpoint),
+    )
     res = run_compare(cfg)
     for name, d in res["summary"].items():
         med = d.get("median_final_shape_px") or [float("nan")] * 2
-        print(f"{name:8s} median final shape error {med[0]:6.2f} / {med[1]:6.2f} px (view 1 / view 2), "
-              f"{d.get('regulation_passed', 0)}/{d.get('references', 0)} references within the bars")
+        print(
+            f"{name:8s} median final shape error {med[0]:6.2f} / {med[1]:6.2f} px (view 1 / view 2), "
+            f"{d.get('regulation_passed', 0)}/{d.get('references', 0)} references within the bars"
+        )
     for cl in res["claims"]:
-        print(f"claim ({cl['id']}) {cl['claim']}: "
-              f"{ {True: 'reproduced', False: 'NOT reproduced', None: 'not tested'}[cl['reproduced']] }")
-    print(f"wrote {cfg.out_dir}/comparison.json, comparison.md, boxplot_view1.png, boxplot_view2.png "
-          f"in {res['total_wall_s']:.0f} s")
+        print(
+            f"claim ({cl['id']}) {cl['claim']}: "
+            f"{ {True: 'reproduced', False: 'NOT reproduced', None: 'not tested'}[cl['reproduced']] }"
+        )
+    print(
+        f"wrote {cfg.out_dir}/comparison.json, comparison.md, boxplot_view1.png, boxplot_view2.png "
+        f"in {res['total_wall_s']:.0f} s"
+    )
     return 0
 
 
@@ -200,5 +238,8 @@ def cmd_bench_control(args: argparse.Namespace) -> int:
         print(json.dumps(res, indent=2))
         return 0
     for mode, r in res["modes"].items():
-        print(f"jacobian={mode:5s}: {r['median_ms']:6.2f} ms per controller step (median), {r['p95_ms']:6.2f} ms (95th pct)")
+        print(
+            f"jacobian={mode:5s}: {r['median_ms']:6.2f} ms per controller step (median), "
+            f"{r['p95_ms']:6.2f} ms (95th pct)"
+        )
     return 0

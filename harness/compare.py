@@ -73,8 +73,10 @@ class CompareConfig:
 def build_instances(env, planner, cfg: CompareConfig) -> list:
     """The shared task instances: references, obstacle case(s), then (optionally) tracking and self-motion."""
     rng = np.random.default_rng(cfg.seed)
-    refs = [replace(inst, name=f"reference_{i:02d}")
-            for i, inst in enumerate(regulation_tasks(env, rng, cfg.n_references, cfg.task_config))]
+    refs = [
+        replace(inst, name=f"reference_{i:02d}")
+        for i, inst in enumerate(regulation_tasks(env, rng, cfg.n_references, cfg.task_config))
+    ]
     out = refs + obstacle_tasks(env, planner, rng, cfg.n_obstacle, cfg.task_config)
     if cfg.include_tasks:
         out += tracking_tasks(env, rng, cfg.task_config) + self_motion_tasks(env, rng, 1, cfg.task_config)
@@ -87,23 +89,42 @@ def summarize_contender(episodes: list[dict]) -> dict:
     if refs:
         fin = np.array([e["shape_err_px"]["final_max"] for e in refs])  # (n, 2)
         tip = np.array([e["tip_err_m"]["final"] for e in refs])
-        out.update({
-            "final_shape_px_view1": fin[:, 0].tolist(), "final_shape_px_view2": fin[:, 1].tolist(),
-            "median_final_shape_px": np.median(fin, axis=0).tolist(), "mean_final_shape_px": fin.mean(0).tolist(),
-            "median_final_tip_mm": float(1e3 * np.median(tip)),
-            "regulation_passed": int(sum(e["success"] for e in refs)),
-        })
+        out.update(
+            {
+                "final_shape_px_view1": fin[:, 0].tolist(),
+                "final_shape_px_view2": fin[:, 1].tolist(),
+                "median_final_shape_px": np.median(fin, axis=0).tolist(),
+                "mean_final_shape_px": fin.mean(0).tolist(),
+                "median_final_tip_mm": float(1e3 * np.median(tip)),
+                "regulation_passed": int(sum(e["success"] for e in refs)),
+            }
+        )
     obst = [e for e in episodes if e["task"] == "obstacle"]
     if obst:
-        out["obstacle"] = [{"name": e["name"], "contact": e["contact"], "min_clearance_m": e["min_clearance_m"],
-                            "final_shape_px": e["shape_err_px"]["final_max"], "success": e["success"]} for e in obst]
+        out["obstacle"] = [
+            {
+                "name": e["name"],
+                "contact": e["contact"],
+                "min_clearance_m": e["min_clearance_m"],
+                "final_shape_px": e["shape_err_px"]["final_max"],
+                "success": e["success"],
+            }
+            for e in obst
+        ]
     for task in ("tracking", "self_motion"):
         eps = [e for e in episodes if e["task"] == task]
         if eps:
-            out[task] = [{"name": e["name"], "max_shape_px": e["shape_err_px"]["max"],
-                          "mean_tip_mm": 1e3 * e["tip_err_m"]["mean"], "contact": e["contact"],
-                          "tip_drift_max_mm": None if e.get("tip_drift_max_m") is None else 1e3 * e["tip_drift_max_m"],
-                          "success": e["success"]} for e in eps]
+            out[task] = [
+                {
+                    "name": e["name"],
+                    "max_shape_px": e["shape_err_px"]["max"],
+                    "mean_tip_mm": 1e3 * e["tip_err_m"]["mean"],
+                    "contact": e["contact"],
+                    "tip_drift_max_mm": None if e.get("tip_drift_max_m") is None else 1e3 * e["tip_drift_max_m"],
+                    "success": e["success"],
+                }
+                for e in eps
+            ]
     return out
 
 
@@ -116,28 +137,49 @@ def paper_claims(summary: dict) -> list[dict]:
 
     claims = []
     m = med(node)
-    claims.append({
-        "id": "a", "claim": "the self-model controller's view-2 error is close to its view-1 error",
-        "test": f"median view-2 <= {CLOSE_RATIO} x median view-1 + {CLOSE_SLACK_PX} px (node, final max shape error)",
-        "numbers": m, "reproduced": None if m is None else bool(m[1] <= CLOSE_RATIO * m[0] + CLOSE_SLACK_PX)})
+    claims.append(
+        {
+            "id": "a",
+            "claim": "the self-model controller's view-2 error is close to its view-1 error",
+            "test": f"median view-2 <= {CLOSE_RATIO} x median view-1 + {CLOSE_SLACK_PX} px "
+            "(node, final max shape error)",
+            "numbers": m,
+            "reproduced": None if m is None else bool(m[1] <= CLOSE_RATIO * m[0] + CLOSE_SLACK_PX),
+        }
+    )
     d = med(dvik)
-    claims.append({
-        "id": "b", "claim": "DVIK's view-2 error is much larger than its view-1 error",
-        "test": f"median view-2 >= {MUCH_LARGER_RATIO} x median view-1 (dvik)",
-        "numbers": d, "reproduced": None if d is None else bool(d[1] >= MUCH_LARGER_RATIO * d[0])})
-    claims.append({
-        "id": "c", "claim": "the self-model controller's view-1 error is smaller than DVIK's",
-        "test": "median view-1 (node) < median view-1 (dvik)",
-        "numbers": None if m is None or d is None else {"node": m[0], "dvik": d[0]},
-        "reproduced": None if m is None or d is None else bool(m[0] < d[0])})
+    claims.append(
+        {
+            "id": "b",
+            "claim": "DVIK's view-2 error is much larger than its view-1 error",
+            "test": f"median view-2 >= {MUCH_LARGER_RATIO} x median view-1 (dvik)",
+            "numbers": d,
+            "reproduced": None if d is None else bool(d[1] >= MUCH_LARGER_RATIO * d[0]),
+        }
+    )
+    claims.append(
+        {
+            "id": "c",
+            "claim": "the self-model controller's view-1 error is smaller than DVIK's",
+            "test": "median view-1 (node) < median view-1 (dvik)",
+            "numbers": None if m is None or d is None else {"node": m[0], "dvik": d[0]},
+            "reproduced": None if m is None or d is None else bool(m[0] < d[0]),
+        }
+    )
     no, do = (None if s is None else s.get("obstacle") for s in (node, dvik))
-    claims.append({
-        "id": "d", "claim": "with the obstacle, the self-model controller avoids contact and DVIK does not",
-        "test": "no contact in any obstacle episode (node) and contact in at least one (dvik)",
-        "numbers": None if not no or not do else {"node_contact": [e["contact"] for e in no],
-                                                  "dvik_contact": [e["contact"] for e in do]},
-        "reproduced": None if not no or not do else bool(not any(e["contact"] for e in no)
-                                                         and any(e["contact"] for e in do))})
+    claims.append(
+        {
+            "id": "d",
+            "claim": "with the obstacle, the self-model controller avoids contact and DVIK does not",
+            "test": "no contact in any obstacle episode (node) and contact in at least one (dvik)",
+            "numbers": None
+            if not no or not do
+            else {"node_contact": [e["contact"] for e in no], "dvik_contact": [e["contact"] for e in do]},
+            "reproduced": None
+            if not no or not do
+            else bool(not any(e["contact"] for e in no) and any(e["contact"] for e in do)),
+        }
+    )
     return claims
 
 
@@ -147,8 +189,9 @@ def run_compare(cfg: CompareConfig, log=print) -> dict:
     t_start = time.perf_counter()
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    ecfg = EvalConfig(seed=cfg.seed, cache_dir=cfg.cache_dir, n_samples=cfg.n_samples,
-                      checkpoints=dict(cfg.checkpoints), video=False)
+    ecfg = EvalConfig(
+        seed=cfg.seed, cache_dir=cfg.cache_dir, n_samples=cfg.n_samples, checkpoints=dict(cfg.checkpoints), video=False
+    )
     env = TendonRobotEnv(obs_mode="image")
     planner = TendonRobotEnv(obs_mode="projected")
     results: dict = {"episodes": {}, "skipped": {}, "wall_s": {}}
@@ -174,9 +217,11 @@ def run_compare(cfg: CompareConfig, log=print) -> dict:
                     rec.save(out / "episodes" / name / f"{inst.name}.npz")
                 m = episode_metrics(rec)
                 eps.append(m)
-                log(f"{name:8s} {inst.name:18s} final {m['shape_err_px']['final_max'][0]:6.2f} / "
+                log(
+                    f"{name:8s} {inst.name:18s} final {m['shape_err_px']['final_max'][0]:6.2f} / "
                     f"{m['shape_err_px']['final_max'][1]:6.2f} px  tip {1e3 * m['tip_err_m']['final']:6.2f} mm  "
-                    f"contact {m['contact']}")
+                    f"contact {m['contact']}"
+                )
             results["episodes"][name] = eps
             results["skipped"][name] = skipped
             results["wall_s"][name] = time.perf_counter() - t0
@@ -189,9 +234,12 @@ def run_compare(cfg: CompareConfig, log=print) -> dict:
         "seed": cfg.seed,
         "controllers": list(cfg.controllers),
         "config": _jsonable(asdict(cfg)),
-        "protocol": {"n_references": cfg.n_references, "reference_duration_s": cfg.task_config.regulation_duration_s,
-                     "episode_seeds": "seed * 1000 + episode index, the same for every contender",
-                     "obs_mode": "image"},
+        "protocol": {
+            "n_references": cfg.n_references,
+            "reference_duration_s": cfg.task_config.regulation_duration_s,
+            "episode_seeds": "seed * 1000 + episode index, the same for every contender",
+            "obs_mode": "image",
+        },
         "summary": summary,
         "claims": paper_claims(summary),
         **results,
@@ -220,11 +268,15 @@ def plot_boxplots(summary: dict, out: Path) -> list[Path]:
             ax.boxplot(data, showfliers=True)
             ax.set_xticks(range(1, len(names) + 1), names)
             for i, d in enumerate(data, start=1):
-                ax.scatter(np.full(len(d), i) + np.linspace(-0.12, 0.12, len(d)), d, s=10, color="k", alpha=0.5, zorder=3)
+                ax.scatter(
+                    np.full(len(d), i) + np.linspace(-0.12, 0.12, len(d)), d, s=10, color="k", alpha=0.5, zorder=3
+                )
         ax.axhline(2.0, color="tab:red", lw=0.8, ls=":", label="regulation bar 2 px")
         ax.set_yscale("log")
         ax.set_ylim(bottom=0.5 * PLOT_FLOOR_PX)
-        ax.set_ylabel(f"final max shape error, view {v} (px)\n(< {PLOT_FLOOR_PX} px drawn at {PLOT_FLOOR_PX})", fontsize=8)
+        ax.set_ylabel(
+            f"final max shape error, view {v} (px)\n(< {PLOT_FLOOR_PX} px drawn at {PLOT_FLOOR_PX})", fontsize=8
+        )
         n_refs = max((summary[n]["references"] for n in names), default=0)
         ax.set_title(f"view {v}: {n_refs} reference shapes, same seeds for every controller")
         ax.legend(loc="upper left", fontsize=8)
@@ -242,30 +294,45 @@ def _f(x, digits=2, scale=1.0):
 
 def markdown(c: dict) -> str:
     s = c["summary"]
-    lines = [f"# Comparison (seed {c['seed']}, image observations)", "",
-             f"{c['protocol']['n_references']} reference shapes × {c['protocol']['reference_duration_s']:.0f} s each, "
-             "the same references, seeds and time budget for every controller. Final = at the end of the episode; "
-             "shape error = largest control-point distance in the view.", "",
-             "| controller | final shape err view 1 median (px) | view 2 median (px) | tip final median (mm) "
-             "| references within bars | obstacle: contact (min clearance mm) | tracking max shape px / mean tip mm "
-             "| self-motion drift (mm) |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# Comparison (seed {c['seed']}, image observations)",
+        "",
+        f"{c['protocol']['n_references']} reference shapes × {c['protocol']['reference_duration_s']:.0f} s each, "
+        "the same references, seeds and time budget for every controller. Final = at the end of the episode; "
+        "shape error = largest control-point distance in the view.",
+        "",
+        "| controller | final shape err view 1 median (px) | view 2 median (px) | tip final median (mm) "
+        "| references within bars | obstacle: contact (min clearance mm) | tracking max shape px / mean tip mm "
+        "| self-motion drift (mm) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for name in c["controllers"]:
         d = s.get(name, {})
         med = d.get("median_final_shape_px") or [None, None]
-        obst = "; ".join(f"{'yes' if o['contact'] else 'no'} ({_f(o['min_clearance_m'], 1, 1e3)})"
-                         for o in d.get("obstacle", [])) or "–"
-        trk = "; ".join(f"{max(t['max_shape_px']):.1f} / {t['mean_tip_mm']:.1f}" for t in d.get("tracking", [])) or "n/a"
+        obst = (
+            "; ".join(
+                f"{'yes' if o['contact'] else 'no'} ({_f(o['min_clearance_m'], 1, 1e3)})" for o in d.get("obstacle", [])
+            )
+            or "–"
+        )
+        trk = (
+            "; ".join(f"{max(t['max_shape_px']):.1f} / {t['mean_tip_mm']:.1f}" for t in d.get("tracking", [])) or "n/a"
+        )
         sm = "; ".join(_f(t["tip_drift_max_mm"], 1) for t in d.get("self_motion", [])) or "–"
-        lines.append(f"| {name} | {_f(med[0])} | {_f(med[1])} | {_f(d.get('median_final_tip_mm'))} | "
-                     f"{d.get('regulation_passed', '–')}/{d.get('references', 0)} | {obst} | {trk} | {sm} |")
+        lines.append(
+            f"| {name} | {_f(med[0])} | {_f(med[1])} | {_f(d.get('median_final_tip_mm'))} | "
+            f"{d.get('regulation_passed', '–')}/{d.get('references', 0)} | {obst} | {trk} | {sm} |"
+        )
     lines += ["", "## The paper's claims", ""]
     for cl in c["claims"]:
         verdict = {True: "reproduced", False: "not reproduced", None: "not tested"}[cl["reproduced"]]
         lines.append(f"- ({cl['id']}) {cl['claim']}: **{verdict}**. Test: {cl['test']}; numbers: {cl['numbers']}")
     skipped = {k: v for k, v in c.get("skipped", {}).items() if v}
     if skipped:
-        lines += ["", "Skipped: " + "; ".join(f"{k}: {', '.join(e['name'] for e in v)} ({v[0]['reason']})"
-                                              for k, v in skipped.items())]
+        lines += [
+            "",
+            "Skipped: "
+            + "; ".join(f"{k}: {', '.join(e['name'] for e in v)} ({v[0]['reason']})" for k, v in skipped.items()),
+        ]
     lines += ["", "![view 1](boxplot_view1.png) ![view 2](boxplot_view2.png)", ""]
     return "\n".join(lines)

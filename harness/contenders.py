@@ -45,16 +45,18 @@ class ContenderContext:
 def _node(ctx: ContenderContext) -> Controller:
     from continuum_bench.control.obstacle import ObstacleAwareController
 
-    return ObstacleAwareController(ctx.models, ctx.base_px(), replace(ctx.law(), jacobian=ctx.jacobian),
-                                   control_dt_s=ctx.env.backend.control_dt_s)
+    return ObstacleAwareController(
+        ctx.models, ctx.base_px(), replace(ctx.law(), jacobian=ctx.jacobian), control_dt_s=ctx.env.backend.control_dt_s
+    )
 
 
 def _oracle(ctx: ContenderContext) -> Controller:
     from continuum_bench.baselines.reference import OracleController
     from continuum_bench.envs.oracle import SimulatorJacobian
 
-    return OracleController(SimulatorJacobian(ctx.env.backend), ctx.base_px(), ctx.law(),
-                            control_dt_s=ctx.env.backend.control_dt_s)
+    return OracleController(
+        SimulatorJacobian(ctx.env.backend), ctx.base_px(), ctx.law(), control_dt_s=ctx.env.backend.control_dt_s
+    )
 
 
 def _broyden(ctx: ContenderContext) -> Controller:
@@ -90,16 +92,28 @@ class ContenderSpec:
 
 
 CONTROLLERS: dict[str, ContenderSpec] = {
-    "node": ContenderSpec(build=_node, uses_selfmodels=True,
-                          summary="the paper's method: hybrid law + obstacle escape on the learned self-models"),
-    "dvik": ContenderSpec(build=_dvik, uses_selfmodels=False,
-                          summary="deep visual inverse kinematics (single-view CNN), the paper's baseline"),
+    "node": ContenderSpec(
+        build=_node,
+        uses_selfmodels=True,
+        summary="the paper's method: hybrid law + obstacle escape on the learned self-models",
+    ),
+    "dvik": ContenderSpec(
+        build=_dvik,
+        uses_selfmodels=False,
+        summary="deep visual inverse kinematics (single-view CNN), the paper's baseline",
+    ),
     "sac": ContenderSpec(build=_rl("sac"), uses_selfmodels=False, summary="stable-baselines3 SAC policy"),
     "ppo": ContenderSpec(build=_rl("ppo"), uses_selfmodels=False, summary="stable-baselines3 PPO policy"),
-    "oracle": ContenderSpec(build=_oracle, uses_selfmodels=False,
-                            summary="the same law with the simulator's one-period Jacobian (upper bound)"),
-    "broyden": ContenderSpec(build=_broyden, uses_selfmodels=False,
-                             summary="the same law with a probed, Broyden-updated Jacobian (model-free)"),
+    "oracle": ContenderSpec(
+        build=_oracle,
+        uses_selfmodels=False,
+        summary="the same law with the simulator's one-period Jacobian (upper bound)",
+    ),
+    "broyden": ContenderSpec(
+        build=_broyden,
+        uses_selfmodels=False,
+        summary="the same law with a probed, Broyden-updated Jacobian (model-free)",
+    ),
 }
 CONTROLLER_NAMES: tuple[str, ...] = tuple(CONTROLLERS)
 
@@ -121,5 +135,6 @@ def make_controller(name: str, models, env, jacobian: str = "fd", settings=None,
         from continuum_bench.harness.evaluate import EvalConfig
 
         settings = EvalConfig()
-    return CONTROLLERS[name].build(ContenderContext(env=env, models=models, jacobian=jacobian, settings=settings,
-                                                    log=log))
+    return CONTROLLERS[name].build(
+        ContenderContext(env=env, models=models, jacobian=jacobian, settings=settings, log=log)
+    )

@@ -20,8 +20,7 @@ def demo_command(t_s: float) -> np.ndarray:
     return 0.8 * np.sin(w * t_s + phases) * np.minimum(1.0, t_s / 1.0)
 
 
-def run_demo(out_dir: Path, duration_s: float = 6.0, seed: int = 0, obstacle: bool = True,
-             scale: int = 2) -> dict:
+def run_demo(out_dir: Path, duration_s: float = 6.0, seed: int = 0, obstacle: bool = True, scale: int = 2) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     env = TendonRobotEnv(obs_mode="image", render_mode="rgb_array")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -76,15 +76,19 @@ def run_eval(cfg: EvalConfig, log=print) -> dict:
                 log(f"{inst.name:22s} skipped: {cfg.controller} {why}")
                 continue
             video = out / "videos" / f"{inst.name}.mp4" if cfg.video else None
-            rec = run_episode(env, controller, inst, seed=cfg.seed * 1000 + i, controller_name=cfg.controller,
-                              video_path=video)
+            rec = run_episode(
+                env, controller, inst, seed=cfg.seed * 1000 + i, controller_name=cfg.controller, video_path=video
+            )
             rec.save(out / "episodes" / f"{inst.name}.npz")
             m = episode_metrics(rec)
             records.append(rec)
             metrics.append(m)
-            log(f"{inst.name:22s} final shape {max(m['shape_err_px']['final_max']):5.2f} px  max {max(m['shape_err_px']['max']):5.2f} px  "
+            log(
+                f"{inst.name:22s} final shape {max(m['shape_err_px']['final_max']):5.2f} px  "
+                f"max {max(m['shape_err_px']['max']):5.2f} px  "
                 f"tip final {m['tip_err_m']['final'] * 1e3:5.2f} mm mean {m['tip_err_m']['mean'] * 1e3:5.2f} mm  "
-                f"contact {m['contact']}  {'PASS' if m['success'] else 'FAIL'}  ({rec.wall_s:.0f} s)")
+                f"contact {m['contact']}  {'PASS' if m['success'] else 'FAIL'}  ({rec.wall_s:.0f} s)"
+            )
     finally:
         env.close()
         planner.close()

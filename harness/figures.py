@@ -150,13 +150,21 @@ def plot_errors(rec: EpisodeRecord, path: Path) -> Path:
             ax.set_ylabel("image distance (px)")
             ax.grid(alpha=0.3)
             ax2 = ax.twinx()
-            ax2.plot(t, np.asarray(rec.min_clearance_m, dtype=float) * 1e3, color="green", lw=1.2, ls="-.",
-                     label="3D clearance")
+            ax2.plot(
+                t,
+                np.asarray(rec.min_clearance_m, dtype=float) * 1e3,
+                color="green",
+                lw=1.2,
+                ls="-.",
+                label="3D clearance",
+            )
             ax2.axhline(0.0, color="green", lw=0.6, ls=":")
             ax2.set_ylabel("3D clearance (mm)", color="green")
             handles = ax.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
-            handles += [Patch(color="gold", alpha=0.3, label="avoidance active"),
-                        Patch(color="red", alpha=0.35, label="contact")]
+            handles += [
+                Patch(color="gold", alpha=0.3, label="avoidance active"),
+                Patch(color="red", alpha=0.35, label="contact"),
+            ]
             ax.legend(handles=handles, fontsize=7, loc="best", ncol=2, framealpha=0.7)
         axes[-1].set_xlabel("time (s)")
         fig.suptitle(f"{rec.name} ({rec.controller})", fontsize=10)
@@ -222,9 +230,15 @@ def plot_error_distributions(records: list[EpisodeRecord], path: Path) -> Path:
         width = 0.35
         for v in range(2):
             data = [samples[t]["shape"][:, v] for t in tasks]
-            bp = ax1.boxplot(data, positions=pos + (v - 0.5) * width, widths=width * 0.9, patch_artist=True,
-                             showfliers=True, flierprops={"markersize": 2},
-                             medianprops={"color": "black"})
+            bp = ax1.boxplot(
+                data,
+                positions=pos + (v - 0.5) * width,
+                widths=width * 0.9,
+                patch_artist=True,
+                showfliers=True,
+                flierprops={"markersize": 2},
+                medianprops={"color": "black"},
+            )
             for box in bp["boxes"]:
                 box.set_facecolor(VIEW_COLORS[v])
                 box.set_alpha(0.6)
@@ -233,12 +247,17 @@ def plot_error_distributions(records: list[EpisodeRecord], path: Path) -> Path:
         ax1.set_xlim(-0.6, len(tasks) - 0.4)
         ax1.set_ylabel("max shape error (px)")
         ax1.set_title("shape error per step", fontsize=10)
-        ax1.legend(handles=[Patch(color=VIEW_COLORS[v], alpha=0.6, label=VIEW_NAMES[v]) for v in range(2)],
-                   fontsize=8)
+        ax1.legend(handles=[Patch(color=VIEW_COLORS[v], alpha=0.6, label=VIEW_NAMES[v]) for v in range(2)], fontsize=8)
         ax1.grid(alpha=0.3, axis="y")
 
-        ax2.boxplot([samples[t]["tip"] for t in tasks], positions=pos, widths=0.5, showfliers=True,
-                    flierprops={"markersize": 2}, medianprops={"color": "black"})
+        ax2.boxplot(
+            [samples[t]["tip"] for t in tasks],
+            positions=pos,
+            widths=0.5,
+            showfliers=True,
+            flierprops={"markersize": 2},
+            medianprops={"color": "black"},
+        )
         ax2.set_xticks(pos)
         ax2.set_xticklabels(tasks)
         ax2.set_xlim(-0.6, len(tasks) - 0.4)

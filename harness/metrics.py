@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from continuum_bench.harness.records import EpisodeRecord
 from continuum_bench.envs import bezier
+from continuum_bench.harness.records import EpisodeRecord
 
 ROBOT_LENGTH_M = 0.30
 
@@ -84,8 +84,10 @@ def episode_metrics(rec: EpisodeRecord) -> dict:
         "contact": bool(rec.contact.any()) if rec.has_ground_truth else None,  # None: unknown (real robot)
         "contact_steps": int(rec.contact.sum()),
         "min_clearance_m": float(np.nanmin(rec.min_clearance_m)) if has_obstacle else None,
-        "min_image_dist_px": [float(np.nanmin(rec.image_dist_px[:, v])) if np.isfinite(rec.image_dist_px[:, v]).any()
-                              else None for v in range(2)],
+        "min_image_dist_px": [
+            float(np.nanmin(rec.image_dist_px[:, v])) if np.isfinite(rec.image_dist_px[:, v]).any() else None
+            for v in range(2)
+        ],
         "avoid_active_steps": int(rec.avoid_active.sum()),
         "tip_drift_max_m": None,
         "wall_s": float(rec.wall_s),

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+
 @dataclass
 class Snapshot:
     """Both camera images at one instant, with the actual and reference control points."""
@@ -59,11 +60,16 @@ class EpisodeRecord:
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "EpisodeRecord":
+    def load(cls, path: str | Path) -> EpisodeRecord:
         with np.load(path, allow_pickle=False) as z:
             d = dict(z)
         snaps = [
-            Snapshot(**{k: d.pop(f"snap{i}_{k}") for k in ("t_s", "images", "control_points", "reference_points", "obstacle_px")})
+            Snapshot(
+                **{
+                    k: d.pop(f"snap{i}_{k}")
+                    for k in ("t_s", "images", "control_points", "reference_points", "obstacle_px")
+                }
+            )
             for i in range(int(d.pop("n_snapshots")))
         ]
         for k in ("task", "name", "controller"):

@@ -140,9 +140,19 @@ def _bar_text(key: str, value: float) -> str:
 
 
 def _summary_table(episodes: list[dict]) -> list[str]:
-    head = ["task", "episode", "final shape err view1/view2 (px)", "max shape err view1/view2 (px)",
-            "tip err final / mean / max (mm)", "backbone err final (mm)", "contact", "min clearance (mm)",
-            "tip drift (mm)", "success", "wall (s)"]
+    head = [
+        "task",
+        "episode",
+        "final shape err view1/view2 (px)",
+        "max shape err view1/view2 (px)",
+        "tip err final / mean / max (mm)",
+        "backbone err final (mm)",
+        "contact",
+        "min clearance (mm)",
+        "tip drift (mm)",
+        "success",
+        "wall (s)",
+    ]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(head)) + "|"]
     for m in episodes:
         tip = " / ".join(_num(_get(m, "tip_err_m", k), 2, 1e3) for k in ("final", "mean", "max"))
@@ -219,8 +229,13 @@ def _dict_block(d) -> list[str]:
     return ["```json", json.dumps(d, indent=2, default=_json_default, sort_keys=False), "```"]
 
 
-def _markdown(results: dict, records: list[EpisodeRecord], episodes: list[dict],
-              figure_links: list[dict[str, str]], dist_link: str | None) -> str:
+def _markdown(
+    results: dict,
+    records: list[EpisodeRecord],
+    episodes: list[dict],
+    figure_links: list[dict[str, str]],
+    dist_link: str | None,
+) -> str:
     controller = results.get("controller") or (records[0].controller if records else DASH)
     seed = results.get("seed", records[0].seed if records else None)
     n_pass = sum(bool(m.get("success")) for m in episodes)
@@ -232,8 +247,10 @@ def _markdown(results: dict, records: list[EpisodeRecord], episodes: list[dict],
     lines += ["", "## Summary", ""]
     lines += _summary_table(episodes)
     lines.append("")
-    lines.append("Shape errors are the largest control-point distance per view; tip errors use the "
-                 "tracker's tip; ✓/✗ is the episode against the bars below; – means not applicable.")
+    lines.append(
+        "Shape errors are the largest control-point distance per view; tip errors use the "
+        "tracker's tip; ✓/✗ is the episode against the bars below; – means not applicable."
+    )
     lines.append("")
     lines += _bars_section(episodes)
     if dist_link:
@@ -244,8 +261,10 @@ def _markdown(results: dict, records: list[EpisodeRecord], episodes: list[dict],
         name = m.get("name", rec.name)
         lines.append(f"### {name}")
         lines.append("")
-        lines.append(f"task: {m.get('task', rec.task)}, steps: {m.get('steps', len(rec.t_s))}, "
-                     f"duration: {_num(m.get('duration_s'), 1)} s, success: {_success_mark(m)}")
+        lines.append(
+            f"task: {m.get('task', rec.task)}, steps: {m.get('steps', len(rec.t_s))}, "
+            f"duration: {_num(m.get('duration_s'), 1)} s, success: {_success_mark(m)}"
+        )
         lines.append("")
         if not links:
             lines += ["(no steps recorded, no figures)", ""]

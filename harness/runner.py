@@ -18,10 +18,10 @@ import numpy as np
 from tqdm import tqdm
 
 from continuum_bench.contracts import Controller, ControllerInput
+from continuum_bench.envs import bezier
 from continuum_bench.envs.tasks import TaskInstance, image_distances
 from continuum_bench.harness.records import EpisodeRecord, Snapshot
 from continuum_bench.harness.video import VideoWriter
-from continuum_bench.envs import bezier
 
 SNAPSHOT_FRACTIONS = (0.0, 0.1, 0.3, 1.0)
 
@@ -40,9 +40,15 @@ def _reference_cps(shape_ref: np.ndarray, base_px: dict, views) -> dict:
     return {v: bezier.with_base(pts[i], base_px[v]) for i, v in enumerate(views)}
 
 
-def controller_observation(obs: dict, info: dict, inst: TaskInstance, k: int, env, needs_images: bool) -> ControllerInput:
+def controller_observation(
+    obs: dict, info: dict, inst: TaskInstance, k: int, env, needs_images: bool
+) -> ControllerInput:
     """The ControllerInput before control period k (see the module docstring)."""
-    out: ControllerInput = {"shape": obs["shape"], "tip": obs["tip"] if info.get("tip_available", True) else None, "u": obs["u"]}
+    out: ControllerInput = {
+        "shape": obs["shape"],
+        "tip": obs["tip"] if info.get("tip_available", True) else None,
+        "u": obs["u"],
+    }
     out.update(inst.observation_at(k))
     out["obstacle_px"] = _obstacle_px(info, env.views)
     if needs_images:
@@ -63,8 +69,16 @@ def unsupported_reason(controller: Controller, inst: TaskInstance) -> str | None
     return None
 
 
-def run_episode(env, controller: Controller, inst: TaskInstance, seed: int, controller_name: str = "",
-                video_path: Path | None = None, progress: bool = True, settle_steps: int = 40) -> EpisodeRecord:
+def run_episode(
+    env,
+    controller: Controller,
+    inst: TaskInstance,
+    seed: int,
+    controller_name: str = "",
+    video_path: Path | None = None,
+    progress: bool = True,
+    settle_steps: int = 40,
+) -> EpisodeRecord:
     """Reset the env for the task, run the closed loop for inst.n_steps, return the record."""
     options: dict = {}
     if inst.initial_u is not None:
@@ -79,8 +93,9 @@ def run_episode(env, controller: Controller, inst: TaskInstance, seed: int, cont
     dt = env.backend.control_dt_s
     n = inst.n_steps
     snap_steps = sorted({min(n - 1, int(round(f * (n - 1)))) for f in SNAPSHOT_FRACTIONS})
-    rows: dict[str, list] = {k: [] for k in ("shape", "tip", "tip_true", "u", "backbone", "contact",
-                                             "clearance", "image_dist", "avoid")}
+    rows: dict[str, list] = {
+        k: [] for k in ("shape", "tip", "tip_true", "u", "backbone", "contact", "clearance", "image_dist", "avoid")
+    }
     snapshots = []
     video = None
     if video_path is not None and env.render_mode == "rgb_array":
@@ -89,8 +104,13 @@ def run_episode(env, controller: Controller, inst: TaskInstance, seed: int, cont
     has_gt = True
     t0 = time.perf_counter()
     try:
-        for k in tqdm(range(n), desc=f"{controller_name or 'controller'} {inst.name}", unit="step",
-                      disable=not progress, leave=False):
+        for k in tqdm(
+            range(n),
+            desc=f"{controller_name or 'controller'} {inst.name}",
+            unit="step",
+            disable=not progress,
+            leave=False,
+        ):
             if inst.obstacle_path_m is not None and k > 0:
                 env.set_obstacle(inst.obstacle_path_m[k])
             cobs = controller_observation(obs, info, inst, k, env, needs_images)
@@ -113,19 +133,26 @@ def run_episode(env, controller: Controller, inst: TaskInstance, seed: int, cont
                 rows["contact"].append(bool(gt["contact"]))
                 obst = gt.get("obstacle_m")
                 rows["clearance"].append(np.nan if obst is None else gt["min_clearance_m"])
-                rows["image_dist"].append([np.nan] * len(views) if obst is None else
-                                          image_distances(gt["backbone_m"], np.asarray(obst), gt["camera_matrix"], views))
+                rows["image_dist"].append(
+                    [np.nan] * len(views)
+                    if obst is None
+                    else image_distances(gt["backbone_m"], np.asarray(obst), gt["camera_matrix"], views)
+                )
             rows["avoid"].append(bool(controller.last_terms.get("avoid", False)))
             snap = k in snap_steps and env.last_images() is not None
             ref_cp = _reference_cps(inst.shape_ref[k], base_px, views) if snap or video is not None else None
             if snap:
                 cps = env.control_points()
                 imgs = env.last_images()
-                snapshots.append(Snapshot(
-                    t_s=(k + 1) * dt, images=np.stack([imgs[v] for v in views]),
-                    control_points=np.stack([cps[v] for v in views]),
-                    reference_points=np.stack([ref_cp[v] for v in views]),
-                    obstacle_px=_obstacle_px(info, views)))
+                snapshots.append(
+                    Snapshot(
+                        t_s=(k + 1) * dt,
+                        images=np.stack([imgs[v] for v in views]),
+                        control_points=np.stack([cps[v] for v in views]),
+                        reference_points=np.stack([ref_cp[v] for v in views]),
+                        obstacle_px=_obstacle_px(info, views),
+                    )
+                )
             if video is not None:
                 env.set_reference_curves(ref_cp)
                 video.write(env.render())
@@ -133,15 +160,27 @@ def run_episode(env, controller: Controller, inst: TaskInstance, seed: int, cont
         if video is not None:
             video.close()
     return EpisodeRecord(
-        task=inst.task, name=inst.name, controller=controller_name, seed=seed, dt_s=dt,
+        task=inst.task,
+        name=inst.name,
+        controller=controller_name,
+        seed=seed,
+        dt_s=dt,
         t_s=(np.arange(n) + 1) * dt,
-        shape=np.asarray(rows["shape"], np.float64), shape_ref=np.asarray(inst.shape_ref[:n], np.float64),
-        tip=np.asarray(rows["tip"], np.float64), tip_true=np.asarray(rows["tip_true"], np.float64),
-        tip_ref=np.asarray(inst.tip_ref[:n], np.float64), u=np.asarray(rows["u"], np.float64),
+        shape=np.asarray(rows["shape"], np.float64),
+        shape_ref=np.asarray(inst.shape_ref[:n], np.float64),
+        tip=np.asarray(rows["tip"], np.float64),
+        tip_true=np.asarray(rows["tip_true"], np.float64),
+        tip_ref=np.asarray(inst.tip_ref[:n], np.float64),
+        u=np.asarray(rows["u"], np.float64),
         backbone=np.asarray(rows["backbone"], np.float64),
-        backbone_ref=np.full((1, 3), np.nan) if inst.backbone_ref is None or not has_gt
+        backbone_ref=np.full((1, 3), np.nan)
+        if inst.backbone_ref is None or not has_gt
         else np.asarray(inst.backbone_ref, np.float64),
-        contact=np.asarray(rows["contact"], bool), min_clearance_m=np.asarray(rows["clearance"], np.float64),
-        image_dist_px=np.asarray(rows["image_dist"], np.float64), avoid_active=np.asarray(rows["avoid"], bool),
-        wall_s=time.perf_counter() - t0, snapshots=snapshots, has_ground_truth=has_gt,
+        contact=np.asarray(rows["contact"], bool),
+        min_clearance_m=np.asarray(rows["clearance"], np.float64),
+        image_dist_px=np.asarray(rows["image_dist"], np.float64),
+        avoid_active=np.asarray(rows["avoid"], bool),
+        wall_s=time.perf_counter() - t0,
+        snapshots=snapshots,
+        has_ground_truth=has_gt,
     )

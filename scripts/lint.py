@@ -15,8 +15,13 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import tomllib
 from pathlib import Path
+
+try:
+    import tomllib
+except ImportError:  # Python 3.10
+    import tomli as tomllib
+
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -52,8 +57,11 @@ def main(argv: list[str]) -> int:
         env = {**os.environ, "PYTHONPATH": tmp}
         failed |= run([str(bindir / "lint-imports"), str(ROOT / "pyproject.toml")], env=env)
     if failed:
-        print("lint failed: run `python scripts/lint.py --fix` for the formatting and fixable findings, "
-              "fix the rest by hand", file=sys.stderr)
+        print(
+            "lint failed: run `python scripts/lint.py --fix` for the formatting and fixable findings, "
+            "fix the rest by hand",
+            file=sys.stderr,
+        )
     return 1 if failed else 0
 
 

@@ -66,6 +66,7 @@ def small_gray(image: np.ndarray, size_px: int = IMAGE_PX) -> np.ndarray:
     gray = gray.reshape(*gray.shape[:-2], size_px, k, size_px, k).mean(axis=(-3, -1))
     return np.clip(np.rint(gray), 0, 255).astype(np.uint8)
 
+
 ARRAYS = {  # name -> (trailing shape, dtype)
     "shape_t0": ((SHAPE_DIM,), np.float32),
     "shape_t1": ((SHAPE_DIM,), np.float32),
@@ -118,10 +119,9 @@ class Dataset:
     def control_dt_s(self) -> float:
         return float(self.meta["control_dt_s"])
 
-    def subset(self, idx: np.ndarray) -> "Dataset":
+    def subset(self, idx: np.ndarray) -> Dataset:
         images = {k: getattr(self, k)[idx] for k in IMAGE_ARRAYS if getattr(self, k) is not None}
-        return Dataset(**{k: getattr(self, k)[idx] for k in ARRAYS}, **images, meta=self.meta,
-                       u_prev=self.u_prev[idx])
+        return Dataset(**{k: getattr(self, k)[idx] for k in ARRAYS}, **images, meta=self.meta, u_prev=self.u_prev[idx])
 
 
 def previous_commands(u: np.ndarray, episode: np.ndarray) -> np.ndarray:
@@ -213,8 +213,14 @@ def collect(cfg: CollectConfig = CollectConfig(), env=None, progress: bool = Tru
         "env_config": _env_config(env),
         "seed": cfg.seed,
         "control_dt_s": float(env.backend.control_dt_s),
-        "images": {"view": IMAGE_VIEW, "size_px": IMAGE_PX, "arrays": list(IMAGE_ARRAYS),
-                   "made_by": "continuum_bench.selfmodel.dataset.small_gray"} if has_images else None,
+        "images": {
+            "view": IMAGE_VIEW,
+            "size_px": IMAGE_PX,
+            "arrays": list(IMAGE_ARRAYS),
+            "made_by": "continuum_bench.selfmodel.dataset.small_gray",
+        }
+        if has_images
+        else None,
     }
     return Dataset(**arrays, meta=meta)
 
@@ -273,7 +279,8 @@ def load(path: str | Path) -> Dataset:
         a = files[name]
         if a.dtype != dtype or a.shape[1:] != trailing or (n is not None and len(a) != n):
             raise DatasetError(
-                f"{path}: array {name!r} has shape {a.shape} dtype {a.dtype}, expected (N, *{trailing}) {np.dtype(dtype)}"
+                f"{path}: array {name!r} has shape {a.shape} dtype {a.dtype}, "
+                f"expected (N, *{trailing}) {np.dtype(dtype)}"
             )
         if a.dtype.kind == "f" and not np.isfinite(a).all():
             raise DatasetError(f"{path}: array {name!r} contains NaN or inf")
@@ -291,6 +298,8 @@ def load(path: str | Path) -> Dataset:
             )
         arrays[name] = a
     if bool(present) != bool(meta.get("images")):
-        raise DatasetError(f"{path}: meta_json 'images' ({meta.get('images')!r}) does not match the "
-                           f"image arrays in the file ({present or 'none'})")
+        raise DatasetError(
+            f"{path}: meta_json 'images' ({meta.get('images')!r}) does not match the "
+            f"image arrays in the file ({present or 'none'})"
+        )
     return Dataset(**arrays, meta=meta)

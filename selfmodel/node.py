@@ -50,6 +50,7 @@ CHECKPOINT_SCHEMA = "continuum_bench.selfmodel"
 CHECKPOINT_VERSION = 4  # 4: sha256 in the metadata; 3: prev_u_input; 2: ensemble weights; 1: single MLPs
 RETRAIN_HINT = "Train again with `continuum-bench train selfmodel` (eval retrains a cached one by itself)"
 
+
 @dataclass(frozen=True, kw_only=True)
 class NodeConfig:
     """Architecture, training and solver settings of one self-model (both models use the same)."""
@@ -74,15 +75,20 @@ class NodeConfig:
             raise ValueError("hidden, n_hidden_layers, rk4_steps, n_ensemble and epochs must be >= 1")
 
 
-
 class NodeModel(nn.Module):
     """One self-model: the mean of E neural ODEs, x̂(t+) = mean_e ODES(f_e, x(t0), u, [0, 1])."""
 
     def __init__(self, n_x: int, config: NodeConfig = NodeConfig()):
         super().__init__()
         self.config = config
-        self.field = VectorField(n_x, N_INPUTS, config.hidden, config.n_hidden_layers, config.n_ensemble,
-                                 N_INPUTS if config.prev_u_input else 0)
+        self.field = VectorField(
+            n_x,
+            N_INPUTS,
+            config.hidden,
+            config.n_hidden_layers,
+            config.n_ensemble,
+            N_INPUTS if config.prev_u_input else 0,
+        )
         self.register_buffer("t_span", torch.tensor([0.0, 1.0]))
 
     @property
@@ -101,8 +107,9 @@ class NodeModel(nn.Module):
         """Whether the prediction also depends on u_prev, the command held over the period before t0."""
         return self.field.n_prev > 0
 
-    def members(self, x0: torch.Tensor, u: torch.Tensor, solver: str | None = None,
-                u_prev: torch.Tensor | None = None) -> torch.Tensor:
+    def members(
+        self, x0: torch.Tensor, u: torch.Tensor, solver: str | None = None, u_prev: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Every member's x̂(t+), (E, B, n_x), for x0 (B, n_x) or (E, B, n_x) and u (B, 6) or (E, B, 6).
 
         `u_prev` (same shapes as u, or broadcastable) is the command held before t0; it is needed by
@@ -112,8 +119,9 @@ class NodeModel(nn.Module):
         p = self.field.held(u, u_prev)
         return self._solve(lambda t, x: self.field.rate(p, t, x), x0, solver or self.config.solver)
 
-    def forward(self, x0: torch.Tensor, u: torch.Tensor, solver: str | None = None,
-                u_prev: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, x0: torch.Tensor, u: torch.Tensor, solver: str | None = None, u_prev: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """The mean prediction x̂(t+) for x0 (..., n_x), held commands u (..., 6) and (models with
         `uses_prev_u`) the commands u_prev (..., 6) held over the period before."""
         shapes = [x0.shape[:-1], u.shape[:-1]] + ([u_prev.shape[:-1]] if u_prev is not None else [])
@@ -131,8 +139,14 @@ class NodeModel(nn.Module):
 
     # -- Jacobians ∂x̂(t+)/∂u of the mean prediction at one state (x (n_x,), u (6,)) -------------
     @torch.no_grad()
-    def jacobian_fd(self, x: torch.Tensor, u: torch.Tensor, delta_u: float = 1e-2,
-                    solver: str | None = None, u_prev: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def jacobian_fd(
+        self,
+        x: torch.Tensor,
+        u: torch.Tensor,
+        delta_u: float = 1e-2,
+        solver: str | None = None,
+        u_prev: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The paper's central differences; all 2m perturbed solves of all members in one solve.
 
         Returns (x̂(t+), J). J is ∂x̂/∂u with u_prev (if the model takes it) held fixed."""
@@ -144,19 +158,22 @@ class NodeModel(nn.Module):
         return out[-1], jac
 
     @torch.no_grad()
-    def jacobian_forward(self, x: torch.Tensor, u: torch.Tensor, solver: str | None = None,
-                         u_prev: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def jacobian_forward(
+        self, x: torch.Tensor, u: torch.Tensor, solver: str | None = None, u_prev: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Exact Jacobian of the discrete solve by forward sensitivities. Returns (x̂(t+), J)."""
         e, m = self.n_ensemble, u.shape[-1]
         p = self.field.held(u.reshape(1, 1, m), None if u_prev is None else u_prev.reshape(1, 1, m))
         x0 = x.reshape(1, 1, self.n_x).expand(e, 1, self.n_x)
         s0 = torch.zeros(e, m, self.n_x, dtype=x.dtype)
-        xs, ss = self._solve(lambda t, y: self.field.rate_with_tangent(p, t, *y), (x0, s0),
-                             solver or self.config.solver)
+        xs, ss = self._solve(
+            lambda t, y: self.field.rate_with_tangent(p, t, *y), (x0, s0), solver or self.config.solver
+        )
         return xs.mean(0)[0], ss.mean(0).T
 
-    def jacobian_func(self, x: torch.Tensor, u: torch.Tensor,
-                      u_prev: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def jacobian_func(
+        self, x: torch.Tensor, u: torch.Tensor, u_prev: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Exact Jacobian by torch.func.jacrev through the torchdiffeq solve. Returns (x̂(t+), J)."""
         from torch.func import jacrev
 
@@ -193,7 +210,6 @@ class PairSolver:
     """
 
     def __init__(self, shape: NodeModel, tip: NodeModel):
-        a, b = shape.config, tip.config
         if not self.compatible(shape, tip):
             raise ValueError("PairSolver needs two models of the same architecture and solver")
         self.shape, self.tip = shape, tip
@@ -203,8 +219,14 @@ class PairSolver:
     @staticmethod
     def compatible(shape: NodeModel, tip: NodeModel) -> bool:
         a, b = shape.config, tip.config
-        return (a.hidden, a.n_hidden_layers, a.n_ensemble, a.rk4_steps, a.solver, a.prev_u_input) == \
-            (b.hidden, b.n_hidden_layers, b.n_ensemble, b.rk4_steps, b.solver, b.prev_u_input)
+        return (a.hidden, a.n_hidden_layers, a.n_ensemble, a.rk4_steps, a.solver, a.prev_u_input) == (
+            b.hidden,
+            b.n_hidden_layers,
+            b.n_ensemble,
+            b.rk4_steps,
+            b.solver,
+            b.prev_u_input,
+        )
 
     def _tensors(self):
         return [*self.shape.parameters(), *self.shape.buffers(), *self.tip.parameters(), *self.tip.buffers()]
@@ -218,15 +240,24 @@ class PairSolver:
             wz = torch.cat([s[0], _pad_rows(t[0], n)])
             hid = [(torch.cat([ws, wt]), torch.cat([bs, bt])) for (ws, bs), (wt, bt) in zip(s[4], t[4])]
             wprev = None if s[7] is None else torch.cat([s[7], t[7]])
-            self._folded = (wz, torch.cat([s[1], t[1]]), torch.cat([s[2], t[2]]), torch.cat([s[3], t[3]]), hid,
-                            torch.cat([s[5], _pad_cols(t[5], n)]), torch.cat([s[6], _pad_cols(t[6], n)]), wprev)
+            self._folded = (
+                wz,
+                torch.cat([s[1], t[1]]),
+                torch.cat([s[2], t[2]]),
+                torch.cat([s[3], t[3]]),
+                hid,
+                torch.cat([s[5], _pad_cols(t[5], n)]),
+                torch.cat([s[6], _pad_cols(t[6], n)]),
+                wprev,
+            )
             self._key = key
         return self._folded
 
     def _x0(self, x_s: torch.Tensor, x_p: torch.Tensor, rows: int) -> torch.Tensor:
         e, n = self.shape.n_ensemble, self.shape.n_x
-        return torch.cat([x_s.reshape(1, 1, n).expand(e, rows, n),
-                          _pad_cols(x_p.reshape(1, 1, -1), n).expand(e, rows, n)])
+        return torch.cat(
+            [x_s.reshape(1, 1, n).expand(e, rows, n), _pad_cols(x_p.reshape(1, 1, -1), n).expand(e, rows, n)]
+        )
 
     def _split(self, y: torch.Tensor):
         e = self.shape.n_ensemble
@@ -239,8 +270,9 @@ class PairSolver:
         eye = torch.eye(m, dtype=u.dtype)
         us = torch.cat([u + delta_u * eye, u - delta_u * eye, u[None]], dim=0)
         p = VectorField.hold(self.folded(), us, _row(u_prev))
-        out = self.shape._solve(lambda t, x: VectorField.rate(p, t, x), self._x0(x_s, x_p, 2 * m + 1),
-                                self.shape.config.solver)
+        out = self.shape._solve(
+            lambda t, x: VectorField.rate(p, t, x), self._x0(x_s, x_p, 2 * m + 1), self.shape.config.solver
+        )
         res = []
         for o in self._split(out):
             res.append((o[-1], (o[:m] - o[m : 2 * m]).T / (2 * delta_u)))
@@ -253,8 +285,9 @@ class PairSolver:
         p = VectorField.hold(self.folded(), u.reshape(1, 1, m), None if u_prev is None else u_prev.reshape(1, 1, m))
         x0 = self._x0(x_s, x_p, 1)
         s0 = torch.zeros(x0.shape[0], m, x0.shape[-1], dtype=x0.dtype)
-        xs, ss = self.shape._solve(lambda t, y: VectorField.rate_with_tangent(p, t, *y), (x0, s0),
-                                   self.shape.config.solver)
+        xs, ss = self.shape._solve(
+            lambda t, y: VectorField.rate_with_tangent(p, t, *y), (x0, s0), self.shape.config.solver
+        )
         (ps, pp), (js, jp) = self._split(xs), self._split(ss)
         return (ps[0], js.T), (pp[0], jp.T)
 
@@ -291,8 +324,14 @@ def load_selfmodels(path: str | Path) -> SelfModels:
         CheckpointError: missing, unreadable, another schema or version, altered or non-finite
             weights, or weights that do not match the stored NodeConfig.
     """
-    meta, states = load_torch(path, schema=CHECKPOINT_SCHEMA, version=CHECKPOINT_VERSION, parts=("shape", "tip"),
-                              hint=RETRAIN_HINT, label="self-model")
+    meta, states = load_torch(
+        path,
+        schema=CHECKPOINT_SCHEMA,
+        version=CHECKPOINT_VERSION,
+        parts=("shape", "tip"),
+        hint=RETRAIN_HINT,
+        label="self-model",
+    )
     config = config_from_dict(NodeConfig, meta.get("node_config"), where=f"{path}: node_config")
     models = []
     for which, n_x in (("shape", SHAPE_DIM), ("tip", TIP_DIM)):
@@ -300,8 +339,9 @@ def load_selfmodels(path: str | Path) -> SelfModels:
         try:
             m.load_state_dict(states[which])
         except (KeyError, RuntimeError) as exc:
-            raise CheckpointError(f"{path}: the {which} model does not match NodeConfig {config} ({exc}); "
-                                  f"{RETRAIN_HINT}") from exc
+            raise CheckpointError(
+                f"{path}: the {which} model does not match NodeConfig {config} ({exc}); {RETRAIN_HINT}"
+            ) from exc
         models.append(m.eval())
     return SelfModels(models[0], models[1], meta)
 

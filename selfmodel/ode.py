@@ -63,11 +63,15 @@ def rk4(func, y0, n_steps: int):
         t1 = 1.0 if i == n_steps - 1 else (i + 1) * dt
         k1 = f(t0, y)
         k2 = f(t0 + dt * _THIRD, tuple(torch.add(a, b, alpha=dt * _THIRD) for a, b in zip(y, k1)))
-        k3 = f(t0 + dt * _TWO_THIRDS,
-               tuple(torch.add(a, torch.add(b, c, alpha=-_THIRD), alpha=dt) for a, b, c in zip(y, k2, k1)))
+        k3 = f(
+            t0 + dt * _TWO_THIRDS,
+            tuple(torch.add(a, torch.add(b, c, alpha=-_THIRD), alpha=dt) for a, b, c in zip(y, k2, k1)),
+        )
         k4 = f(t1, tuple(torch.add(a, (b1 - b2).add_(b3), alpha=dt) for a, b1, b2, b3 in zip(y, k1, k2, k3)))
-        y = tuple(torch.add(a, torch.add(b1, b2 + b3, alpha=3.0).add_(b4), alpha=dt * 0.125)
-                  for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
+        y = tuple(
+            torch.add(a, torch.add(b1, b2 + b3, alpha=3.0).add_(b4), alpha=dt * 0.125)
+            for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4)
+        )
     return y[0] if single else y
 
 
@@ -79,8 +83,7 @@ class VectorField(nn.Module):
     the previous command u_prev (n_prev numbers), a constant over the solve like u.
     """
 
-    def __init__(self, n_x: int, n_u: int, hidden: int, n_hidden_layers: int, n_ensemble: int = 1,
-                 n_prev: int = 0):
+    def __init__(self, n_x: int, n_u: int, hidden: int, n_hidden_layers: int, n_ensemble: int = 1, n_prev: int = 0):
         super().__init__()
         dims = [n_x + n_u + 1 + n_prev] + [hidden] * n_hidden_layers + [n_x]
         self.n_x, self.n_u, self.n_ensemble, self.n_prev = n_x, n_u, n_ensemble, n_prev
@@ -108,8 +111,16 @@ class VectorField(nn.Module):
         b0 = self.biases[0] - torch.matmul(self.x_mean / self.x_std, wx)[:, None]
         hid = [(w, b) for w, b in zip(self.weights[1:-1], self.biases[1:-1])]
         wprev = w0[:, n_x + n_u + 1 :] if self.n_prev else None
-        return (wx / self.x_std[:, None], b0, w0[:, n_x + n_u : n_x + n_u + 1], w0[:, n_x : n_x + n_u], hid,
-                self.weights[-1] * self.delta_std, self.biases[-1] * self.delta_std, wprev)
+        return (
+            wx / self.x_std[:, None],
+            b0,
+            w0[:, n_x + n_u : n_x + n_u + 1],
+            w0[:, n_x : n_x + n_u],
+            hid,
+            self.weights[-1] * self.delta_std,
+            self.biases[-1] * self.delta_std,
+            wprev,
+        )
 
     @staticmethod
     def hold(folded: tuple, u: torch.Tensor, u_prev: torch.Tensor | None = None) -> tuple:
@@ -119,8 +130,10 @@ class VectorField(nn.Module):
         c = torch.matmul(u, wu) + b0
         if wprev is not None:
             if u_prev is None:
-                raise ValueError("this self-model also takes the previous command (NodeConfig.prev_u_input); "
-                                 "pass u_prev, the command held over the period before t0")
+                raise ValueError(
+                    "this self-model also takes the previous command (NodeConfig.prev_u_input); "
+                    "pass u_prev, the command held over the period before t0"
+                )
             c = c + torch.matmul(u_prev, wprev)
         return wz, c, wt, wu, hid, wl, bl
 

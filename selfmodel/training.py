@@ -36,6 +36,7 @@ from continuum_bench.contracts import SHAPE_DIM
 from continuum_bench.selfmodel.dataset import Dataset, split_indices
 from continuum_bench.selfmodel.node import NodeConfig, NodeModel, SelfModels, checkpoint_meta
 
+
 def _dataset_arrays(ds: Dataset, which: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if which == "shape":
         return ds.shape_t0.astype(np.float64), ds.u.astype(np.float64), ds.shape_t1.astype(np.float64)
@@ -46,7 +47,9 @@ def _tensor(a: np.ndarray) -> torch.Tensor:
     return torch.as_tensor(a, dtype=torch.float32)
 
 
-def train_model(ds: Dataset, which: str, config: NodeConfig = NodeConfig(), progress: bool = True) -> tuple[NodeModel, dict]:
+def train_model(
+    ds: Dataset, which: str, config: NodeConfig = NodeConfig(), progress: bool = True
+) -> tuple[NodeModel, dict]:
     """Fit one model (which = "shape" | "tip") on the training split; return it and its history.
 
     All ensemble members are fitted together (one batched solve per iteration); each member's loss
@@ -112,7 +115,6 @@ def rollout_errors(model: NodeModel, ds: Dataset, which: str, idx: np.ndarray, h
         x = model(x, _tensor(u[starts + k]), u_prev=_tensor(ds.u_prev[starts + k]))
     err = _point_errors(x.numpy() - x1[starts + horizon - 1], which)
     return err.mean(-1) if which == "shape" else err
-
 
 
 def train_selfmodels(ds: Dataset, config: NodeConfig = NodeConfig(), progress: bool = True) -> tuple[SelfModels, dict]:

@@ -3,12 +3,23 @@ import sys
 
 import pytest
 
-from continuum_bench.harness.cli import build_parser, main
+from continuum_bench.harness.cli import main
 
 
-@pytest.mark.parametrize("argv", [["--help"], ["demo", "--help"], ["bench", "--help"], ["bench", "env", "--help"],
-                                  ["bench", "control", "--help"], ["eval", "--help"], ["collect", "--help"],
-                                  ["train", "--help"], ["train", "selfmodel", "--help"]])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--help"],
+        ["demo", "--help"],
+        ["bench", "--help"],
+        ["bench", "env", "--help"],
+        ["bench", "control", "--help"],
+        ["eval", "--help"],
+        ["collect", "--help"],
+        ["train", "--help"],
+        ["train", "selfmodel", "--help"],
+    ],
+)
 def test_every_subcommand_has_help(argv, capsys):
     with pytest.raises(SystemExit) as exc:
         main(argv)
@@ -17,7 +28,9 @@ def test_every_subcommand_has_help(argv, capsys):
 
 
 def test_console_script_is_installed():
-    out = subprocess.run([sys.executable, "-m", "continuum_bench.harness.cli", "--help"], capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "continuum_bench.harness.cli", "--help"], capture_output=True, text=True
+    )
     assert out.returncode == 0 and "demo" in out.stdout
 
 
@@ -45,8 +58,24 @@ def test_collect_and_train_from_the_command_line(tmp_path, capsys):
     from continuum_bench.selfmodel import node
 
     assert node.load_selfmodels(tmp_path / "m.pt").shape.uses_prev_u  # the default
-    assert main(["train", "selfmodel", "--data", str(data), "--out", str(tmp_path / "p.pt"), "--epochs", "5",
-                 "--no-prev-u", "--ensemble", "1"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "selfmodel",
+                "--data",
+                str(data),
+                "--out",
+                str(tmp_path / "p.pt"),
+                "--epochs",
+                "5",
+                "--no-prev-u",
+                "--ensemble",
+                "1",
+            ]
+        )
+        == 0
+    )
     paper = node.load_selfmodels(tmp_path / "p.pt")
     assert not paper.shape.uses_prev_u and paper.shape.n_ensemble == 1
     with pytest.raises(SystemExit, match="n_ensemble"):

@@ -5,16 +5,21 @@ import json
 import numpy as np
 import pytest
 
+from continuum_bench.baselines.reference import BroydenConfig, BroydenController
 from continuum_bench.contracts import BaseController
-
-from continuum_bench.baselines.reference import BroydenConfig, BroydenController, OracleController
 from continuum_bench.envs.env import TendonRobotEnv
 from continuum_bench.envs.oracle import SimulatorJacobian
 from continuum_bench.envs.tasks import TaskConfig
 from continuum_bench.harness.compare import CompareConfig, markdown, paper_claims, run_compare
 
-TINY = TaskConfig(regulation_duration_s=0.6, tracking_duration_s=1.0, obstacle_duration_s=0.6,
-                  self_motion_duration_s=0.6, settle_steps=4, average_frames=2)
+TINY = TaskConfig(
+    regulation_duration_s=0.6,
+    tracking_duration_s=1.0,
+    obstacle_duration_s=0.6,
+    self_motion_duration_s=0.6,
+    settle_steps=4,
+    average_frames=2,
+)
 
 
 @pytest.fixture(scope="module")
@@ -65,8 +70,15 @@ def test_broyden_probes_each_input_then_updates():
 
 
 def test_compare_smoke_and_claims(tmp_path):
-    cfg = CompareConfig(controllers=("oracle", "broyden"), n_references=2, n_obstacle=1, include_tasks=True,
-                        out_dir=str(tmp_path / "cmp"), cache_dir=str(tmp_path / "cache"), task_config=TINY)
+    cfg = CompareConfig(
+        controllers=("oracle", "broyden"),
+        n_references=2,
+        n_obstacle=1,
+        include_tasks=True,
+        out_dir=str(tmp_path / "cmp"),
+        cache_dir=str(tmp_path / "cache"),
+        task_config=TINY,
+    )
     res = run_compare(cfg, log=lambda *_: None)
     out = tmp_path / "cmp"
     c = json.loads((out / "comparison.json").read_text())
@@ -87,12 +99,20 @@ def test_compare_smoke_and_claims(tmp_path):
 def test_paper_claims_follow_the_numbers():
     def s(v1, v2, contact):
         return {"median_final_shape_px": [v1, v2], "obstacle": [{"contact": contact}]}
+
     claims = {c["id"]: c["reproduced"] for c in paper_claims({"node": s(1.0, 1.2, False), "dvik": s(3.0, 9.0, True)})}
     assert claims == {"a": True, "b": True, "c": True, "d": True}
     claims = {c["id"]: c["reproduced"] for c in paper_claims({"node": s(1.0, 5.0, True), "dvik": s(0.5, 0.6, False)})}
     assert claims == {"a": False, "b": False, "c": False, "d": False}
-    assert "not tested" in markdown({"seed": 0, "protocol": {"n_references": 0, "reference_duration_s": 10},
-                                     "controllers": [], "summary": {}, "claims": paper_claims({})})
+    assert "not tested" in markdown(
+        {
+            "seed": 0,
+            "protocol": {"n_references": 0, "reference_duration_s": 10},
+            "controllers": [],
+            "summary": {},
+            "claims": paper_claims({}),
+        }
+    )
 
 
 def test_compare_refuses_unknown_controllers():
@@ -106,9 +126,18 @@ def test_tasks_a_contender_cannot_do_are_skipped_with_a_reason():
 
     def _instance(**kw):
         z = np.zeros((3, 24))
-        return TaskInstance(task="tracking", name="t", n_steps=3, shape_ref=z, shape_ref_rate=z,
-                            tip_ref=z[:, :3], tip_ref_rate=z[:, :3], backbone_ref=np.zeros((4, 3)),
-                            initial_u=None, **kw)
+        return TaskInstance(
+            task="tracking",
+            name="t",
+            n_steps=3,
+            shape_ref=z,
+            shape_ref_rate=z,
+            tip_ref=z[:, :3],
+            tip_ref_rate=z[:, :3],
+            backbone_ref=np.zeros((4, 3)),
+            initial_u=None,
+            **kw,
+        )
 
     class NeedsImages(BaseController):
         needs_images = True

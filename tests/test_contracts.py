@@ -27,8 +27,9 @@ def _untrained_models():
     from continuum_bench.selfmodel import node
 
     cfg = node.NodeConfig(hidden=8, n_ensemble=2, epochs=1)
-    return node.SelfModels(node.NodeModel(SHAPE_DIM, cfg).eval(), node.NodeModel(TIP_DIM, cfg).eval(),
-                           {"control_dt_s": 0.05})
+    return node.SelfModels(
+        node.NodeModel(SHAPE_DIM, cfg).eval(), node.NodeModel(TIP_DIM, cfg).eval(), {"control_dt_s": 0.05}
+    )
 
 
 def test_every_model_free_contender_is_a_controller_with_a_unique_name(proj_env):
@@ -105,8 +106,9 @@ def _save(path):
 
 
 def _load(path):
-    return checkpoint.load_torch(path, schema="continuum_bench.test", version=2, parts=("net",), hint="make a new one",
-                                 label="test")
+    return checkpoint.load_torch(
+        path, schema="continuum_bench.test", version=2, parts=("net",), hint="make a new one", label="test"
+    )
 
 
 def test_checkpoint_round_trip_writes_a_sidecar_and_no_temporary_files(tmp_path):
@@ -131,12 +133,15 @@ def test_altered_or_non_finite_weights_are_refused(tmp_path):
         _load(tmp_path / "nan.pt")
 
 
-@pytest.mark.parametrize("meta_json, message", [
-    ("{not json", "unreadable metadata"),
-    ("[1, 2]", "not a JSON object"),
-    (json.dumps({"schema": "continuum_bench.test", "schema_version": 1}), "version 1"),
-    (json.dumps({"schema": "other", "schema_version": 2}), "schema 'other'"),
-])
+@pytest.mark.parametrize(
+    "meta_json, message",
+    [
+        ("{not json", "unreadable metadata"),
+        ("[1, 2]", "not a JSON object"),
+        (json.dumps({"schema": "continuum_bench.test", "schema_version": 1}), "version 1"),
+        (json.dumps({"schema": "other", "schema_version": 2}), "schema 'other'"),
+    ],
+)
 def test_bad_metadata_gives_a_checkpoint_error(tmp_path, meta_json, message):
     path = _save(tmp_path / "a.pt")
     blob = torch.load(path, weights_only=True)

@@ -6,8 +6,13 @@ import torch
 
 from continuum_bench.control.hybrid import HybridConfig, HybridController
 from continuum_bench.control.jacobians import selfmodel_jacobians
-from continuum_bench.control.obstacle import (ObstacleAwareController, ObstacleConfig, closest_point,
-                                              closest_point_jacobian, curve_weights)
+from continuum_bench.control.obstacle import (
+    ObstacleAwareController,
+    ObstacleConfig,
+    closest_point,
+    closest_point_jacobian,
+    curve_weights,
+)
 from continuum_bench.envs import bezier
 from continuum_bench.selfmodel import node
 
@@ -51,8 +56,9 @@ def test_fused_jacobians_match_per_model_and_modes_agree(n_ensemble, prev_u_inpu
         sm.tip.field.weights[-1].mul_(2.0)
     after = selfmodel_jacobians(sm, shape, tip, u, "exact")[1]
     assert np.abs(after - before).max() > 0.1 * np.abs(before).max()
-    np.testing.assert_allclose(after, selfmodel_jacobians(sm, shape, tip, u, "exact", fused=False)[1],
-                               atol=1e-5 * np.abs(after).max())
+    np.testing.assert_allclose(
+        after, selfmodel_jacobians(sm, shape, tip, u, "exact", fused=False)[1], atol=1e-5 * np.abs(after).max()
+    )
 
 
 def test_closest_point_jacobian_is_the_bernstein_map():
@@ -75,8 +81,13 @@ def test_closest_point_jacobian_is_the_bernstein_map():
 
 def test_hybrid_step_is_bounded_and_rejects_bad_observations(models):
     ctl = HybridController(models, HybridConfig(max_du_per_step=0.1))
-    obs = {"shape": np.full(24, 100.0), "tip": np.array([0, 0, 0.12]), "u": np.full(6, 0.95),
-           "shape_ref": np.full(24, 300.0), "tip_ref": np.array([0.1, 0, 0.12])}
+    obs = {
+        "shape": np.full(24, 100.0),
+        "tip": np.array([0, 0, 0.12]),
+        "u": np.full(6, 0.95),
+        "shape_ref": np.full(24, 300.0),
+        "tip_ref": np.array([0.1, 0, 0.12]),
+    }
     a, _ = ctl.predict(obs)
     assert a.shape == (6,) and np.all(np.abs(a) <= 1.0)
     assert np.all(np.abs(a - obs["u"]) <= 0.1 + 1e-6)
@@ -111,8 +122,13 @@ def test_switching_rule(models):
     ctl = ObstacleAwareController(models, base, HybridConfig(), ObstacleConfig(warning_distance_px=16.0))
     line = np.stack([np.full(6, 128.0), np.linspace(40, 140, 6)], axis=1)
     shape = bezier.shape_vector([bezier.with_base(line, base[0]), bezier.with_base(line, base[1])])
-    obs = {"shape": shape, "tip": np.array([0, 0, 0.12]), "u": np.zeros(6), "shape_ref": shape + 5,
-           "tip_ref": np.array([0, 0, 0.12])}
+    obs = {
+        "shape": shape,
+        "tip": np.array([0, 0, 0.12]),
+        "u": np.zeros(6),
+        "shape_ref": shape + 5,
+        "tip_ref": np.array([0, 0, 0.12]),
+    }
     ctl.predict(dict(obs, obstacle_px=np.array([[138.0, 100.0], [118.0, 100.0]])))
     assert ctl.last_terms["avoid"]  # both views within d_w
     ctl.predict(dict(obs, obstacle_px=np.array([[138.0, 100.0], [60.0, 100.0]])))
@@ -141,8 +157,15 @@ def test_stacked_law_moves_at_the_reference_rate_and_the_paper_sum_twice_as_fast
     a, b = rng.normal(size=(24, 6)) * 30, rng.normal(size=(3, 6)) * 0.02
     u_rate = rng.normal(size=6) * 0.5
     u = np.zeros(6)
-    obs = {"shape": a @ u, "tip": b @ u, "u": u, "shape_ref": a @ u, "tip_ref": b @ u,
-           "shape_ref_rate": a @ u_rate, "tip_ref_rate": b @ u_rate}
+    obs = {
+        "shape": a @ u,
+        "tip": b @ u,
+        "u": u,
+        "shape_ref": a @ u,
+        "tip_ref": b @ u,
+        "shape_ref_rate": a @ u_rate,
+        "tip_ref_rate": b @ u_rate,
+    }
     tiny = dict(pinv_damping_shape_px=1e-6, pinv_damping_tip_m=1e-9, tip_weight_px_per_m=1e3)
     stacked = _LinearJacobians(a, b, HybridConfig(combine="stacked", **tiny))
     np.testing.assert_allclose(stacked.rate(obs), u_rate, atol=1e-6)

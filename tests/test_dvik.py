@@ -18,7 +18,9 @@ TINY = dvik.DvikConfig(channels=(4, 8, 8, 8), epochs=2, pairs_per_epoch=64, batc
 
 @pytest.fixture(scope="module")
 def image_dataset():
-    return dataset.collect(dataset.CollectConfig(n_samples=60, seed=5, obs_mode="image", episode_length=30), progress=False)
+    return dataset.collect(
+        dataset.CollectConfig(n_samples=60, seed=5, obs_mode="image", episode_length=30), progress=False
+    )
 
 
 def _synthetic_dataset(n=120, seed=0):
@@ -33,10 +35,17 @@ def _synthetic_dataset(n=120, seed=0):
         imgs[i, r - 3 : r + 3, :] = 0
         imgs[i, :, c - 3 : c + 3] = 0
     z = lambda k: np.zeros((n, k), np.float32)  # noqa: E731
-    return dataset.Dataset(shape_t0=z(24), shape_t1=z(24), tip_t0=z(3), tip_t1=z(3), u=u,
-                     episode=np.repeat(np.arange(2), n // 2).astype(np.int32),
-                     meta={"schema": dataset.SCHEMA, "schema_version": dataset.SCHEMA_VERSION, "images": {"view": "view1"}},
-                     view1_t0=np.roll(imgs, 1, axis=0), view1_t1=imgs)
+    return dataset.Dataset(
+        shape_t0=z(24),
+        shape_t1=z(24),
+        tip_t0=z(3),
+        tip_t1=z(3),
+        u=u,
+        episode=np.repeat(np.arange(2), n // 2).astype(np.int32),
+        meta={"schema": dataset.SCHEMA, "schema_version": dataset.SCHEMA_VERSION, "images": {"view": "view1"}},
+        view1_t0=np.roll(imgs, 1, axis=0),
+        view1_t1=imgs,
+    )
 
 
 # -- dataset images -------------------------------------------------------------------------------
@@ -109,19 +118,23 @@ def test_frames_and_pairs(image_dataset):
     assert len(fr.images) == len(image_dataset) + n_ep  # t+ frames plus the reset pose of each episode
     np.testing.assert_array_equal(fr.u[-n_ep:], 0.0)
     held = np.r_[False, np.abs(np.diff(image_dataset.u, axis=0)).max(1) <= 1e-7]
-    np.testing.assert_array_equal(fr.settled[: len(image_dataset)], held & np.r_[False, np.diff(image_dataset.episode) == 0])
+    np.testing.assert_array_equal(
+        fr.settled[: len(image_dataset)], held & np.r_[False, np.diff(image_dataset.episode) == 0]
+    )
     assert fr.val.sum() == 12 and not fr.val[-n_ep:].any()
     rng = np.random.default_rng(0)
     pool = np.flatnonzero(~fr.val)
-    cur, goal = dvik_data.draw_pairs(fr, pool, 4000, rng, replace(cfg, same_pair_fraction=0.2, settled_goal_fraction=0.5,
-                                                          near_goal_fraction=0.0))
+    cur, goal = dvik_data.draw_pairs(
+        fr, pool, 4000, rng, replace(cfg, same_pair_fraction=0.2, settled_goal_fraction=0.5, near_goal_fraction=0.0)
+    )
     assert set(cur) <= set(pool) and set(goal) <= set(pool)
     assert 0.15 < (cur == goal).mean() < 0.3
     settled_share = fr.settled[goal[cur != goal]].mean()
     assert settled_share > 0.45  # half the goals are drawn from the settled frames, plus chance hits
     far = np.abs(fr.u[cur] - fr.u[goal]).max(1).mean()
-    cur, goal = dvik_data.draw_pairs(fr, pool, 4000, rng, replace(cfg, same_pair_fraction=0.0, near_goal_fraction=0.99,
-                                                          near_goal_k=3))
+    cur, goal = dvik_data.draw_pairs(
+        fr, pool, 4000, rng, replace(cfg, same_pair_fraction=0.0, near_goal_fraction=0.99, near_goal_k=3)
+    )
     near = np.abs(fr.u[cur] - fr.u[goal]).max(1)
     assert (cur != goal).mean() > 0.98 and near.mean() < 0.5 * far  # near goals: among the 3 closest commands
     d = np.abs(fr.u[pool][:, None] - fr.u[pool][None]).max(-1)
@@ -265,8 +278,12 @@ def test_config_validation():
 
 # -- CLI ------------------------------------------------------------------------------------------
 def test_cli_train_dvik_help():
-    out = subprocess.run([sys.executable, "-m", "continuum_bench.harness.cli", "train", "dvik", "--help"],
-                         capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-m", "continuum_bench.harness.cli", "train", "dvik", "--help"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     for flag in ("--data", "--out", "--epochs", "--seed"):
         assert flag in out
 
@@ -275,8 +292,22 @@ def test_cli_train_dvik_runs(tmp_path):
     from continuum_bench.harness import cli
 
     dataset.save(_synthetic_dataset(n=40), tmp_path / "ds.npz")
-    rc = cli.main(["train", "dvik", "--data", str(tmp_path / "ds.npz"), "--out", str(tmp_path / "d.pt"),
-                   "--epochs", "1", "--seed", "3", "--pairs-per-epoch", "16"])
+    rc = cli.main(
+        [
+            "train",
+            "dvik",
+            "--data",
+            str(tmp_path / "ds.npz"),
+            "--out",
+            str(tmp_path / "d.pt"),
+            "--epochs",
+            "1",
+            "--seed",
+            "3",
+            "--pairs-per-epoch",
+            "16",
+        ]
+    )
     assert rc == 0
     ctrl = dvik.load_dvik(tmp_path / "d.pt")
     assert ctrl.cfg.seed == 3 and ctrl.cfg.epochs == 1

@@ -4,8 +4,8 @@ import cv2
 import numpy as np
 import pytest
 
-from continuum_bench.envs.projection import projected_control_points
 from continuum_bench.envs.encoder import Encoding, ShapeEncoder
+from continuum_bench.envs.projection import projected_control_points
 
 BASE = {"view1": np.array([127.5, 67.7]), "view2": np.array([127.5, 67.7])}
 

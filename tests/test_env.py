@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from continuum_bench.envs import bezier
 from continuum_bench.envs.backend import SimulationError
 from continuum_bench.envs.env import TendonRobotEnv
 from continuum_bench.envs.projection import projected_control_points
-from continuum_bench.envs import bezier
 
 IDS = ["ContinuumBench/TendonRobot-v0", "ContinuumBench/TendonRobotGoal-v0"]
 
@@ -44,8 +44,13 @@ def test_nan_inf_and_bad_shape_raise_before_physics_and_env_keeps_working(image_
     image_env.step(np.full(6, 0.3))
     state = image_env.backend.data.qpos.copy()
     time_before = image_env.backend.data.time
-    for bad in (np.array([np.nan, 0, 0, 0, 0, 0]), np.array([0, 0, np.inf, 0, 0, 0]), np.zeros(5),
-                np.zeros((2, 6)), "abc"):
+    for bad in (
+        np.array([np.nan, 0, 0, 0, 0, 0]),
+        np.array([0, 0, np.inf, 0, 0, 0]),
+        np.zeros(5),
+        np.zeros((2, 6)),
+        "abc",
+    ):
         with pytest.raises(ValueError):
             image_env.step(bad)
         assert image_env.backend.data.time == time_before

@@ -5,14 +5,25 @@ import json
 from continuum_bench.envs.tasks import TASKS, TaskConfig
 from continuum_bench.harness.evaluate import EvalConfig, run_eval
 
-TINY = TaskConfig(regulation_duration_s=0.6, tracking_duration_s=1.0, obstacle_duration_s=0.6,
-                  self_motion_duration_s=0.6, settle_steps=4, average_frames=2)
+TINY = TaskConfig(
+    regulation_duration_s=0.6,
+    tracking_duration_s=1.0,
+    obstacle_duration_s=0.6,
+    self_motion_duration_s=0.6,
+    settle_steps=4,
+    average_frames=2,
+)
 
 
 def test_eval_smoke_all_tasks(tmp_path):
-    cfg = EvalConfig(out_dir=str(tmp_path / "out"), cache_dir=str(tmp_path / "cache"), n_samples=60,
-                     node_epochs=20, episodes={"regulation": 1, "obstacle": 1, "self_motion": 1},
-                     task_config=TINY)
+    cfg = EvalConfig(
+        out_dir=str(tmp_path / "out"),
+        cache_dir=str(tmp_path / "cache"),
+        n_samples=60,
+        node_epochs=20,
+        episodes={"regulation": 1, "obstacle": 1, "self_motion": 1},
+        task_config=TINY,
+    )
     res = run_eval(cfg, log=lambda *_: None)
     out = tmp_path / "out"
     metrics = json.loads((out / "metrics.json").read_text())
@@ -20,8 +31,17 @@ def test_eval_smoke_all_tasks(tmp_path):
     tasks = [e["task"] for e in metrics["episodes"]]
     assert sorted(set(tasks)) == sorted(TASKS) and tasks.count("tracking") == 2
     for e in metrics["episodes"]:
-        for key in ("name", "shape_err_px", "tip_err_m", "backbone_err_mm", "contact", "min_clearance_m",
-                    "tip_drift_max_m", "success", "wall_s"):
+        for key in (
+            "name",
+            "shape_err_px",
+            "tip_err_m",
+            "backbone_err_mm",
+            "contact",
+            "min_clearance_m",
+            "tip_drift_max_m",
+            "success",
+            "wall_s",
+        ):
             assert key in e
         assert len(e["shape_err_px"]["final_max"]) == 2
         assert (out / "videos" / f"{e['name']}.mp4").stat().st_size > 0

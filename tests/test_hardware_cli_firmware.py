@@ -13,8 +13,9 @@ from continuum_bench.harness.cli import build_parser, main
 FIRMWARE = Path(__file__).resolve().parents[1] / "assets" / "firmware"
 
 
-@pytest.mark.parametrize("argv", [["hardware", "--help"], ["hardware", "calibrate", "--help"],
-                                  ["hardware", "check", "--help"]])
+@pytest.mark.parametrize(
+    "argv", [["hardware", "--help"], ["hardware", "calibrate", "--help"], ["hardware", "check", "--help"]]
+)
 def test_help_explains_subcommands(argv, capsys):
     with pytest.raises(SystemExit) as e:
         build_parser().parse_args(argv)
@@ -55,17 +56,25 @@ def test_firmware_builds_with_debian_toolchain(tmp_path):
     if missing:
         if os.environ.get("CONTINUUM_BENCH_REQUIRE_FIRMWARE") == "1":
             pytest.fail(f"CONTINUUM_BENCH_REQUIRE_FIRMWARE=1 but the Arduino toolchain is missing: {missing}")
-        pytest.skip(f"Arduino toolchain not installed ({', '.join(missing)}); apt-get install arduino-core-avr "
-                    "gcc-avr avr-libc arduino-builder arduino-ctags (CI sets CONTINUUM_BENCH_REQUIRE_FIRMWARE=1)")
-    res = subprocess.run(["bash", str(FIRMWARE / "build_firmware.sh"), str(tmp_path)], capture_output=True,
-                         text=True, timeout=300)
+        pytest.skip(
+            f"Arduino toolchain not installed ({', '.join(missing)}); apt-get install arduino-core-avr "
+            "gcc-avr avr-libc arduino-builder arduino-ctags (CI sets CONTINUUM_BENCH_REQUIRE_FIRMWARE=1)"
+        )
+    res = subprocess.run(
+        ["bash", str(FIRMWARE / "build_firmware.sh"), str(tmp_path)], capture_output=True, text=True, timeout=300
+    )
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-    own = [ln for ln in (res.stdout + res.stderr).splitlines()
-           if ("protocol_core" in ln or "continuum_servo.ino" in ln) and "warning" in ln]
+    own = [
+        ln
+        for ln in (res.stdout + res.stderr).splitlines()
+        if ("protocol_core" in ln or "continuum_servo.ino" in ln) and "warning" in ln
+    ]
     assert not own, "warnings in the sketch or the protocol core:\n" + "\n".join(own)
     hexfile = tmp_path / "continuum_servo.ino.hex"
     assert hexfile.stat().st_size > 1000
-    size = subprocess.run(["avr-size", str(tmp_path / "continuum_servo.ino.elf")], capture_output=True, text=True).stdout
+    size = subprocess.run(
+        ["avr-size", str(tmp_path / "continuum_servo.ino.elf")], capture_output=True, text=True
+    ).stdout
     text, data, bss = (int(x) for x in size.splitlines()[1].split()[:3])
     print(f"firmware: flash {text + data} B of 253952, RAM {data + bss} B of 8192")
     assert text + data < 253952 and data + bss < 8192 - 2048  # leave room for the stack

@@ -28,17 +28,20 @@ def test_template_roundtrip_and_mapping(tmp_path):
     assert board.tolist() == [2, 1, 5, 0, 4, 3] and perm.from_board_order(board).tolist() == list(range(6))
 
 
-@pytest.mark.parametrize("edit, match", [
-    (lambda d: d["servos"][0].update(bogus=1), r"servos\[0\]: unknown field"),
-    (lambda d: d["servos"][1].update(channel=0), "channel must use each of 0..5"),
-    (lambda d: d["servos"][2].update(min_deg=100.0), "zero_offset_deg 90.0 lies outside"),
-    (lambda d: d["servos"][3].update(direction=2), "direction must be"),
-    (lambda d: d["cameras"][0].update(threshold=300), r"cameras\[view1\].threshold"),
-    (lambda d: d["cameras"].pop(), "one entry per view"),
-    (lambda d: d.update(max_step_deg_per_period=0), "max_step_deg_per_period"),
-    (lambda d: d["tip_tracker"].update(kind="laser"), "tip_tracker.kind"),
-    (lambda d: d.pop("servos"), "missing field 'servos'"),
-])
+@pytest.mark.parametrize(
+    "edit, match",
+    [
+        (lambda d: d["servos"][0].update(bogus=1), r"servos\[0\]: unknown field"),
+        (lambda d: d["servos"][1].update(channel=0), "channel must use each of 0..5"),
+        (lambda d: d["servos"][2].update(min_deg=100.0), "zero_offset_deg 90.0 lies outside"),
+        (lambda d: d["servos"][3].update(direction=2), "direction must be"),
+        (lambda d: d["cameras"][0].update(threshold=300), r"cameras\[view1\].threshold"),
+        (lambda d: d["cameras"].pop(), "one entry per view"),
+        (lambda d: d.update(max_step_deg_per_period=0), "max_step_deg_per_period"),
+        (lambda d: d["tip_tracker"].update(kind="laser"), "tip_tracker.kind"),
+        (lambda d: d.pop("servos"), "missing field 'servos'"),
+    ],
+)
 def test_calibration_errors_are_clear(edit, match):
     d = json.loads(json.dumps(template().to_dict()))
     edit(d)
@@ -117,6 +120,7 @@ def test_no_tip_tracker_makes_position_control_say_so():
     class Env:
         views = ("view1", "view2")
 
-    cobs = controller_observation({"shape": np.zeros(24), "tip": np.zeros(3), "u": np.zeros(6)},
-                                  {"tip_available": False}, Inst(), 0, Env(), False)
+    cobs = controller_observation(
+        {"shape": np.zeros(24), "tip": np.zeros(3), "u": np.zeros(6)}, {"tip_available": False}, Inst(), 0, Env(), False
+    )
     assert cobs["tip"] is None  # the hybrid controller then raises "position control needs a tip ..."

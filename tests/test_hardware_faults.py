@@ -13,14 +13,14 @@ from continuum_bench.envs.hardware.link import LinkConfig, LinkLostError, Serial
 N_FRAMES = 10_000
 
 
-
 def corrupted_frames(rng: np.random.Generator, n: int) -> list[tuple[str, bytes]]:
     """n frames that must all be rejected: random content, truncated, bit-flipped (1-3 bits)."""
     out = []
     while len(out) < n:
         kind = ("random", "truncated", "bitflip")[len(out) % 3]
-        good = protocol.encode_frame(int(rng.integers(0, 256)), protocol.Msg.SET_TARGETS,
-                              protocol.targets_payload(rng.integers(2500, 15500, 6)))
+        good = protocol.encode_frame(
+            int(rng.integers(0, 256)), protocol.Msg.SET_TARGETS, protocol.targets_payload(rng.integers(2500, 15500, 6))
+        )
         if kind == "random":  # a start byte, then random bytes (length byte included)
             fr = bytes([protocol.START_BYTE]) + rng.integers(0, 256, int(rng.integers(1, 50)), dtype=np.uint8).tobytes()
         elif kind == "truncated":
@@ -41,7 +41,12 @@ def corrupted_frames(rng: np.random.Generator, n: int) -> list[tuple[str, bytes]
 
 def _configured(core, t=0):
     core.feed(protocol.encode_frame(1, protocol.Msg.HELLO, protocol.hello_payload()), t)
-    core.feed(protocol.encode_frame(2, protocol.Msg.CONFIG, protocol.config_payload([2500] * 6, [15500] * 6, [9000] * 6, 1750)), t)
+    core.feed(
+        protocol.encode_frame(
+            2, protocol.Msg.CONFIG, protocol.config_payload([2500] * 6, [15500] * 6, [9000] * 6, 1750)
+        ),
+        t,
+    )
     core.take_tx()
     return core
 
@@ -64,8 +69,9 @@ def test_10000_corrupted_frames_zero_actuations_all_rejected(core_lib, impl):
         if core.rx_rejected > before:
             per_kind[kind] += 1
         else:  # the start byte itself was destroyed: every byte was discarded (and counted) as noise
-            assert fr[0] != protocol.START_BYTE and core.noise_bytes - noise_before == len(fr), \
+            assert fr[0] != protocol.START_BYTE and core.noise_bytes - noise_before == len(fr), (
                 f"{kind} frame {fr.hex()} was neither rejected nor discarded as noise"
+            )
             noise_only += 1
     assert core.actuations == base_act == 0
     assert core.out_cdeg.tolist() == outputs0
@@ -75,8 +81,10 @@ def test_10000_corrupted_frames_zero_actuations_all_rejected(core_lib, impl):
     assert rejected >= sum(per_kind.values())
     replies = protocol.FrameParser().feed(core.take_tx(), 0)
     assert all(r.type == protocol.Msg.NACK for r in replies)  # only CRC-valid junk is answered, with NACK
-    print(f"[{impl}] {N_FRAMES} corrupted frames: rejected as frames {per_kind}, start byte destroyed so "
-          f"discarded as noise {noise_only}; actuations {core.actuations}; rejections counted {rejected}")
+    print(
+        f"[{impl}] {N_FRAMES} corrupted frames: rejected as frames {per_kind}, start byte destroyed so "
+        f"discarded as noise {noise_only}; actuations {core.actuations}; rejections counted {rejected}"
+    )
 
 
 def test_valid_frames_between_corrupted_ones_still_accepted(core_lib):
@@ -149,8 +157,10 @@ def test_silence_on_real_link_fake_board_safe_within_200ms():
         safe_events = [e for e in events[i_active + 1 :] if e[1] == protocol.BoardState.SAFE]
         assert safe_events, "the fake board never went to its safe pose"
         latency_ms = (safe_events[0][0] - t_frame) * 1000.0
-        print(f"fake board over pty: safe pose {latency_ms:.1f} ms after the last valid frame "
-              f"({(safe_events[0][0] - t_last) * 1000:.1f} ms after the host got its ACK)")
+        print(
+            f"fake board over pty: safe pose {latency_ms:.1f} ms after the last valid frame "
+            f"({(safe_events[0][0] - t_last) * 1000:.1f} ms after the host got its ACK)"
+        )
         assert protocol.WATCHDOG_MS - 1 <= latency_ms <= protocol.SAFE_BOUND_MS
         assert (board.snapshot()["out_cdeg"] == 9000).all()
         link.close_port()
@@ -178,8 +188,12 @@ def test_port_vanishing_mid_episode_clear_error_safe_no_hang():
     with FakeBoard() as board:
         cams = {v: FakeCameraSource.noise(np.random.default_rng(k), fps=60) for k, v in enumerate(("view1", "view2"))}
         cal = template(reset_settle_s=0.0, serial_port=board.port)
-        hw = HardwareBackend(cal, camera_sources=cams, tip_tracker=NoTipTracker(),
-                             config=HardwareConfig(camera=CameraConfig(fresh_timeout_s=1.0)))
+        hw = HardwareBackend(
+            cal,
+            camera_sources=cams,
+            tip_tracker=NoTipTracker(),
+            config=HardwareConfig(camera=CameraConfig(fresh_timeout_s=1.0)),
+        )
         for _ in range(5):
             hw.apply(rng.uniform(-0.3, 0.3, 6))
         assert board.snapshot()["state"] == protocol.BoardState.ACTIVE
@@ -210,8 +224,9 @@ def test_nan_command_refused_nothing_sent():
 
     with FakeBoard() as board:
         cams = {v: FakeCameraSource.noise(np.random.default_rng(k)) for k, v in enumerate(("view1", "view2"))}
-        with HardwareBackend(template(reset_settle_s=0.0), port=board.port, camera_sources=cams,
-                             tip_tracker=NoTipTracker()) as hw:
+        with HardwareBackend(
+            template(reset_settle_s=0.0), port=board.port, camera_sources=cams, tip_tracker=NoTipTracker()
+        ) as hw:
             before = board.snapshot()["actuations"]
             with pytest.raises(ValueError, match="NaN"):
                 hw.apply(np.array([0.1, np.nan, 0, 0, 0, 0]))

@@ -10,9 +10,10 @@ from continuum_bench.envs.hardware.ccore import CCore
 from continuum_bench.envs.hardware.fake import BoardCore
 
 
-
 def config_frame(seq=2, lo=2500, hi=15500, safe=9000, step=1750):
-    return protocol.encode_frame(seq, protocol.Msg.CONFIG, protocol.config_payload([lo] * 6, [hi] * 6, [safe] * 6, step))
+    return protocol.encode_frame(
+        seq, protocol.Msg.CONFIG, protocol.config_payload([lo] * 6, [hi] * 6, [safe] * 6, step)
+    )
 
 
 def test_crc16_known_vector(core_lib):
@@ -36,10 +37,17 @@ def test_python_and_c_encode_identical_frames(core_lib):
 def test_session_replies_identical_and_decodable(core_lib):
     """A full session (handshake, config, targets, status) through both cores, reply bytes compared."""
     c, py = CCore(core_lib, 1000), BoardCore(1000)
-    frames = [protocol.encode_frame(1, protocol.Msg.HELLO, protocol.hello_payload()), config_frame(),
-              protocol.encode_frame(3, protocol.Msg.SET_TARGETS, protocol.targets_payload([9500, 8000, 17000, 100, 9000, 9100])),
-              protocol.encode_frame(4, protocol.Msg.HEARTBEAT), protocol.encode_frame(5, protocol.Msg.GET_STATUS),
-              protocol.encode_frame(6, protocol.Msg.SAFE), protocol.encode_frame(7, protocol.Msg.GET_STATUS)]
+    frames = [
+        protocol.encode_frame(1, protocol.Msg.HELLO, protocol.hello_payload()),
+        config_frame(),
+        protocol.encode_frame(
+            3, protocol.Msg.SET_TARGETS, protocol.targets_payload([9500, 8000, 17000, 100, 9000, 9100])
+        ),
+        protocol.encode_frame(4, protocol.Msg.HEARTBEAT),
+        protocol.encode_frame(5, protocol.Msg.GET_STATUS),
+        protocol.encode_frame(6, protocol.Msg.SAFE),
+        protocol.encode_frame(7, protocol.Msg.GET_STATUS),
+    ]
     parser = protocol.FrameParser()
     replies = []
     for k, fr in enumerate(frames):
@@ -52,7 +60,10 @@ def test_session_replies_identical_and_decodable(core_lib):
     hello = protocol.parse_hello_reply(replies[0].payload)
     assert (hello.major, hello.n_servos, hello.watchdog_ms) == (1, 6, protocol.WATCHDOG_MS)
     ack = protocol.parse_ack(replies[2].payload)
-    assert ack.flags == protocol.FLAG_RANGE_CLAMPED | protocol.FLAG_STEP_LIMITED and ack.state == protocol.BoardState.ACTIVE
+    assert (
+        ack.flags == protocol.FLAG_RANGE_CLAMPED | protocol.FLAG_STEP_LIMITED
+        and ack.state == protocol.BoardState.ACTIVE
+    )
     # 9500: ok; 8000: ok; 17000 -> range 15500 -> step 9000+1750; 100 -> 2500 -> step 9000-1750
     assert c.out_cdeg.tolist() == [9000, 9000, 9000, 9000, 9000, 9000]  # after SAFE
     st = protocol.parse_status(replies[4].payload)
@@ -62,19 +73,30 @@ def test_session_replies_identical_and_decodable(core_lib):
 def test_targets_clamped_on_board(core_lib):
     c = CCore(core_lib)
     c.feed(protocol.encode_frame(1, protocol.Msg.HELLO, protocol.hello_payload()) + config_frame(), 0)
-    c.feed(protocol.encode_frame(3, protocol.Msg.SET_TARGETS, protocol.targets_payload([9500, 8000, 17000, 100, 9000, 9100])), 0)
+    c.feed(
+        protocol.encode_frame(
+            3, protocol.Msg.SET_TARGETS, protocol.targets_payload([9500, 8000, 17000, 100, 9000, 9100])
+        ),
+        0,
+    )
     assert c.out_cdeg.tolist() == [9500, 8000, 10750, 7250, 9000, 9100]
 
 
 def test_nacks_agree(core_lib):
     c, py = CCore(core_lib), BoardCore()
     cases = [
-        (protocol.encode_frame(1, protocol.Msg.SET_TARGETS, protocol.targets_payload([9000] * 6)), protocol.Nack.NOT_CONFIGURED),
+        (
+            protocol.encode_frame(1, protocol.Msg.SET_TARGETS, protocol.targets_payload([9000] * 6)),
+            protocol.Nack.NOT_CONFIGURED,
+        ),
         (config_frame(2), protocol.Nack.VERSION),  # CONFIG before HELLO
         (protocol.encode_frame(3, protocol.Msg.HELLO, b"\x01"), protocol.Nack.BAD_LENGTH),
         (protocol.encode_frame(4, 0x42), protocol.Nack.UNKNOWN_TYPE),
         (protocol.encode_frame(5, protocol.Msg.HELLO, protocol.hello_payload()), None),
-        (protocol.encode_frame(6, protocol.Msg.CONFIG, struct.pack("<18HH", *([9000, 8000, 9500] * 6), 100)), protocol.Nack.BAD_VALUE),
+        (
+            protocol.encode_frame(6, protocol.Msg.CONFIG, struct.pack("<18HH", *([9000, 8000, 9500] * 6), 100)),
+            protocol.Nack.BAD_VALUE,
+        ),
         (protocol.encode_frame(7, protocol.Msg.HEARTBEAT, b"\x00"), protocol.Nack.BAD_LENGTH),
     ]
     for fr, reason in cases:
@@ -100,17 +122,23 @@ def test_random_streams_cores_agree(core_lib):
     for k in range(1500):
         kind = rng.integers(0, 5)
         if kind == 0:
-            fr = protocol.encode_frame(k & 0xFF, protocol.Msg.SET_TARGETS, protocol.targets_payload(rng.integers(0, 18001, 6)))
+            fr = protocol.encode_frame(
+                k & 0xFF, protocol.Msg.SET_TARGETS, protocol.targets_payload(rng.integers(0, 18001, 6))
+            )
         elif kind == 1:
             fr = valid[int(rng.integers(0, 2))]
         elif kind == 2:
             fr = rng.integers(0, 256, int(rng.integers(1, 30)), dtype=np.uint8).tobytes()
         elif kind == 3:
-            fr = bytearray(protocol.encode_frame(k & 0xFF, protocol.Msg.SET_TARGETS, protocol.targets_payload([9000] * 6)))
+            fr = bytearray(
+                protocol.encode_frame(k & 0xFF, protocol.Msg.SET_TARGETS, protocol.targets_payload([9000] * 6))
+            )
             fr[int(rng.integers(0, len(fr)))] ^= 1 << int(rng.integers(0, 8))
             fr = bytes(fr)
         else:
-            fr = protocol.encode_frame(k & 0xFF, int(rng.choice([protocol.Msg.HEARTBEAT, protocol.Msg.GET_STATUS, protocol.Msg.SAFE])))
+            fr = protocol.encode_frame(
+                k & 0xFF, int(rng.choice([protocol.Msg.HEARTBEAT, protocol.Msg.GET_STATUS, protocol.Msg.SAFE]))
+            )
         t += int(rng.integers(0, 60))
         c.feed(fr, t)
         py.feed(fr, t)

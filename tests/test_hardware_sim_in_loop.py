@@ -4,8 +4,8 @@ backend="mujoco" (same seed, same actions; both noise-free, see rig.py for why).
 import numpy as np
 import pytest
 
-from continuum_bench.envs.env import TendonRobotEnv
 from continuum_bench.contracts import BaseController
+from continuum_bench.envs.env import TendonRobotEnv
 from continuum_bench.envs.hardware import protocol
 from continuum_bench.envs.hardware.rig import NOISE_FREE, SimRig
 from continuum_bench.envs.mujoco_backend import SimConfig
@@ -33,9 +33,11 @@ def test_env_episode_matches_mujoco_within_1px_1mm():
         assert rig.board.snapshot()["state"] == protocol.BoardState.SAFE  # close() left the robot safe
     d_px = max(float(np.abs(a["shape"] - b["shape"]).max()) for a, b in zip(ref, got))
     d_mm = max(float(np.linalg.norm(a["tip"] - b["tip"])) for a, b in zip(ref, got)) * 1e3
-    print(f"sim-in-the-loop env episode (41 observations): max shape difference {d_px:.4f} px, "
-          f"max tip difference {d_mm:.4f} mm; host clamps {report['host']['host_clamped']}, "
-          f"board clamps {report['link']['board_clamped']}")
+    print(
+        f"sim-in-the-loop env episode (41 observations): max shape difference {d_px:.4f} px, "
+        f"max tip difference {d_mm:.4f} mm; host clamps {report['host']['host_clamped']}, "
+        f"board clamps {report['link']['board_clamped']}"
+    )
     assert report["host"]["host_clamped"] > 0  # the rate limiter was exercised
     assert d_px <= PX_TOL and d_mm <= MM_TOL
 
@@ -62,9 +64,17 @@ def test_harness_episode_matches_mujoco():
     n = 30
     acts = _actions(np.random.default_rng(3), n)
     z24, z3 = np.zeros((n, 24)), np.zeros((n, 3))
-    inst = TaskInstance(task="regulation", name="rig", n_steps=n, shape_ref=z24, shape_ref_rate=z24,
-                        tip_ref=z3, tip_ref_rate=z3, backbone_ref=np.zeros((31, 3)),
-                        initial_u=np.array([0.2, 0.0, -0.2, 0.1, 0.0, 0.0]))
+    inst = TaskInstance(
+        task="regulation",
+        name="rig",
+        n_steps=n,
+        shape_ref=z24,
+        shape_ref_rate=z24,
+        tip_ref=z3,
+        tip_ref_rate=z3,
+        backbone_ref=np.zeros((31, 3)),
+        initial_u=np.array([0.2, 0.0, -0.2, 0.1, 0.0, 0.0]),
+    )
     sim_env = TendonRobotEnv(backend="mujoco", sim_config=SimConfig(**NOISE_FREE))
     rec_sim = run_episode(sim_env, Scripted(acts), inst, seed=9, progress=False, settle_steps=10)
     sim_env.close()
@@ -76,8 +86,10 @@ def test_harness_episode_matches_mujoco():
     d_px = float(np.abs(rec_sim.shape - rec_hw.shape).max())
     d_mm = float(np.linalg.norm(rec_sim.tip - rec_hw.tip, axis=1).max()) * 1e3
     d_bb = float(np.linalg.norm(rec_sim.backbone - rec_hw.backbone, axis=-1).max()) * 1e3
-    print(f"sim-in-the-loop harness episode ({n} steps): max shape {d_px:.4f} px, max tip {d_mm:.4f} mm, "
-          f"max backbone {d_bb:.4f} mm")
+    print(
+        f"sim-in-the-loop harness episode ({n} steps): max shape {d_px:.4f} px, max tip {d_mm:.4f} mm, "
+        f"max backbone {d_bb:.4f} mm"
+    )
     assert d_px <= PX_TOL and d_mm <= MM_TOL and d_bb <= MM_TOL
     assert np.allclose(rec_sim.u, rec_hw.u)
 

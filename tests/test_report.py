@@ -8,9 +8,9 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
+from continuum_bench.envs import bezier
 from continuum_bench.harness import figures, metrics, report
 from continuum_bench.harness.records import EpisodeRecord, Snapshot
-from continuum_bench.envs import bezier
 
 T = 40
 DT = 0.05
@@ -30,8 +30,16 @@ def _reference_cp(rng) -> np.ndarray:
     return cp
 
 
-def _make_record(task: str, name: str, rng, err0_px: float, err_final_px: float, tip_final_m: float,
-                 obstacle: bool = False, contact: bool = False) -> EpisodeRecord:
+def _make_record(
+    task: str,
+    name: str,
+    rng,
+    err0_px: float,
+    err_final_px: float,
+    tip_final_m: float,
+    obstacle: bool = False,
+    contact: bool = False,
+) -> EpisodeRecord:
     t = DT * np.arange(1, T + 1)
     ref_cp = _reference_cp(rng)
     decay = err_final_px + (err0_px - err_final_px) * np.exp(-t / 0.4)  # (T,)
@@ -56,8 +64,8 @@ def _make_record(task: str, name: str, rng, err0_px: float, err_final_px: float,
     backbone[:, -1] = tip_true
 
     if obstacle:
-        clearance = 0.02 - 0.03 * np.exp(-((t - 1.0) / 0.3) ** 2)
-        image_dist = np.stack([20 - 15 * np.exp(-((t - 1.0) / 0.3) ** 2)] * 2, axis=1) + rng.uniform(0, 1, (T, 2))
+        clearance = 0.02 - 0.03 * np.exp(-(((t - 1.0) / 0.3) ** 2))
+        image_dist = np.stack([20 - 15 * np.exp(-(((t - 1.0) / 0.3) ** 2))] * 2, axis=1) + rng.uniform(0, 1, (T, 2))
         contact_arr = (clearance <= 0) if contact else np.zeros(T, bool)
         avoid = clearance < 0.012
         obs_px = np.array([[40.0, 30.0], [24.0, 28.0]])
@@ -70,14 +78,36 @@ def _make_record(task: str, name: str, rng, err0_px: float, err_final_px: float,
 
     snaps = []
     for k in (0, T // 3, 2 * T // 3, T - 1):
-        snaps.append(Snapshot(t_s=float(t[k]), images=np.zeros((2, IMG, IMG, 3), np.uint8),
-                              control_points=act_cp[k].copy(), reference_points=ref_cp.copy(),
-                              obstacle_px=obs_px.copy()))
+        snaps.append(
+            Snapshot(
+                t_s=float(t[k]),
+                images=np.zeros((2, IMG, IMG, 3), np.uint8),
+                control_points=act_cp[k].copy(),
+                reference_points=ref_cp.copy(),
+                obstacle_px=obs_px.copy(),
+            )
+        )
     return EpisodeRecord(
-        task=task, name=name, controller="synthetic", seed=7, dt_s=DT, t_s=t, shape=shape,
-        shape_ref=shape_ref, tip=tip, tip_true=tip_true, tip_ref=tip_ref, u=rng.uniform(-1, 1, (T, 6)),
-        backbone=backbone, backbone_ref=backbone_ref, contact=contact_arr, min_clearance_m=clearance,
-        image_dist_px=image_dist, avoid_active=avoid, wall_s=1.25, snapshots=snaps,
+        task=task,
+        name=name,
+        controller="synthetic",
+        seed=7,
+        dt_s=DT,
+        t_s=t,
+        shape=shape,
+        shape_ref=shape_ref,
+        tip=tip,
+        tip_true=tip_true,
+        tip_ref=tip_ref,
+        u=rng.uniform(-1, 1, (T, 6)),
+        backbone=backbone,
+        backbone_ref=backbone_ref,
+        contact=contact_arr,
+        min_clearance_m=clearance,
+        image_dist_px=image_dist,
+        avoid_active=avoid,
+        wall_s=1.25,
+        snapshots=snaps,
     )
 
 
@@ -87,8 +117,9 @@ def records() -> list[EpisodeRecord]:
     return [
         _make_record("regulation", "regulation_00", rng, err0_px=8.0, err_final_px=0.5, tip_final_m=5e-4),
         _make_record("tracking", "tracking_circle", rng, err0_px=6.0, err_final_px=1.0, tip_final_m=1e-3),
-        _make_record("obstacle", "obstacle_00", rng, err0_px=8.0, err_final_px=0.8, tip_final_m=5e-4,
-                     obstacle=True, contact=True),
+        _make_record(
+            "obstacle", "obstacle_00", rng, err0_px=8.0, err_final_px=0.8, tip_final_m=5e-4, obstacle=True, contact=True
+        ),
     ]
 
 
@@ -134,8 +165,9 @@ def test_write_report(tmp_path, records):
     md = md_path.read_text(encoding="utf-8")
     assert md.startswith("# Evaluation: synthetic")
     assert "## Bars" in md
-    rows = {line.split("|")[2].strip(): line for line in md.splitlines()
-            if line.startswith("| ") and line.count("|") > 10}
+    rows = {
+        line.split("|")[2].strip(): line for line in md.splitlines() if line.startswith("| ") and line.count("|") > 10
+    }
     for r, m in zip(records, episodes):
         assert r.name in md
         assert r.name in rows

@@ -19,8 +19,16 @@ TINY = dict(episode_steps=20, eval_episodes=1, eval_every=10**9, net_arch=(32, 3
 def harness_obs(raw: dict) -> dict:
     """What harness.runner gives a controller, built from a raw goal-env observation."""
     o, g = raw["observation"], raw["desired_goal"]
-    return {"shape": o[:24], "tip": o[24:27], "u": o[27:], "shape_ref": g[:24], "tip_ref": g[24:],
-            "shape_ref_rate": np.zeros(24), "tip_ref_rate": np.zeros(3), "obstacle_px": np.full((2, 2), np.nan)}
+    return {
+        "shape": o[:24],
+        "tip": o[24:27],
+        "u": o[27:],
+        "shape_ref": g[:24],
+        "tip_ref": g[24:],
+        "shape_ref_rate": np.zeros(24),
+        "tip_ref_rate": np.zeros(3),
+        "obstacle_px": np.full((2, 2), np.nan),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -130,8 +138,9 @@ def test_controller_runs_through_the_harness_in_image_mode(trained):
     from continuum_bench.harness.runner import run_episode
 
     env = TendonRobotEnv(obs_mode="image")
-    inst = regulation_tasks(env, np.random.default_rng(0), 1,
-                            TaskConfig(regulation_duration_s=0.2, settle_steps=5, average_frames=1))[0]
+    inst = regulation_tasks(
+        env, np.random.default_rng(0), 1, TaskConfig(regulation_duration_s=0.2, settle_steps=5, average_frames=1)
+    )[0]
     ctrl = rl.load_rl_controller(trained["ppo"][0])
     rec = run_episode(env, ctrl, inst, seed=0, controller_name="ppo", progress=False)
     m = episode_metrics(rec)
@@ -152,8 +161,26 @@ def test_cli_train_rl_writes_checkpoint_sidecar_and_curve(tmp_path, capsys):
     assert main(["train", "rl", "--algo", "ppo", "--her"]) == 2
     assert "--algo sac" in capsys.readouterr().err
     out = tmp_path / "ppo"
-    assert main(["train", "rl", "--algo", "ppo", "--timesteps", "128", "--episode-steps", "16",
-                 "--eval-episodes", "1", "--out", str(out), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "rl",
+                "--algo",
+                "ppo",
+                "--timesteps",
+                "128",
+                "--episode-steps",
+                "16",
+                "--eval-episodes",
+                "1",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert "wrote" in capsys.readouterr().out
     for f in (rl.MODEL_FILE, rl.SIDECAR_FILE, rl.CURVE_FILE):
         assert (out / f).stat().st_size > 500, f

@@ -4,8 +4,8 @@ import math
 
 import numpy as np
 import pytest
-
 from conftest import settle
+
 from continuum_bench.assets.generate import ASSET_DIR, RobotParams, SceneParams, robot_xml, scene_xml
 
 P = RobotParams()
@@ -34,8 +34,16 @@ def test_committed_xml_matches_generator():
 
 def test_backend_reads_every_constant_from_the_model(physics_backend):
     r = physics_backend.robot
-    for name in ("n_segments", "links_per_segment", "servo_range_deg", "servo_speed_deg_s",
-                 "servo_horn_radius_m", "max_cable_displacement_m", "cable_pretension_m", "disk_radius_m"):
+    for name in (
+        "n_segments",
+        "links_per_segment",
+        "servo_range_deg",
+        "servo_speed_deg_s",
+        "servo_horn_radius_m",
+        "max_cable_displacement_m",
+        "cable_pretension_m",
+        "disk_radius_m",
+    ):
         assert getattr(r, name) == getattr(P, name), name
     assert physics_backend.image_size_px == SceneParams().image_size_px
 
@@ -59,9 +67,18 @@ def test_mjcf_without_a_numeric_is_rejected_with_its_name(tmp_path):
         MujocoBackend(SimConfig(render=False, scene_path=str(tmp_path / "scene.xml")))
 
 
-@pytest.mark.parametrize("bad", [dict(links_per_segment=6), dict(disks_per_segment=3), dict(n_segments=0),
-                                 dict(disk_radius_m=5e-3), dict(cable_stiffness_n_m=-1.0),
-                                 dict(servo_speed_deg_s=float("nan")), dict(rod_poisson_ratio=0.5)])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(links_per_segment=6),
+        dict(disks_per_segment=3),
+        dict(n_segments=0),
+        dict(disk_radius_m=5e-3),
+        dict(cable_stiffness_n_m=-1.0),
+        dict(servo_speed_deg_s=float("nan")),
+        dict(rod_poisson_ratio=0.5),
+    ],
+)
 def test_invalid_robot_params_are_rejected_when_made(bad):
     with pytest.raises(ValueError, match=next(iter(bad)).split("_")[0]):
         RobotParams(**bad)

@@ -4,14 +4,16 @@ import numpy as np
 import pytest
 import torch
 
-from continuum_bench.control.jacobians import damped_pinv, model_jacobian
 from continuum_bench import checkpoint
+from continuum_bench.control.jacobians import damped_pinv, model_jacobian
 from continuum_bench.selfmodel import dataset, node, ode, training
 
 
 @pytest.fixture(scope="module")
 def small_dataset():
-    return dataset.collect(dataset.CollectConfig(n_samples=240, seed=3, obs_mode="projected", episode_length=240), progress=False)
+    return dataset.collect(
+        dataset.CollectConfig(n_samples=240, seed=3, obs_mode="projected", episode_length=240), progress=False
+    )
 
 
 def test_collect_is_consecutive_and_in_range(small_dataset):
@@ -48,6 +50,7 @@ def test_save_load_roundtrip_and_schema_checks(small_dataset, tmp_path):
     # another schema version is refused with a message that says what to do
     z = dict(np.load(path))
     import json
+
     meta = json.loads(str(z["meta_json"]))
     meta["schema_version"] = 999
     z["meta_json"] = np.array(json.dumps(meta))
@@ -67,7 +70,9 @@ def test_save_load_roundtrip_and_schema_checks(small_dataset, tmp_path):
 def trained(small_dataset):
     # a 3-member ensemble of 64-unit nets (the default is 4 x 96) keeps the test short and still
     # exercises the ensemble axis
-    return training.train_selfmodels(small_dataset, node.NodeConfig(epochs=500, n_ensemble=3, hidden=64), progress=False)
+    return training.train_selfmodels(
+        small_dataset, node.NodeConfig(epochs=500, n_ensemble=3, hidden=64), progress=False
+    )
 
 
 def _random_model(n_x, seed=0, **kw):
@@ -122,8 +127,12 @@ def test_ensemble_shapes_and_mean():
     jacs = []
     for e in range(5):
         single = node.NodeModel(3, node.NodeConfig(n_ensemble=1, hidden=16, prev_u_input=False))
-        single.load_state_dict({k: (v[e : e + 1] if k.startswith(("field.weights", "field.biases")) else v)
-                                for k, v in m.state_dict().items()})
+        single.load_state_dict(
+            {
+                k: (v[e : e + 1] if k.startswith(("field.weights", "field.biases")) else v)
+                for k, v in m.state_dict().items()
+            }
+        )
         with torch.no_grad():
             torch.testing.assert_close(single(x, u), each[e], rtol=1e-5, atol=1e-4)
         jacs.append(single.jacobian_forward(x[0], u[0])[1])
@@ -187,14 +196,19 @@ def test_checkpoint_roundtrip_uses_weights_only(trained, tmp_path):
     assert back.shape.uses_prev_u and back.tip.uses_prev_u  # the default, kept through the file
     with torch.no_grad():
         torch.testing.assert_close(back.shape(x, u, u_prev=up), models.shape(x, u, u_prev=up))
-        torch.testing.assert_close(back.tip.members(x[:, :3] * 1e-3, u, u_prev=up),
-                                   models.tip.members(x[:, :3] * 1e-3, u, u_prev=up))
+        torch.testing.assert_close(
+            back.tip.members(x[:, :3] * 1e-3, u, u_prev=up), models.tip.members(x[:, :3] * 1e-3, u, u_prev=up)
+        )
     assert back.shape.n_ensemble == models.shape.n_ensemble == 3
     assert back.meta["node_config"]["n_ensemble"] == 3
     blob = torch.load(path, weights_only=True)
     for old_version in (1, 7):  # version 1 is the single-MLP format
-        old = dict(blob, meta_json=blob["meta_json"].replace(f'"schema_version": {node.CHECKPOINT_VERSION}',
-                                                             f'"schema_version": {old_version}'))
+        old = dict(
+            blob,
+            meta_json=blob["meta_json"].replace(
+                f'"schema_version": {node.CHECKPOINT_VERSION}', f'"schema_version": {old_version}'
+            ),
+        )
         torch.save(old, tmp_path / "old.pt")
         with pytest.raises(checkpoint.CheckpointError, match="Train again"):
             node.load_selfmodels(tmp_path / "old.pt")

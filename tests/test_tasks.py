@@ -8,9 +8,18 @@ from continuum_bench.envs.tasks import TaskInstance
 def _instance(**kw):
     n = 5
     ref = np.arange(n, dtype=float)[:, None]
-    return TaskInstance(task="tracking", name="t", n_steps=n, shape_ref=np.repeat(ref, 24, 1),
-                        shape_ref_rate=np.ones((n, 24)), tip_ref=np.repeat(ref, 3, 1), tip_ref_rate=np.ones((n, 3)),
-                        backbone_ref=np.zeros((4, 3)), initial_u=None, **kw)
+    return TaskInstance(
+        task="tracking",
+        name="t",
+        n_steps=n,
+        shape_ref=np.repeat(ref, 24, 1),
+        shape_ref_rate=np.ones((n, 24)),
+        tip_ref=np.repeat(ref, 3, 1),
+        tip_ref_rate=np.ones((n, 3)),
+        backbone_ref=np.zeros((4, 3)),
+        initial_u=None,
+        **kw,
+    )
 
 
 def test_controller_gets_the_reference_for_the_instant_of_its_observation():

@@ -24,8 +24,9 @@ GOAL_ENV_ID = "ContinuumBench/TendonRobotGoal-v0"
 DEFAULT_TIMESTEPS: dict[str, int] = {"sac": 25_000, "ppo": 100_000}  # env steps of the published runs
 INSTALL_HINT = "pip install -e .[rl]"
 MODEL_FILE, SIDECAR_FILE, CURVE_FILE = "model.zip", "model.json", "learning_curve.png"
-CHECKPOINT_HINT = (f"an RL checkpoint is a folder with {MODEL_FILE} and {SIDECAR_FILE}; "
-                   "train one with `continuum-bench train rl`")
+CHECKPOINT_HINT = (
+    f"an RL checkpoint is a folder with {MODEL_FILE} and {SIDECAR_FILE}; train one with `continuum-bench train rl`"
+)
 
 
 def require_sb3():

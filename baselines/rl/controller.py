@@ -66,22 +66,31 @@ class RlController:
         """
         missing = [k for k in ("shape", "tip", "u", "shape_ref", "tip_ref") if observation.get(k) is None]
         if "tip" in missing:
-            raise ValueError(f"{self.name}: the RL policy needs the tip position (its observation is "
-                             "concat(shape, tip, u) and its goal concat(shape_ref, tip_ref)), but obs['tip'] is "
-                             "None: this run has no tip tracker. Use a backend with a tip tracker.")
+            raise ValueError(
+                f"{self.name}: the RL policy needs the tip position (its observation is "
+                "concat(shape, tip, u) and its goal concat(shape_ref, tip_ref)), but obs['tip'] is "
+                "None: this run has no tip tracker. Use a backend with a tip tracker."
+            )
         if "tip_ref" in missing:
             raise ValueError(f"{self.name}: the RL policy's goal includes the tip; obs['tip_ref'] is None")
         if missing:
             raise ValueError(f"{self.name}: observation lacks {missing}")
         shape, tip, u = (np.asarray(observation[k], np.float64).ravel() for k in ("shape", "tip", "u"))
-        raw = {"observation": np.concatenate([shape, tip, u]),
-               "achieved_goal": np.concatenate([shape, tip]),
-               "desired_goal": np.concatenate([np.asarray(observation["shape_ref"], np.float64).ravel(),
-                                               np.asarray(observation["tip_ref"], np.float64).ravel()])}
+        raw = {
+            "observation": np.concatenate([shape, tip, u]),
+            "achieved_goal": np.concatenate([shape, tip]),
+            "desired_goal": np.concatenate(
+                [
+                    np.asarray(observation["shape_ref"], np.float64).ravel(),
+                    np.asarray(observation["tip_ref"], np.float64).ravel(),
+                ]
+            ),
+        }
         return self.obs_scale.apply(raw)
 
-    def predict(self, observation: ControllerInput, state: Any = None, episode_start: Any = None,
-                deterministic: bool = True) -> tuple[np.ndarray, Any]:
+    def predict(
+        self, observation: ControllerInput, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, Any]:
         """SB3's signature: (command (N_INPUTS,) float64 clipped to [-1, 1], the policy's next state).
 
         `state` and `episode_start` go to the SB3 policy; the MLP policies trained here have no
@@ -91,8 +100,7 @@ class RlController:
             ValueError: as `goal_observation`, before the policy is touched.
         """
         gobs = self.goal_observation(observation)
-        action, state = self.model.predict(gobs, state=state, episode_start=episode_start,
-                                           deterministic=deterministic)
+        action, state = self.model.predict(gobs, state=state, episode_start=episode_start, deterministic=deterministic)
         action = np.clip(np.asarray(action, np.float64).reshape(N_INPUTS), -1.0, 1.0)
         return action, state
 
@@ -137,13 +145,17 @@ def load_model(path: str | Path, device: str = "cpu"):
     if meta["algo"] in OFF_POLICY_ALGOS:
         from stable_baselines3.common.buffers import DictReplayBuffer
 
-        kwargs["custom_objects"] = {"replay_buffer_class": DictReplayBuffer, "replay_buffer_kwargs": {},
-                                    "buffer_size": 1}
+        kwargs["custom_objects"] = {
+            "replay_buffer_class": DictReplayBuffer,
+            "replay_buffer_kwargs": {},
+            "buffer_size": 1,
+        }
     try:
         model = algo_class.load(zip_path, device=device, **kwargs)
     except Exception as exc:  # noqa: BLE001  (SB3 raises many types for a bad file)
-        raise CheckpointError(f"{zip_path}: not a readable {ALGOS[meta['algo']]} model ({exc}); "
-                              f"{CHECKPOINT_HINT}") from exc
+        raise CheckpointError(
+            f"{zip_path}: not a readable {ALGOS[meta['algo']]} model ({exc}); {CHECKPOINT_HINT}"
+        ) from exc
     return model, meta
 
 

@@ -158,8 +158,10 @@ def make_callbacks(cfg: RlConfig, total: int, eval_env: NormalizedGoalObs, histo
             if history and self.n_calls % 500 == 0:
                 h = history[-1]
                 v = h["final_shape_err_px_max_per_view"]
-                self.bar.set_postfix_str(f"eval@{h['timesteps']}: shape {v[0]:.1f}/{v[1]:.1f} px, "
-                                         f"tip {1e3 * h['final_tip_err_m']:.1f} mm", refresh=False)
+                self.bar.set_postfix_str(
+                    f"eval@{h['timesteps']}: shape {v[0]:.1f}/{v[1]:.1f} px, tip {1e3 * h['final_tip_err_m']:.1f} mm",
+                    refresh=False,
+                )
             return True
 
         def _on_training_end(self):
@@ -178,9 +180,15 @@ def _versions() -> dict:
 
     import continuum_bench
 
-    return {"continuum_bench": continuum_bench.__version__, "stable_baselines3": stable_baselines3.__version__,
-            "torch": torch.__version__, "gymnasium": gym.__version__, "mujoco": version("mujoco"),
-            "numpy": np.__version__, "python": platform.python_version()}
+    return {
+        "continuum_bench": continuum_bench.__version__,
+        "stable_baselines3": stable_baselines3.__version__,
+        "torch": torch.__version__,
+        "gymnasium": gym.__version__,
+        "mujoco": version("mujoco"),
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+    }
 
 
 def build_model(cfg: RlConfig, venv, tensorboard_dir: str | Path | None = None):
@@ -196,32 +204,59 @@ def build_model(cfg: RlConfig, venv, tensorboard_dir: str | Path | None = None):
         try:
             import tensorboard  # noqa: F401
         except ImportError as exc:
-            raise ImportError(f"--tensorboard needs the tensorboard package, which is not installed; "
-                              f"install it with `{INSTALL_HINT}` (or `pip install tensorboard`)") from exc
+            raise ImportError(
+                f"--tensorboard needs the tensorboard package, which is not installed; "
+                f"install it with `{INSTALL_HINT}` (or `pip install tensorboard`)"
+            ) from exc
         tb = str(tensorboard_dir)
     algo_class = getattr(sb3, ALGOS[cfg.algo])
-    common = dict(learning_rate=cfg.learning_rate, gamma=cfg.gamma, seed=cfg.seed, device=cfg.device,
-                  tensorboard_log=tb, verbose=0)
+    common = dict(
+        learning_rate=cfg.learning_rate,
+        gamma=cfg.gamma,
+        seed=cfg.seed,
+        device=cfg.device,
+        tensorboard_log=tb,
+        verbose=0,
+    )
     if cfg.algo == "sac":
         from stable_baselines3 import HerReplayBuffer
 
-        kw = dict(policy_kwargs=dict(net_arch=list(cfg.net_arch)), batch_size=cfg.batch_size,
-                  buffer_size=int(cfg.buffer_size or cfg.total_timesteps),
-                  learning_starts=min(cfg.learning_starts, max(cfg.total_timesteps // 2, 1)),
-                  train_freq=cfg.train_freq, gradient_steps=cfg.gradient_steps)
+        kw = dict(
+            policy_kwargs=dict(net_arch=list(cfg.net_arch)),
+            batch_size=cfg.batch_size,
+            buffer_size=int(cfg.buffer_size or cfg.total_timesteps),
+            learning_starts=min(cfg.learning_starts, max(cfg.total_timesteps // 2, 1)),
+            train_freq=cfg.train_freq,
+            gradient_steps=cfg.gradient_steps,
+        )
         if cfg.her:
-            kw.update(replay_buffer_class=HerReplayBuffer,
-                      replay_buffer_kwargs=dict(n_sampled_goal=cfg.her_n_sampled_goal, goal_selection_strategy="future"))
+            kw.update(
+                replay_buffer_class=HerReplayBuffer,
+                replay_buffer_kwargs=dict(n_sampled_goal=cfg.her_n_sampled_goal, goal_selection_strategy="future"),
+            )
         return algo_class("MultiInputPolicy", venv, **common, **kw)
     n_steps = min(cfg.n_steps, max(cfg.total_timesteps, 2 * cfg.ppo_batch_size))
     batch = min(cfg.ppo_batch_size, n_steps)
-    return algo_class("MultiInputPolicy", venv, n_steps=n_steps, batch_size=batch, n_epochs=cfg.n_epochs,
-                      gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range, ent_coef=cfg.ent_coef,
-                      policy_kwargs=dict(net_arch=list(cfg.net_arch), log_std_init=cfg.log_std_init), **common)
+    return algo_class(
+        "MultiInputPolicy",
+        venv,
+        n_steps=n_steps,
+        batch_size=batch,
+        n_epochs=cfg.n_epochs,
+        gae_lambda=cfg.gae_lambda,
+        clip_range=cfg.clip_range,
+        ent_coef=cfg.ent_coef,
+        policy_kwargs=dict(net_arch=list(cfg.net_arch), log_std_init=cfg.log_std_init),
+        **common,
+    )
 
 
-def train_rl(cfg: RlConfig = RlConfig(), out_dir: str | Path | None = None,
-             tensorboard_dir: str | Path | None = None, progress: bool = True) -> dict:
+def train_rl(
+    cfg: RlConfig = RlConfig(),
+    out_dir: str | Path | None = None,
+    tensorboard_dir: str | Path | None = None,
+    progress: bool = True,
+) -> dict:
     """Train, evaluate periodically, save OUT/model.zip + model.json + learning_curve.png.
 
     Args:
@@ -254,22 +289,37 @@ def train_rl(cfg: RlConfig = RlConfig(), out_dir: str | Path | None = None,
     history: list[dict] = []
     cbs, ev, wall_cb = make_callbacks(cfg, total, eval_env, history, progress)
     t0 = time.perf_counter()
-    model.learn(total_timesteps=total, callback=cbs, progress_bar=False,
-                tb_log_name=f"{cfg.algo}{'_her' if cfg.her else ''}_seed{cfg.seed}")
+    model.learn(
+        total_timesteps=total,
+        callback=cbs,
+        progress_bar=False,
+        tb_log_name=f"{cfg.algo}{'_her' if cfg.her else ''}_seed{cfg.seed}",
+    )
     wall = time.perf_counter() - t0
     model_path = out / MODEL_FILE
     model.save(model_path)
     train_s = wall - ev.eval_s
     meta = {
-        "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "model_file": MODEL_FILE,
-        "algo": cfg.algo, "config": asdict(cfg), "timesteps_done": int(model.num_timesteps),
-        "obs_scale": asdict(scale), "env_id": GOAL_ENV_ID, "obs_mode": "projected",
+        "schema": SCHEMA,
+        "schema_version": SCHEMA_VERSION,
+        "model_file": MODEL_FILE,
+        "algo": cfg.algo,
+        "config": asdict(cfg),
+        "timesteps_done": int(model.num_timesteps),
+        "obs_scale": asdict(scale),
+        "env_id": GOAL_ENV_ID,
+        "obs_mode": "projected",
         "reward_config": asdict(train_env.unwrapped.reward_config),
         "reward": "-(mean control-point error / shape_scale_px + tip error / tip_scale_m)",
-        "versions": _versions(), "machine": {"platform": platform.platform(), "torch_threads": cfg.torch_threads},
-        "wall_s": wall, "eval_s": ev.eval_s, "train_s": train_s, "stopped_by_wall_limit": wall_cb.stopped,
+        "versions": _versions(),
+        "machine": {"platform": platform.platform(), "torch_threads": cfg.torch_threads},
+        "wall_s": wall,
+        "eval_s": ev.eval_s,
+        "train_s": train_s,
+        "stopped_by_wall_limit": wall_cb.stopped,
         "steps_per_s": float(model.num_timesteps / max(train_s, 1e-9)),
-        "eval_history": history, "final_eval": history[-1] if history else None,
+        "eval_history": history,
+        "final_eval": history[-1] if history else None,
     }
     sidecar = write_json(out / SIDECAR_FILE, meta)
     plot_learning_curve(history, out / CURVE_FILE, title=curve_title(meta))

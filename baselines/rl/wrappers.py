@@ -61,8 +61,12 @@ class ObsScale:
         gt = base.backend.ground_truth()
         base_m = np.asarray(gt["backbone_m"][0], float) if gt is not None else np.array([0.0, 0.0, 0.42])
         center = base_m - np.array([0.0, 0.0, 2.0 * ROBOT_LENGTH_M / 3.0])
-        return cls(shape_center_px=size / 2, shape_scale_px=size / 4,
-                   tip_center_m=tuple(float(x) for x in center), tip_scale_m=ROBOT_LENGTH_M / 3.0)
+        return cls(
+            shape_center_px=size / 2,
+            shape_scale_px=size / 4,
+            tip_center_m=tuple(float(x) for x in center),
+            tip_scale_m=ROBOT_LENGTH_M / 3.0,
+        )
 
     def _goal_affine(self) -> tuple[np.ndarray, np.ndarray]:
         c = np.concatenate([np.full(SHAPE_DIM, self.shape_center_px), np.asarray(self.tip_center_m)])
@@ -90,9 +94,11 @@ class ObsScale:
 
     def apply(self, gobs: dict) -> dict:
         """Scale a goal-env observation dict (observation, achieved_goal, desired_goal)."""
-        return {"observation": self.observation(gobs["observation"]),
-                "achieved_goal": self.goal(gobs["achieved_goal"]),
-                "desired_goal": self.goal(gobs["desired_goal"])}
+        return {
+            "observation": self.observation(gobs["observation"]),
+            "achieved_goal": self.goal(gobs["achieved_goal"]),
+            "desired_goal": self.goal(gobs["desired_goal"]),
+        }
 
     def box(self, space: spaces.Box, key: str) -> spaces.Box:
         """The scaled float32 Box of one goal-env key."""
@@ -113,8 +119,9 @@ class NormalizedGoalObs(gym.Wrapper):
         super().__init__(env)
         self.scale = scale if scale is not None else ObsScale.from_env(env)
         inner = env.observation_space
-        self.observation_space = spaces.Dict({k: self.scale.box(inner[k], k) for k in
-                                              ("observation", "achieved_goal", "desired_goal")})
+        self.observation_space = spaces.Dict(
+            {k: self.scale.box(inner[k], k) for k in ("observation", "achieved_goal", "desired_goal")}
+        )
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
@@ -129,8 +136,9 @@ class NormalizedGoalObs(gym.Wrapper):
 
     def compute_reward(self, achieved_goal, desired_goal, info):
         """The env's reward for scaled goals (..., SHAPE_DIM + TIP_DIM); vectorized like the env's."""
-        return self.env.unwrapped.compute_reward(self.scale.goal_inv(achieved_goal),
-                                                 self.scale.goal_inv(desired_goal), info)
+        return self.env.unwrapped.compute_reward(
+            self.scale.goal_inv(achieved_goal), self.scale.goal_inv(desired_goal), info
+        )
 
 
 def make_goal_env(cfg: RlConfig = RlConfig(), scale: ObsScale | None = None, **env_kwargs) -> NormalizedGoalObs:

@@ -18,7 +18,9 @@ def make_hardware_backend(calibration=None, port: str | None = None, rig=None, *
             raise ValueError("pass either rig= or calibration=/port=, not both")
         return rig.make_backend(**kwargs)
     if calibration is None:
-        raise ValueError("backend='hardware' needs calibration=PATH (write a template with "
-                         "`continuum-bench hardware calibrate --out rig.json`)")
+        raise ValueError(
+            "backend='hardware' needs calibration=PATH (write a template with "
+            "`continuum-bench hardware calibrate --out rig.json`)"
+        )
     cal = calibration if isinstance(calibration, Calibration) else load(calibration)
     return HardwareBackend(cal, port=port, **kwargs)

@@ -92,10 +92,18 @@ class HardwareBackend:
 
     views = VIEWS
 
-    def __init__(self, calibration: Calibration, *, port: str | None = None,
-                 camera_sources: dict | None = None, tip_tracker: TipTracker | None = None,
-                 timebase: Timebase | None = None, config: HardwareConfig = HardwareConfig(),
-                 world=None, ground_truth_source: Callable[[], dict] | None = None):
+    def __init__(
+        self,
+        calibration: Calibration,
+        *,
+        port: str | None = None,
+        camera_sources: dict | None = None,
+        tip_tracker: TipTracker | None = None,
+        timebase: Timebase | None = None,
+        config: HardwareConfig = HardwareConfig(),
+        world=None,
+        ground_truth_source: Callable[[], dict] | None = None,
+    ):
         """`camera_sources` (view -> object with read()/release()) replaces the OpenCV devices,
         `world` (with set_obstacle) and `ground_truth_source` exist for the simulation-in-the-loop
         rig only (rig.py); on a real robot they are None and ground_truth() is None."""
@@ -117,17 +125,27 @@ class HardwareBackend:
         self._fresh_after = -np.inf
         self.seed: int | None = None
         try:
-            self.link = SerialLink(LinkConfig(port=port or cal.serial_port, baud_rate=cal.baud_rate,
-                                              reply_timeout_s=config.reply_timeout_s,
-                                              heartbeat_period_s=config.heartbeat_period_s,
-                                              handshake_timeout_s=config.handshake_timeout_s))
+            self.link = SerialLink(
+                LinkConfig(
+                    port=port or cal.serial_port,
+                    baud_rate=cal.baud_rate,
+                    reply_timeout_s=config.reply_timeout_s,
+                    heartbeat_period_s=config.heartbeat_period_s,
+                    handshake_timeout_s=config.handshake_timeout_s,
+                )
+            )
             self.link.open()
-            self.link.configure(self._board_cdeg(cal.min_deg), self._board_cdeg(cal.max_deg),
-                                self._board_cdeg(cal.safe_pose_deg),
-                                int(round(cal.max_step_deg_per_period * 100)))
+            self.link.configure(
+                self._board_cdeg(cal.min_deg),
+                self._board_cdeg(cal.max_deg),
+                self._board_cdeg(cal.safe_pose_deg),
+                int(round(cal.max_step_deg_per_period * 100)),
+            )
             if camera_sources is None:
-                camera_sources = {c.view: open_opencv_camera(c.device, c.width_px, c.height_px, c.fps)
-                                  for c in sorted(cal.cameras, key=lambda c: VIEWS.index(c.view))}
+                camera_sources = {
+                    c.view: open_opencv_camera(c.device, c.width_px, c.height_px, c.fps)
+                    for c in sorted(cal.cameras, key=lambda c: VIEWS.index(c.view))
+                }
             cam_cfg = config.camera
             luts = {c.view: threshold_lut(c.threshold, config.encoder_value_threshold) for c in cal.cameras}
             self.cameras = CameraSet({v: camera_sources[v] for v in VIEWS}, cam_cfg, luts)
@@ -226,9 +244,11 @@ class HardwareBackend:
                 self._fresh_after = fresh
         elif position_m is not None and not self._warned_obstacle:
             self._warned_obstacle = True
-            warnings.warn("hardware backend: the obstacle is a physical object; place it by hand at "
-                          f"{np.round(position_m, 4).tolist()} m (the backend only records the position)",
-                          stacklevel=2)
+            warnings.warn(
+                "hardware backend: the obstacle is a physical object; place it by hand at "
+                f"{np.round(position_m, 4).tolist()} m (the backend only records the position)",
+                stacklevel=2,
+            )
 
     def obstacle_position_m(self) -> np.ndarray | None:
         return None if self._obstacle is None else self._obstacle.copy()
@@ -243,9 +263,11 @@ class HardwareBackend:
         return gt
 
     def report(self) -> dict:
-        return {"link": None if self.link is None else dict(self.link.stats),
-                "cameras": None if self.cameras is None else self.cameras.report(),
-                "host": dict(self.stats)}
+        return {
+            "link": None if self.link is None else dict(self.link.stats),
+            "cameras": None if self.cameras is None else self.cameras.report(),
+            "host": dict(self.stats),
+        }
 
     def close(self) -> None:
         """Safe pose (if the link still works), then release the port, cameras and tracker."""

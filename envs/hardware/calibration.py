@@ -14,7 +14,7 @@ and so is anything out of range: every message names the field.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -151,12 +151,20 @@ def _check(cond: bool, msg: str) -> None:
 
 def validate(c: Calibration) -> None:
     _check(c.schema == SCHEMA, f"schema must be {SCHEMA!r}, got {c.schema!r}")
-    _check(c.schema_version == SCHEMA_VERSION, f"schema_version {c.schema_version} is not supported (expected {SCHEMA_VERSION})")
-    _check(len(c.servos) == N_INPUTS, f"servos: need exactly {N_INPUTS} entries (one per cable pair), got {len(c.servos)}")
+    _check(
+        c.schema_version == SCHEMA_VERSION,
+        f"schema_version {c.schema_version} is not supported (expected {SCHEMA_VERSION})",
+    )
+    _check(
+        len(c.servos) == N_INPUTS, f"servos: need exactly {N_INPUTS} entries (one per cable pair), got {len(c.servos)}"
+    )
     names = [s.input_name for s in c.servos]
     _check(tuple(names) == INPUT_NAMES, f"servos: input_name must be {list(INPUT_NAMES)} in this order, got {names}")
     chans = sorted(s.channel for s in c.servos)
-    _check(chans == list(range(N_INPUTS)), f"servos: channel must use each of 0..5 exactly once, got {[s.channel for s in c.servos]}")
+    _check(
+        chans == list(range(N_INPUTS)),
+        f"servos: channel must use each of 0..5 exactly once, got {[s.channel for s in c.servos]}",
+    )
     for s in c.servos:
         where = f"servos[{s.input_name}]"
         for name in ("zero_offset_deg", "cable_mm_per_deg", "min_deg", "max_deg"):
@@ -164,22 +172,43 @@ def validate(c: Calibration) -> None:
             _check(isinstance(v, (int, float)) and np.isfinite(v), f"{where}.{name} must be a finite number, got {v!r}")
         _check(s.direction in (1, -1), f"{where}.direction must be +1 or -1, got {s.direction!r}")
         _check(s.cable_mm_per_deg > 0, f"{where}.cable_mm_per_deg must be > 0, got {s.cable_mm_per_deg}")
-        _check(0.0 <= s.min_deg < s.max_deg <= 180.0, f"{where}: need 0 <= min_deg < max_deg <= 180, got {s.min_deg}..{s.max_deg}")
-        _check(s.min_deg <= s.zero_offset_deg <= s.max_deg, f"{where}.zero_offset_deg {s.zero_offset_deg} lies outside [min_deg, max_deg]")
-        _check(s.min_deg <= s.safe_angle_deg <= s.max_deg, f"{where}.safe_deg {s.safe_angle_deg} lies outside [min_deg, max_deg]")
-    _check(np.isfinite(c.max_cable_displacement_mm) and c.max_cable_displacement_mm > 0,
-           f"max_cable_displacement_mm must be > 0, got {c.max_cable_displacement_mm}")
-    _check(0 < c.max_step_deg_per_period <= 180, f"max_step_deg_per_period must be in (0, 180], got {c.max_step_deg_per_period}")
+        _check(
+            0.0 <= s.min_deg < s.max_deg <= 180.0,
+            f"{where}: need 0 <= min_deg < max_deg <= 180, got {s.min_deg}..{s.max_deg}",
+        )
+        _check(
+            s.min_deg <= s.zero_offset_deg <= s.max_deg,
+            f"{where}.zero_offset_deg {s.zero_offset_deg} lies outside [min_deg, max_deg]",
+        )
+        _check(
+            s.min_deg <= s.safe_angle_deg <= s.max_deg,
+            f"{where}.safe_deg {s.safe_angle_deg} lies outside [min_deg, max_deg]",
+        )
+    _check(
+        np.isfinite(c.max_cable_displacement_mm) and c.max_cable_displacement_mm > 0,
+        f"max_cable_displacement_mm must be > 0, got {c.max_cable_displacement_mm}",
+    )
+    _check(
+        0 < c.max_step_deg_per_period <= 180,
+        f"max_step_deg_per_period must be in (0, 180], got {c.max_step_deg_per_period}",
+    )
     _check(0 < c.control_dt_s <= 1.0, f"control_dt_s must be in (0, 1] s, got {c.control_dt_s}")
     _check(c.reset_settle_s >= 0, f"reset_settle_s must be >= 0, got {c.reset_settle_s}")
-    _check(isinstance(c.baud_rate, int) and c.baud_rate > 0, f"baud_rate must be a positive integer, got {c.baud_rate!r}")
+    _check(
+        isinstance(c.baud_rate, int) and c.baud_rate > 0, f"baud_rate must be a positive integer, got {c.baud_rate!r}"
+    )
     views = [cam.view for cam in c.cameras]
     _check(sorted(views) == sorted(VIEWS), f"cameras: need one entry per view {list(VIEWS)}, got {views}")
     for cam in c.cameras:
         where = f"cameras[{cam.view}]"
-        _check(len(cam.base_point_px) == 2 and all(np.isfinite(v) for v in cam.base_point_px),
-               f"{where}.base_point_px must be two finite numbers (u, v), got {cam.base_point_px!r}")
-        _check(isinstance(cam.threshold, int) and 1 <= cam.threshold <= 254, f"{where}.threshold must be an integer 1..254, got {cam.threshold!r}")
+        _check(
+            len(cam.base_point_px) == 2 and all(np.isfinite(v) for v in cam.base_point_px),
+            f"{where}.base_point_px must be two finite numbers (u, v), got {cam.base_point_px!r}",
+        )
+        _check(
+            isinstance(cam.threshold, int) and 1 <= cam.threshold <= 254,
+            f"{where}.threshold must be an integer 1..254, got {cam.threshold!r}",
+        )
         _check(cam.width_px > 0 and cam.height_px > 0, f"{where}: width_px and height_px must be > 0")
         _check(cam.fps > 0, f"{where}.fps must be > 0, got {cam.fps}")
     t = c.tip_tracker
@@ -227,8 +256,10 @@ def from_dict(d: dict) -> Calibration:
 def load(path: str | Path) -> Calibration:
     path = Path(path)
     if not path.exists():
-        raise CalibrationError(f"calibration file {path} does not exist; write a template with "
-                               "`continuum-bench hardware calibrate --out PATH`")
+        raise CalibrationError(
+            f"calibration file {path} does not exist; write a template with "
+            "`continuum-bench hardware calibrate --out PATH`"
+        )
     try:
         d = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
@@ -247,17 +278,28 @@ def template(**overrides) -> Calibration:
     """
     mm_per_deg = 10.0 * np.pi / 180.0
     servos = tuple(
-        ServoCalibration(input_name=n, channel=i, zero_offset_deg=90.0, direction=1,
-                         cable_mm_per_deg=round(mm_per_deg, 6), min_deg=25.0, max_deg=155.0)
+        ServoCalibration(
+            input_name=n,
+            channel=i,
+            zero_offset_deg=90.0,
+            direction=1,
+            cable_mm_per_deg=round(mm_per_deg, 6),
+            min_deg=25.0,
+            max_deg=155.0,
+        )
         for i, n in enumerate(INPUT_NAMES)
     )
     cameras = (
         CameraCalibration(view="view1", device=0, base_point_px=(127.5, 67.7), threshold=100),
         CameraCalibration(view="view2", device=1, base_point_px=(127.5, 67.7), threshold=100),
     )
-    kw = dict(servos=servos, cameras=cameras, max_cable_displacement_mm=round(60.0 * mm_per_deg, 6),
-              notes="template: measure zero offsets, limits, base points and thresholds on your rig "
-                    "(docs/hardware.md, 'Calibration') before driving the robot")
+    kw = dict(
+        servos=servos,
+        cameras=cameras,
+        max_cable_displacement_mm=round(60.0 * mm_per_deg, 6),
+        notes="template: measure zero offsets, limits, base points and thresholds on your rig "
+        "(docs/hardware.md, 'Calibration') before driving the robot",
+    )
     kw.update(overrides)
     return Calibration(**kw)
 

@@ -98,16 +98,20 @@ class CameraReader:
                 if remaining <= 0:
                     self.counts["stale_events"] += 1
                     age = time.monotonic() - self._t if self._frame is not None else None
-                    what = ("no frame at all" if age is None else f"the newest frame is {age:.2f} s old")
+                    what = "no frame at all" if age is None else f"the newest frame is {age:.2f} s old"
                     if self.failures_in_row >= c.failures_before_error:
                         what += f" and the last {self.failures_in_row} reads failed (disconnected?)"
-                    raise CameraError(f"{self.view}: no fresh frame within {timeout_s:.2f} s after the control "
-                                      f"period ended ({what}); check the camera cable and device id")
+                    raise CameraError(
+                        f"{self.view}: no fresh frame within {timeout_s:.2f} s after the control "
+                        f"period ended ({what}); check the camera cable and device id"
+                    )
                 self._cond.wait(remaining)
             if c.frozen_after_frames and self.identical_run >= c.frozen_after_frames:
                 self.counts["frozen_events"] += 1
-                raise CameraError(f"{self.view}: the last {self.identical_run + 1} frames are byte-identical "
-                                  "(frozen driver buffer?); a live camera always shows sensor noise")
+                raise CameraError(
+                    f"{self.view}: the last {self.identical_run + 1} frames are byte-identical "
+                    "(frozen driver buffer?); a live camera always shows sensor noise"
+                )
             return self._frame.copy()
 
     def close(self) -> None:
@@ -122,8 +126,10 @@ class CameraReader:
 def open_opencv_camera(device, width_px: int, height_px: int, fps: float):
     cap = cv2.VideoCapture(device)
     if not cap.isOpened():
-        raise CameraError(f"cannot open camera device {device!r} (OpenCV VideoCapture); check the calibration's "
-                          "cameras[].device and that no other program holds the camera")
+        raise CameraError(
+            f"cannot open camera device {device!r} (OpenCV VideoCapture); check the calibration's "
+            "cameras[].device and that no other program holds the camera"
+        )
     cap.set(cv2.CAP_PROP_FRAME_WIDTH, width_px)
     cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height_px)
     cap.set(cv2.CAP_PROP_FPS, fps)
@@ -144,8 +150,12 @@ def threshold_lut(view_threshold: int, encoder_threshold: int) -> np.ndarray | N
 class CameraSet:
     """Readers for every view, plus the per-view gray map that applies the calibrated thresholds."""
 
-    def __init__(self, sources: Mapping[str, object], config: CameraConfig = CameraConfig(),
-                 luts: Mapping[str, np.ndarray | None] | None = None):
+    def __init__(
+        self,
+        sources: Mapping[str, object],
+        config: CameraConfig = CameraConfig(),
+        luts: Mapping[str, np.ndarray | None] | None = None,
+    ):
         self.config = config
         self.views = tuple(sources)
         self._luts = dict(luts or {})

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+
 def firmware_dir() -> Path:
     from continuum_bench.assets.generate import ASSET_DIR
 
@@ -26,8 +27,20 @@ def build_core(out_dir: str | Path, cc: str | None = None) -> Path:
         raise FileNotFoundError("no C compiler (gcc/cc) found; Debian: apt-get install gcc")
     src = firmware_dir() / "protocol_core.c"
     out = Path(out_dir) / "libprotocol_core.so"
-    cmd = [cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-shared", "-fPIC",
-           str(src), "-o", str(out)]
+    cmd = [
+        cc,
+        "-std=c99",
+        "-O2",
+        "-Wall",
+        "-Wextra",
+        "-Werror",
+        "-pedantic",
+        "-shared",
+        "-fPIC",
+        str(src),
+        "-o",
+        str(out),
+    ]
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
         raise RuntimeError(f"compiling {src} failed:\n{' '.join(cmd)}\n{res.stderr}")

@@ -17,8 +17,11 @@ def _write_template(out: Path, force: bool) -> Path:
         raise SystemExit(f"{out} exists; pass --force to overwrite it")
     path = template().save(out)
     side = out.with_name(out.name + ".fields.txt")
-    lines = [f"Fields of {out.name} (continuum_bench hardware calibration, schema v1).",
-             "Every value is a template: measure it on your rig (docs/hardware.md, 'Calibration').", ""]
+    lines = [
+        f"Fields of {out.name} (continuum_bench hardware calibration, schema v1).",
+        "Every value is a template: measure it on your rig (docs/hardware.md, 'Calibration').",
+        "",
+    ]
     lines += [f"{k}: {v}" for k, v in FIELD_DOCS.items()]
     side.write_text("\n".join(lines) + "\n")
     return path
@@ -43,8 +46,10 @@ def _interactive(args, input_fn=input, out_fn=print) -> int:
             from continuum_bench.envs.hardware.backend import HardwareBackend
 
             hw = HardwareBackend(cal, port=args.port)
-        out_fn("Step 1/3: servo zero offsets. For each cable pair, enter horn angles (deg) until the robot "
-               "segment is straight with both cables just taut; press Enter to keep the current value.")
+        out_fn(
+            "Step 1/3: servo zero offsets. For each cable pair, enter horn angles (deg) until the robot "
+            "segment is straight with both cables just taut; press Enter to keep the current value."
+        )
         servos = []
         for i, s in enumerate(cal.servos):
             zero = s.zero_offset_deg
@@ -80,7 +85,9 @@ def _interactive(args, input_fn=input, out_fn=print) -> int:
             path = Path(args.out).with_name(f"{Path(args.out).stem}_{c.view}.png")
             cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
             out_fn(f"  {c.view}: wrote {path}; Otsu threshold of this view: {otsu:.0f}")
-            ans = input_fn(f"  {c.view} base point 'u v' in px [{c.base_point_px[0]:.1f} {c.base_point_px[1]:.1f}]: ").strip()
+            ans = input_fn(
+                f"  {c.view} base point 'u v' in px [{c.base_point_px[0]:.1f} {c.base_point_px[1]:.1f}]: "
+            ).strip()
             base = c.base_point_px if not ans else tuple(float(v) for v in ans.split())
             ans = input_fn(f"  {c.view} threshold [{int(otsu)}]: ").strip()
             thr = int(otsu) if not ans else int(ans)
@@ -101,14 +108,23 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.interactive:
         return _interactive(args)
     path = _write_template(out, args.force)
-    print(f"wrote template calibration {path} and the field notes {path.name}.fields.txt; edit the values "
-          "(docs/hardware.md, 'Calibration'), then run `continuum-bench hardware check --calibration "
-          f"{path}`")
+    print(
+        f"wrote template calibration {path} and the field notes {path.name}.fields.txt; edit the values "
+        "(docs/hardware.md, 'Calibration'), then run `continuum-bench hardware check --calibration "
+        f"{path}`"
+    )
     return 0
 
 
-def run_check(calibration: str | None, port: str | None, fake: bool, out_dir: Path, jog_u: float,
-              jog_periods: int = 4, out_fn=print) -> dict:
+def run_check(
+    calibration: str | None,
+    port: str | None,
+    fake: bool,
+    out_dir: Path,
+    jog_u: float,
+    jog_periods: int = 4,
+    out_fn=print,
+) -> dict:
     """Connect, handshake, jog every input by +jog_u and back, capture and encode both views."""
     import cv2
 
@@ -133,8 +149,10 @@ def run_check(calibration: str | None, port: str | None, fake: bool, out_dir: Pa
             hw = HardwareBackend.from_calibration(calibration, port=port)
         with hw:
             hello = hw.link.hello
-            out_fn(f"connected to {hw.link.config.port}: protocol {hello.major}.{hello.minor}, "
-                   f"{hello.n_servos} servos, board watchdog {hello.watchdog_ms} ms")
+            out_fn(
+                f"connected to {hw.link.config.port}: protocol {hello.major}.{hello.minor}, "
+                f"{hello.n_servos} servos, board watchdog {hello.watchdog_ms} ms"
+            )
             result["protocol"] = f"{hello.major}.{hello.minor}"
             encoder = ShapeEncoder(hw.base_pixels())
             names = [s.input_name for s in hw.calibration.servos]
@@ -148,9 +166,14 @@ def run_check(calibration: str | None, port: str | None, fake: bool, out_dir: Pa
                 enc = encoder.encode_views(imgs)
                 for _ in range(jog_periods):
                     hw.apply(np.zeros(6))
-                out_fn(f"  jog {name} (channel {hw.calibration.servos[i].channel}) to u={jog_u:+.2f} "
-                       f"({deg:.1f} deg) and back: ok; encodings {', '.join(v + ('=ok' if e.ok else '=' + e.reason) for v, e in enc.items())}")
-                result["jogs"].append({"input": name, "deg": float(deg), "encoded": {v: bool(e.ok) for v, e in enc.items()}})
+                out_fn(
+                    f"  jog {name} (channel {hw.calibration.servos[i].channel}) to u={jog_u:+.2f} "
+                    f"({deg:.1f} deg) and back: ok; encodings "
+                    f"{', '.join(v + ('=ok' if e.ok else '=' + e.reason) for v, e in enc.items())}"
+                )
+                result["jogs"].append(
+                    {"input": name, "deg": float(deg), "encoded": {v: bool(e.ok) for v, e in enc.items()}}
+                )
             images = hw.capture()
             encodings = encoder.encode_views(images)
             cps = {v: e.control_points for v, e in encodings.items() if e.ok}
@@ -164,11 +187,22 @@ def run_check(calibration: str | None, port: str | None, fake: bool, out_dir: Pa
                 out_fn(f"  {v}: " + ("curve encoded" if e.ok else f"NOT encoded: {e.reason}"))
             tip = hw.tip_position_m()
             result["tip_m"] = None if tip is None else [float(x) for x in tip]
-            out_fn("  tip: " + (f"{np.round(tip, 4).tolist()} m" if tip is not None else
-                                 f"none ({hw.tip_unavailable_reason or 'tracker sent nothing recent'})"))
+            out_fn(
+                "  tip: "
+                + (
+                    f"{np.round(tip, 4).tolist()} m"
+                    if tip is not None
+                    else f"none ({hw.tip_unavailable_reason or 'tracker sent nothing recent'})"
+                )
+            )
             st = hw.link.status()
-            result["board"] = {"state": st.state.name, "rx_ok": st.rx_ok, "rx_rejected": st.rx_rejected,
-                               "watchdog_trips": st.watchdog_trips, "actuations": st.actuations}
+            result["board"] = {
+                "state": st.state.name,
+                "rx_ok": st.rx_ok,
+                "rx_rejected": st.rx_rejected,
+                "watchdog_trips": st.watchdog_trips,
+                "actuations": st.actuations,
+            }
             result["cameras"] = hw.cameras.report()
             out_fn(f"  board: {st.rx_ok} frames ok, {st.rx_rejected} rejected, {st.watchdog_trips} watchdog trips")
             out_fn(f"wrote {png} (both views with the encoded curves)")
@@ -191,19 +225,23 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 def add_hardware_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
-        "hardware", help="set up and check a real robot (servo board, cameras, tip tracker)",
+        "hardware",
+        help="set up and check a real robot (servo board, cameras, tip tracker)",
         description="Tools for the real rig (docs/hardware.md). `calibrate` writes a calibration file; "
         "`check` connects to the servo board, jogs every input a little and saves both camera views "
-        "with the encoded curves.")
+        "with the encoded curves.",
+    )
     hsub = p.add_subparsers(dest="hw_command", required=True, metavar="SUBCOMMAND")
     c = hsub.add_parser(
-        "calibrate", help="write a calibration template (default) or calibrate step by step (--interactive)",
+        "calibrate",
+        help="write a calibration template (default) or calibrate step by step (--interactive)",
         description="Without --interactive: write a template calibration JSON (servo channel per cable "
         "pair, zero offsets, cable mm per degree, limits, camera device ids, per-view base point and "
         "threshold, tip tracker) plus OUT.fields.txt explaining every field; nothing is moved. With "
         "--interactive: connect to the board, jog each servo to the zero offsets you type, capture both "
         "views (written next to OUT as PNG, with an Otsu threshold suggestion) and ask for base points "
-        "and thresholds; the result is written to OUT.")
+        "and thresholds; the result is written to OUT.",
+    )
     c.add_argument("--out", default="hardware_calibration.json", help="calibration file to write")
     c.add_argument("--force", action="store_true", help="overwrite an existing file")
     c.add_argument("--interactive", action="store_true", help="walk through the steps on a connected rig")
@@ -212,12 +250,14 @@ def add_hardware_parser(subparsers) -> argparse.ArgumentParser:
     c.add_argument("--fake", action="store_true", help="--interactive against the simulation-in-the-loop rig")
     c.set_defaults(func=cmd_calibrate)
     k = hsub.add_parser(
-        "check", help="connect, handshake, jog each input, save both views with encoded curves",
+        "check",
+        help="connect, handshake, jog each input, save both views with encoded curves",
         description="Open the servo board's port, do the version handshake and send the calibrated limits, "
         "jog each of the six inputs by +JOG_U for a few control periods and back, capture both cameras, "
         "encode them and write OUT/check_views.png (views with the fitted curves) and OUT/check.json. "
         "Leaves the robot in its safe pose. --fake runs against the pty fake servo board and fake cameras "
-        "of the simulation-in-the-loop rig (no hardware needed). Exit status 1 if a view cannot be encoded.")
+        "of the simulation-in-the-loop rig (no hardware needed). Exit status 1 if a view cannot be encoded.",
+    )
     k.add_argument("--calibration", default=None, help="calibration JSON (from `hardware calibrate`)")
     k.add_argument("--port", default=None, help="serial port (default: the calibration's serial_port)")
     k.add_argument("--fake", action="store_true", help="use the fake board and fake cameras (sim in the loop)")

@@ -85,7 +85,13 @@ class BoardCore:
                 return self._nack(seq, protocol.Nack.BAD_LENGTH)
             self.handshake_ok = p[0] == protocol.VERSION_MAJOR
             self.rx_ok += 1
-            self._reply(seq, protocol.Msg.HELLO_REPLY, struct.pack("<BBBH", protocol.VERSION_MAJOR, protocol.VERSION_MINOR, protocol.N_SERVOS, protocol.WATCHDOG_MS))
+            self._reply(
+                seq,
+                protocol.Msg.HELLO_REPLY,
+                struct.pack(
+                    "<BBBH", protocol.VERSION_MAJOR, protocol.VERSION_MINOR, protocol.N_SERVOS, protocol.WATCHDOG_MS
+                ),
+            )
         elif t == protocol.Msg.CONFIG:
             if n != protocol.CONFIG_LEN:
                 return self._nack(seq, protocol.Nack.BAD_LENGTH)
@@ -142,8 +148,19 @@ class BoardCore:
             if n != 0:
                 return self._nack(seq, protocol.Nack.BAD_LENGTH)
             self.rx_ok += 1
-            self._reply(seq, protocol.Msg.STATUS, struct.pack("<BIIIIH", self.state, self.rx_ok, self.rx_rejected,
-                                                       self.noise_bytes, self.actuations, self.watchdog_trips))
+            self._reply(
+                seq,
+                protocol.Msg.STATUS,
+                struct.pack(
+                    "<BIIIIH",
+                    self.state,
+                    self.rx_ok,
+                    self.rx_rejected,
+                    self.noise_bytes,
+                    self.actuations,
+                    self.watchdog_trips,
+                ),
+            )
         else:
             return self._nack(seq, protocol.Nack.UNKNOWN_TYPE)
         self.last_valid_ms = self.parser.last_byte_ms
@@ -156,7 +173,10 @@ class BoardCore:
 
     def tick(self, now_ms: int) -> None:
         self.parser.tick(now_ms)
-        if self.state == protocol.BoardState.ACTIVE and ((now_ms - self.last_valid_ms) & 0xFFFFFFFF) >= protocol.WATCHDOG_MS:
+        if (
+            self.state == protocol.BoardState.ACTIVE
+            and ((now_ms - self.last_valid_ms) & 0xFFFFFFFF) >= protocol.WATCHDOG_MS
+        ):
             self._go_safe()
             self.tripped = True
             self.watchdog_trips += 1
@@ -208,7 +228,9 @@ class FakeBoard:
                 if core.state == protocol.BoardState.ACTIVE:
                     wait_ms = min(wait_ms, protocol.WATCHDOG_MS - ((now - core.last_valid_ms) & 0xFFFFFFFF))
                 if core.parser.state != core.parser.HUNT:
-                    wait_ms = min(wait_ms, protocol.INTERBYTE_TIMEOUT_MS + 1 - ((now - core.parser.last_byte_ms) & 0xFFFFFFFF))
+                    wait_ms = min(
+                        wait_ms, protocol.INTERBYTE_TIMEOUT_MS + 1 - ((now - core.parser.last_byte_ms) & 0xFFFFFFFF)
+                    )
             if self._vanished:  # no link any more, but the board is powered: keep its watchdog running
                 time.sleep(max(wait_ms, 0.5) / 1000.0)
                 with self._lock:
@@ -242,9 +264,16 @@ class FakeBoard:
     def snapshot(self) -> dict:
         with self._lock:
             c = self.core
-            return {"state": c.state, "out_cdeg": c.out_cdeg.copy(), "outputs_enabled": c.outputs_enabled,
-                    "rx_ok": c.rx_ok, "rx_rejected": c.rx_rejected, "actuations": c.actuations,
-                    "watchdog_trips": c.watchdog_trips, "tripped": c.tripped}
+            return {
+                "state": c.state,
+                "out_cdeg": c.out_cdeg.copy(),
+                "outputs_enabled": c.outputs_enabled,
+                "rx_ok": c.rx_ok,
+                "rx_rejected": c.rx_rejected,
+                "actuations": c.actuations,
+                "watchdog_trips": c.watchdog_trips,
+                "tripped": c.tripped,
+            }
 
     def inject(self, data: bytes) -> None:
         """Bytes as if they came from the host (for fault tests)."""
@@ -264,7 +293,7 @@ class FakeBoard:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=1.0)
-        for fd in ((self._slave,) if self._vanished else (self._master, self._slave)):
+        for fd in (self._slave,) if self._vanished else (self._master, self._slave):
             try:
                 os.close(fd)
             except OSError:
@@ -296,11 +325,13 @@ class FakeCameraSource:
     @classmethod
     def noise(cls, rng: np.random.Generator, size_px: int = 256, fps: float = 30.0) -> FakeCameraSource:
         """A camera that sees a bright backdrop with sensor noise and a dark vertical bar."""
+
         def frame(k: int) -> np.ndarray:
             img = np.full((size_px, size_px, 3), 200, np.float32)
             img[size_px // 8 :, size_px // 2 - 3 : size_px // 2 + 3] = 30
             img += rng.normal(0.0, 2.0, (size_px, size_px, 1)).astype(np.float32)
             return np.clip(img, 0, 255).astype(np.uint8)
+
         return cls(frame, fps)
 
     def isOpened(self) -> bool:  # noqa: N802 (OpenCV's spelling)

@@ -84,25 +84,33 @@ class SerialLink:
         try:
             self._ser = self._serial.Serial(c.port, c.baud_rate, timeout=0.005, write_timeout=c.write_timeout_s)
         except (self._serial.SerialException, OSError) as exc:
-            raise LinkError(f"cannot open the servo board's serial port {c.port!r}: {exc}. Is the board "
-                            "plugged in and the port right (calibration serial_port, or --port)?") from exc
+            raise LinkError(
+                f"cannot open the servo board's serial port {c.port!r}: {exc}. Is the board "
+                "plugged in and the port right (calibration serial_port, or --port)?"
+            ) from exc
         deadline = time.monotonic() + c.handshake_timeout_s
         last_exc: Exception | None = None
         while time.monotonic() < deadline:
             try:
-                frame = self.request(protocol.Msg.HELLO, protocol.hello_payload(), expect=protocol.Msg.HELLO_REPLY, retries=0)
+                frame = self.request(
+                    protocol.Msg.HELLO, protocol.hello_payload(), expect=protocol.Msg.HELLO_REPLY, retries=0
+                )
                 break
             except LinkTimeoutError as exc:
                 last_exc = exc
         else:
             self.close_port()
-            raise LinkTimeoutError(f"no HELLO reply from {c.port!r} within {c.handshake_timeout_s} s ({last_exc}); "
-                                   "is the continuum_servo sketch flashed (docs/hardware.md, 'Flashing')?")
+            raise LinkTimeoutError(
+                f"no HELLO reply from {c.port!r} within {c.handshake_timeout_s} s ({last_exc}); "
+                "is the continuum_servo sketch flashed (docs/hardware.md, 'Flashing')?"
+            )
         hello = protocol.parse_hello_reply(frame.payload)
         if hello.major != protocol.VERSION_MAJOR:
             self.close_port()
-            raise protocol.ProtocolError(f"board speaks protocol {hello.major}.{hello.minor}, host speaks "
-                                  f"{protocol.VERSION_MAJOR}.{protocol.VERSION_MINOR}; flash the sketch from this version")
+            raise protocol.ProtocolError(
+                f"board speaks protocol {hello.major}.{hello.minor}, host speaks "
+                f"{protocol.VERSION_MAJOR}.{protocol.VERSION_MINOR}; flash the sketch from this version"
+            )
         if hello.n_servos != protocol.N_SERVOS:
             self.close_port()
             raise protocol.ProtocolError(f"board drives {hello.n_servos} servos, the robot needs {protocol.N_SERVOS}")
@@ -157,7 +165,9 @@ class SerialLink:
         self._fault = err
         return err
 
-    def request(self, msg: int, payload: bytes = b"", expect: int = protocol.Msg.ACK, retries: int | None = None) -> protocol.Frame:
+    def request(
+        self, msg: int, payload: bytes = b"", expect: int = protocol.Msg.ACK, retries: int | None = None
+    ) -> protocol.Frame:
         """Send one request and return the matching reply (same seq); bounded in time."""
         if self._fault is not None:
             raise self._fault
@@ -193,15 +203,19 @@ class SerialLink:
                 cls = WatchdogTrippedError if reason == protocol.Nack.TRIPPED else BoardRejectedError
                 raise cls(f"the board rejected {protocol.Msg(msg).name}: {text}", reason)
             if reply.type != expect:
-                raise protocol.ProtocolError(f"expected {protocol.Msg(expect).name} for {protocol.Msg(msg).name}, got type 0x{reply.type:02x}")
+                raise protocol.ProtocolError(
+                    f"expected {protocol.Msg(expect).name} for {protocol.Msg(msg).name}, got type 0x{reply.type:02x}"
+                )
             if reply.type == protocol.Msg.ACK:
                 ack = protocol.parse_ack(reply.payload)
                 self.board_state = ack.state
                 if ack.clamped:
                     self.stats["board_clamped"] += 1
             return reply
-        raise LinkTimeoutError(f"no reply to {protocol.Msg(msg).name} from the board on {self.config.port!r} after "
-                               f"{retries + 1} tries of {self.config.reply_timeout_s * 1000:.0f} ms")
+        raise LinkTimeoutError(
+            f"no reply to {protocol.Msg(msg).name} from the board on {self.config.port!r} after "
+            f"{retries + 1} tries of {self.config.reply_timeout_s * 1000:.0f} ms"
+        )
 
     def _read_reply(self, ser, seq: int, deadline: float) -> protocol.Frame | None:
         while True:
@@ -259,4 +273,3 @@ class SerialLink:
                 ok = False
         self.close_port()
         return ok
-

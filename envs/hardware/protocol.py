@@ -256,9 +256,13 @@ def _cdeg_array(values, name: str) -> np.ndarray:
 
 
 def config_payload(min_cdeg, max_cdeg, safe_cdeg, max_step_cdeg: int) -> bytes:
-    lo, hi, safe = (_cdeg_array(v, n) for v, n in ((min_cdeg, "min_cdeg"), (max_cdeg, "max_cdeg"), (safe_cdeg, "safe_cdeg")))
+    lo, hi, safe = (
+        _cdeg_array(v, n) for v, n in ((min_cdeg, "min_cdeg"), (max_cdeg, "max_cdeg"), (safe_cdeg, "safe_cdeg"))
+    )
     if not ((lo <= safe) & (safe <= hi)).all():
-        raise ValueError(f"need min <= safe <= max per servo, got min={lo.tolist()} safe={safe.tolist()} max={hi.tolist()}")
+        raise ValueError(
+            f"need min <= safe <= max per servo, got min={lo.tolist()} safe={safe.tolist()} max={hi.tolist()}"
+        )
     if not 0 < int(max_step_cdeg) <= ABS_MAX_CDEG:
         raise ValueError(f"max_step_cdeg must be 1..{ABS_MAX_CDEG}, got {max_step_cdeg}")
     out = b"".join(struct.pack("<HHH", int(a), int(b), int(c)) for a, b, c in zip(lo, hi, safe))
@@ -317,8 +321,9 @@ def parse_status(payload: bytes) -> BoardStatus:
     if len(payload) != STATUS_LEN:
         raise ProtocolError(f"STATUS must carry {STATUS_LEN} bytes, got {len(payload)}")
     st, ok, rej, noise, act, trips = struct.unpack("<BIIIIH", payload)
-    return BoardStatus(state=BoardState(st), rx_ok=ok, rx_rejected=rej, noise_bytes=noise,
-                       actuations=act, watchdog_trips=trips)
+    return BoardStatus(
+        state=BoardState(st), rx_ok=ok, rx_rejected=rej, noise_bytes=noise, actuations=act, watchdog_trips=trips
+    )
 
 
 # -- host-side command limiting ------------------------------------------------------------

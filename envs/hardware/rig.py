@@ -74,16 +74,34 @@ class RigCameraSource:
 def rig_calibration(sim, **overrides) -> Calibration:
     """The template calibration with the simulated cameras' base points (threshold 100 = identity map)."""
     base = sim.base_pixels()
-    cams = tuple(CameraCalibration(view=v, device=f"rig:{v}", base_point_px=tuple(float(x) for x in base[v]),
-                                   threshold=100, width_px=sim.image_size_px, height_px=sim.image_size_px)
-                 for v in VIEWS)
-    cal = template(cameras=cams, serial_port="rig", control_dt_s=sim.control_dt_s, reset_settle_s=0.0,
-                   notes="simulation-in-the-loop rig")
+    cams = tuple(
+        CameraCalibration(
+            view=v,
+            device=f"rig:{v}",
+            base_point_px=tuple(float(x) for x in base[v]),
+            threshold=100,
+            width_px=sim.image_size_px,
+            height_px=sim.image_size_px,
+        )
+        for v in VIEWS
+    )
+    cal = template(
+        cameras=cams,
+        serial_port="rig",
+        control_dt_s=sim.control_dt_s,
+        reset_settle_s=0.0,
+        notes="simulation-in-the-loop rig",
+    )
     mm_per_deg = sim.robot.servo_horn_radius_m * 1e3 * np.pi / 180.0
     servos = tuple(replace(s, cable_mm_per_deg=mm_per_deg) for s in cal.servos)
     step = sim.robot.servo_speed_deg_s * sim.control_dt_s  # the simulated servo's travel per period
-    return replace(cal, servos=servos, max_cable_displacement_mm=sim.robot.max_cable_displacement_m * 1e3,
-                   max_step_deg_per_period=step, **overrides)
+    return replace(
+        cal,
+        servos=servos,
+        max_cable_displacement_mm=sim.robot.max_cable_displacement_m * 1e3,
+        max_step_deg_per_period=step,
+        **overrides,
+    )
 
 
 class SimRig:
@@ -139,9 +157,16 @@ class SimRig:
     # -- construction ----------------------------------------------------------------------------
     def make_backend(self, config: HardwareConfig | None = None) -> HardwareBackend:
         cfg = config or HardwareConfig(camera=CameraConfig(frozen_after_frames=0, fresh_timeout_s=2.0))
-        self.backend_obj = HardwareBackend(self.calibration, port=self.board.port, camera_sources=self.sources,
-                                           tip_tracker=self.tracker, timebase=self, config=cfg, world=self,
-                                           ground_truth_source=self.sim.ground_truth)
+        self.backend_obj = HardwareBackend(
+            self.calibration,
+            port=self.board.port,
+            camera_sources=self.sources,
+            tip_tracker=self.tracker,
+            timebase=self,
+            config=cfg,
+            world=self,
+            ground_truth_source=self.sim.ground_truth,
+        )
         return self.backend_obj
 
     def close(self) -> None:

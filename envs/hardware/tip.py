@@ -30,8 +30,10 @@ class TipTracker(Protocol):
 class NoTipTracker:
     """No tracker connected: tip observations are absent."""
 
-    reason = ("no tip tracker is configured (calibration tip_tracker.kind = 'none'); position control "
-              "needs a tracker: set tip_tracker.kind = 'udp' and run a tracker bridge")
+    reason = (
+        "no tip tracker is configured (calibration tip_tracker.kind = 'none'); position control "
+        "needs a tracker: set tip_tracker.kind = 'udp' and run a tracker bridge"
+    )
 
     def start(self) -> None:
         pass
@@ -54,8 +56,14 @@ def parse_tip_line(line: str, scale_to_m: float) -> np.ndarray:
 
 
 class UdpTipTracker:
-    def __init__(self, host: str = "0.0.0.0", port: int = 5005, units: str = "m",
-                 stale_after_s: float = 0.5, fresh_timeout_s: float = 0.1):
+    def __init__(
+        self,
+        host: str = "0.0.0.0",
+        port: int = 5005,
+        units: str = "m",
+        stale_after_s: float = 0.5,
+        fresh_timeout_s: float = 0.1,
+    ):
         if units not in ("m", "mm"):
             raise ValueError(f"units must be 'm' or 'mm', got {units!r}")
         self.host, self.port = host, port
@@ -89,7 +97,7 @@ class UdpTipTracker:
         while not self._stop.is_set():
             try:
                 data, _ = self._sock.recvfrom(4096)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 return
