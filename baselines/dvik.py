@@ -131,7 +131,7 @@ class DvikNet(nn.Module):
         )
         n = _feature_px(config.image_px, len(ch))
         self.fc = nn.Linear(ch[-1] * n * n, N_INPUTS)
-        self.to(memory_format=torch.channels_last)  # about 2x faster 2x2 conv and pooling on a CPU
+        self.to(memory_format=torch.channels_last)  # faster 2x2 conv and pooling on a CPU
 
     def forward(self, images: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """images (B, 2, H, W) float (current, goal; as `to_input` makes them), u (B, 6) -> (B, 6).

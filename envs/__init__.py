@@ -13,7 +13,7 @@ from gymnasium.envs.registration import register, registry  # noqa: E402
 # One table for every registered id: (id, entry point, max_episode_steps, default kwargs).
 ENV_TABLE = (
     ("ContinuumBench/TendonRobot-v0", "continuum_bench.envs.env:TendonRobotEnv", 200, {}),
-    ("ContinuumBench/TendonRobotGoal-v0", "continuum_bench.envs.env:TendonRobotGoalEnv", 200, {}),
+    ("ContinuumBench/TendonRobotGoal-v0", "continuum_bench.envs.goal_env:TendonRobotGoalEnv", 200, {}),
 )
 
 

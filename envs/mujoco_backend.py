@@ -18,7 +18,7 @@ ensure_gl_backend()
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from continuum_bench.assets.generate import ASSET_DIR, CABLE_NAMES  # noqa: E402
+from continuum_bench.assets.params import ASSET_DIR, CABLE_NAMES
 from continuum_bench.contracts import N_INPUTS, VIEWS, GroundTruth  # noqa: E402
 from continuum_bench.envs.backend import SimulationError  # noqa: E402
 from continuum_bench.envs.camera import camera_matrix, project  # noqa: E402

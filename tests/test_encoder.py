@@ -95,7 +95,7 @@ def _tube_image(line: np.ndarray, radius: float) -> np.ndarray:
 
 def test_tip_that_curls_in_the_image_keeps_its_hook(encoder):
     """A tip segment foreshortened along the camera axis curls in the image within the last few
-    skeleton pixels. The tip must follow the hook, not extend the pre-hook direction (issue 2: that
+    skeleton pixels. The tip must follow the hook, not extend the pre-hook direction (that
     was the 3-8 px tail; the earlier trim-4/tangent-4 reconstruction misses these by ~3 px)."""
     errs = []
     for bend_radius in (3.0, 4.0, 5.0):

@@ -102,7 +102,7 @@ def test_image_and_projected_modes_agree_within_1px_mean(image_env):
         projected = bezier.shape_vector(
             [projected_control_points(gt["backbone_m"], gt["camera_matrix"][v]) for v in ("view1", "view2")]
         )
-        from continuum_bench.envs.env import shape_errors_px
+        from continuum_bench.envs.goal_env import shape_errors_px
 
         errs.append(shape_errors_px(obs["shape"], projected))
     assert np.mean(errs) <= 1.0

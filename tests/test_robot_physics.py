@@ -1,4 +1,4 @@
-"""The simulated robot behaves like a cable-driven three-segment continuum robot (issue: robot bars)."""
+"""The simulated robot behaves like a cable-driven three-segment continuum robot (the benchmark's robot bars)."""
 
 import math
 
@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from conftest import settle
 
-from continuum_bench.assets.generate import ASSET_DIR, RobotParams, SceneParams, robot_xml, scene_xml
+from continuum_bench.assets.generate import robot_xml, scene_xml
+from continuum_bench.assets.params import ASSET_DIR, RobotParams, SceneParams
 
 P = RobotParams()
 

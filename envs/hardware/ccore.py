@@ -15,7 +15,7 @@ import numpy as np
 
 
 def firmware_dir() -> Path:
-    from continuum_bench.assets.generate import ASSET_DIR
+    from continuum_bench.assets.params import ASSET_DIR
 
     return Path(ASSET_DIR) / "firmware" / "continuum_servo"
 
