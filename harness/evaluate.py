@@ -34,6 +34,28 @@ class EvalConfig:
     task_config: TaskConfig = TaskConfig()
     checkpoints: dict = field(default_factory=dict)  # controller name -> checkpoint path (overrides the cache)
 
+    def __post_init__(self):
+        """Raises ValueError naming the field and the choices, before anything runs."""
+        from continuum_bench.control.hybrid import LAWS
+        from continuum_bench.control.jacobians import JACOBIAN_MODES
+
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"unknown controller {self.controller!r}; choose from {', '.join(CONTROLLERS)}")
+        unknown = sorted(set(self.tasks) - set(TASK_NAMES))
+        if unknown or not self.tasks:
+            raise ValueError(f"unknown tasks {unknown}; choose from {', '.join(TASK_NAMES)}")
+        if self.jacobian not in JACOBIAN_MODES:
+            raise ValueError(f"jacobian must be one of {JACOBIAN_MODES}, got {self.jacobian!r}")
+        if self.law not in LAWS:
+            raise ValueError(f"law must be one of {tuple(LAWS)}, got {self.law!r}")
+        bad = {
+            k: v
+            for k, v in self.episodes.items()
+            if k not in TASK_NAMES or isinstance(v, bool) or not isinstance(v, int) or v < 0
+        }
+        if bad:
+            raise ValueError(f"episodes must map task names to counts >= 0, got {bad}")
+
 
 def summarize(episodes: list[dict]) -> dict:
     out = {}

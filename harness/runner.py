@@ -85,6 +85,12 @@ def run_episode(
         options.update(initial_u=inst.initial_u, settle_steps=settle_steps)
     if inst.obstacle_path_m is not None:
         options["obstacle_m"] = inst.obstacle_path_m[0]
+    if not isinstance(controller, Controller):
+        raise TypeError(
+            f"{type(controller).__name__} is not a Controller: it needs name, needs_images, needs_shape_reference, "
+            "last_terms, reset() and predict(obs, state=None, episode_start=None, deterministic=True) "
+            "(continuum_bench.contracts; subclass BaseController for the defaults)"
+        )
     obs, info = env.reset(seed=seed, options=options)
     controller.reset()
     needs_images = controller.needs_images

@@ -208,3 +208,17 @@ def test_config_from_dict_restores_tuples_and_nested_configs_and_refuses_bad_inp
         checkpoint.config_from_dict(_Cfg, {"x": -1.0})
     with pytest.raises(checkpoint.CheckpointError, match="JSON object"):
         checkpoint.config_from_dict(_Cfg, [1, 2])
+
+
+def test_runner_refuses_an_object_that_is_not_a_controller(proj_env):
+    from continuum_bench.envs.tasks import TaskConfig, regulation_tasks
+    from continuum_bench.harness.runner import run_episode
+
+    inst = regulation_tasks(proj_env, np.random.default_rng(0), 1, TaskConfig(regulation_duration_s=0.1))[0]
+
+    class OnlyPredict:
+        def predict(self, obs, deterministic=True):
+            return obs["u"], None
+
+    with pytest.raises(TypeError, match="not a Controller.*BaseController"):
+        run_episode(proj_env, OnlyPredict(), inst, seed=0, progress=False)
