@@ -177,7 +177,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     res = run_eval(cfg)
     s = res["summary"]
     for task, v in s.items():
-        print(f"{task:12s}: {v['passed']}/{v['episodes']} episodes meet the bars")
+        r = v["success_rate"]
+        print(
+            f"{task:12s}: {v['passed']}/{v['episodes']} episodes meet the bars "
+            f"(95 % Wilson interval {100 * r['ci95_low']:.0f}-{100 * r['ci95_high']:.0f} %), "
+            f"{v['contacts']} with contact"
+        )
     print(f"wrote {cfg.out_dir}/metrics.json, report.md, figures/ and videos/ in {res['wall_s']:.0f} s")
     return 0
 

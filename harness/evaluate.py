@@ -14,6 +14,7 @@ from continuum_bench.harness.cache import ensure_selfmodels
 from continuum_bench.harness.contenders import CONTROLLERS, make_controller
 from continuum_bench.harness.metrics import BARS, episode_metrics
 from continuum_bench.harness.runner import run_episode, unsupported_reason
+from continuum_bench.harness.stats import success_rate
 
 RESULTS_SCHEMA_VERSION = 1
 
@@ -63,9 +64,15 @@ def summarize(episodes: list[dict]) -> dict:
         eps = [e for e in episodes if e["task"] == task]
         if not eps:
             continue
+        passed = sum(e["success"] for e in eps)
+        clearances = [e["min_clearance_m"] for e in eps if e["min_clearance_m"] is not None]
         out[task] = {
             "episodes": len(eps),
-            "passed": sum(e["success"] for e in eps),
+            "passed": passed,
+            "success_rate": success_rate(passed, len(eps)).as_dict(),
+            "contacts": sum(bool(e["contact"]) for e in eps),
+            "min_clearance_mm": 1e3 * min(clearances) if clearances else None,
+            "worst_chatter_periods": max(e["chatter_periods"] for e in eps),
             "worst_final_shape_px": max(max(e["shape_err_px"]["final_max"]) for e in eps),
             "worst_max_shape_px": max(max(e["shape_err_px"]["max"]) for e in eps),
             "worst_final_tip_mm": 1e3 * max(e["tip_err_m"]["final"] for e in eps),

@@ -10,6 +10,10 @@
 - Obstacle: any robot-obstacle contact, smallest 3D clearance, smallest image distance per view.
 - Self-motion: tip drift, the largest distance of the true tip from where it was at the first
   step of the episode (the obstacle starts moving with the episode).
+- Chatter (every task): `chatter_periods`, the longest run of consecutive control periods in which
+  the command change Δu_k = u_k − u_(k−1) reverses its sign on some axis, counting only changes
+  larger than `CHATTER_DU_MIN` = 0.01 per period (0.5 % of the command range; smaller ones are
+  the noise floor of a controller at rest).
 Regulation is read at the end of the episode, tracking over the whole run.
 
 An episode succeeds when it meets every bar of its task (`BARS`): regulation and obstacle, final
@@ -27,6 +31,7 @@ from continuum_bench.envs import bezier
 from continuum_bench.harness.records import EpisodeRecord
 
 ROBOT_LENGTH_M = 0.30
+CHATTER_DU_MIN = 0.01  # command change per period below which a sign reversal is not counted
 
 # The benchmark's bars (simulated robot, default non-idealities).
 BARS = {
@@ -53,6 +58,25 @@ def shape_error_mean_per_view_px(shape: np.ndarray, shape_ref: np.ndarray) -> np
 def backbone_error_mm(backbone: np.ndarray, backbone_ref: np.ndarray) -> np.ndarray:
     """(T,) mean point distance; backbone (T, N, 3), ref (N, 3) or (T, N, 3)."""
     return np.linalg.norm(backbone - backbone_ref, axis=-1).mean(-1) * 1e3
+
+
+def chatter_periods(u: np.ndarray, du_min: float = CHATTER_DU_MIN) -> int:
+    """Longest run of consecutive periods whose command change reverses sign on some axis.
+
+    Args:
+        u: (T, m) commands, one row per control period.
+        du_min: changes with |Δu| <= du_min on an axis count as no change there.
+    """
+    du = np.diff(np.asarray(u, dtype=np.float64), axis=0)
+    if len(du) < 2:
+        return 0
+    sign = np.where(np.abs(du) > du_min, np.sign(du), 0.0)
+    flips = ((sign[1:] * sign[:-1]) < 0).any(axis=1)
+    best = run = 0
+    for f in flips:
+        run = run + 1 if f else 0
+        best = max(best, run)
+    return int(best)
 
 
 def episode_metrics(rec: EpisodeRecord) -> dict:
@@ -89,6 +113,7 @@ def episode_metrics(rec: EpisodeRecord) -> dict:
             for v in range(2)
         ],
         "avoid_active_steps": int(rec.avoid_active.sum()),
+        "chatter_periods": chatter_periods(rec.u),
         "tip_drift_max_m": None,
         "wall_s": float(rec.wall_s),
     }

@@ -22,6 +22,7 @@ import numpy as np
 from continuum_bench.harness import metrics
 from continuum_bench.harness.figures import plot_error_distributions, plot_errors, plot_tip, plot_views
 from continuum_bench.harness.records import EpisodeRecord
+from continuum_bench.harness.stats import success_rate
 
 DASH = "–"
 
@@ -151,6 +152,7 @@ def _summary_table(episodes: list[dict]) -> list[str]:
         "min clearance (mm)",
         "tip drift (mm)",
         "success",
+        "chatter (periods)",
         "wall (s)",
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(head)) + "|"]
@@ -175,6 +177,7 @@ def _summary_table(episodes: list[dict]) -> list[str]:
             _num(m.get("min_clearance_m"), 2, 1e3),
             _num(m.get("tip_drift_max_m"), 2, 1e3),
             _success_mark(m),
+            str(m.get("chatter_periods", DASH)),
             _num(m.get("wall_s"), 2),
         ]
         lines.append("| " + " | ".join(_cell(c) for c in row) + " |")
@@ -189,7 +192,10 @@ def _bars_section(episodes: list[dict]) -> list[str]:
         extra = ", no contact" if task in ("obstacle", "self_motion") else ""
         if eps:
             passed = sum(bool(m.get("success")) for m in eps)
-            status = f"**{passed} / {len(eps)} passed**"
+            contacts = sum(bool(m.get("contact")) for m in eps)
+            status = f"**{passed} / {len(eps)} passed** (95 % Wilson interval {_interval(passed, len(eps))})"
+            if task in ("obstacle", "self_motion"):
+                status += f", {contacts} with contact"
         else:
             status = "no episodes"
         lines.append(f"- **{task}**: {bar_s}{extra}: {status}")
@@ -199,6 +205,11 @@ def _bars_section(episodes: list[dict]) -> list[str]:
                 lines.append(f"  - {m.get('name', DASH)} ✗: failed {', '.join(failed)}")
     lines.append("")
     return lines
+
+
+def _interval(successes: int, trials: int) -> str:
+    r = success_rate(successes, trials)
+    return f"{100 * r.low:.0f}–{100 * r.high:.0f} %"
 
 
 def _json_default(o):

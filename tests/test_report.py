@@ -220,3 +220,40 @@ def test_record_save_load_roundtrip(tmp_path, records):
         for k in ("images", "control_points", "reference_points", "obstacle_px"):
             np.testing.assert_array_equal(getattr(s0, k), getattr(s1, k))
     assert json.dumps(metrics.episode_metrics(back)) == json.dumps(metrics.episode_metrics(rec))
+
+
+@pytest.mark.parametrize(
+    "k, n, low, high",
+    [
+        (10, 10, 0.7225, 1.0),
+        (0, 10, 0.0, 0.2775),
+        (5, 10, 0.2366, 0.7634),
+        (9, 10, 0.5958, 0.9821),
+        (81, 263, 0.2553, 0.3662),  # Newcombe (1998), Stat. Med. 17:857, Table I example
+    ],
+)
+def test_wilson_interval_matches_published_values(k, n, low, high):
+    from continuum_bench.harness.stats import success_rate, wilson_interval
+
+    lo, hi = wilson_interval(k, n)
+    assert lo == pytest.approx(low, abs=1e-4) and hi == pytest.approx(high, abs=1e-4)
+    assert success_rate(k, n).as_dict()["rate"] == k / n
+
+
+def test_wilson_interval_refuses_impossible_counts():
+    from continuum_bench.harness.stats import wilson_interval
+
+    with pytest.raises(ValueError, match="cannot exceed"):
+        wilson_interval(3, 2)
+    with pytest.raises(ValueError, match="integer"):
+        wilson_interval(-1, 2)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_chatter_counts_the_longest_run_of_sign_reversals():
+    u = np.zeros((12, 2))
+    u[1:7, 0] = [0.1, 0.0, 0.1, 0.0, 0.1, 0.0]  # Δu: +,-,+,-,+,- on axis 0 -> 5 reversals in a row
+    u[8:, 1] = np.linspace(0.1, 0.4, 4)  # a steady ramp is no chatter
+    assert metrics.chatter_periods(u) == 5
+    assert metrics.chatter_periods(u * 0.01) == 0  # below the deadband
+    assert metrics.chatter_periods(u[:2]) == 0
