@@ -65,6 +65,7 @@ def bench_control(checkpoint: str | None = None, steps: int = 300, seed: int = 0
     from continuum_bench.control.hybrid import HybridConfig
     from continuum_bench.control.jacobians import JACOBIAN_MODES
     from continuum_bench.control.obstacle import ObstacleAwareController
+    from continuum_bench.envs import bezier
     from continuum_bench.selfmodel import node
 
     torch.set_num_threads(1)
@@ -98,4 +99,26 @@ def bench_control(checkpoint: str | None = None, steps: int = 300, seed: int = 0
                 times.append(time.perf_counter() - t0)
         ms = np.array(times) * 1e3
         out["modes"][mode] = {"median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95))}
+    # node_mpc with the obstacle on the body in both views, so that every step plans (its slow path)
+    from continuum_bench.control.mpc import PredictiveController
+
+    ctl = PredictiveController(models, base_px, HybridConfig(jacobian="fd"))
+    times, planned = [], 0
+    for k in range(warmup_steps + steps):
+        st = states[k % len(states)]
+        cps = bezier.split_shape_vector(np.asarray(st["shape"], np.float64))  # (2, 6, 2)
+        o = dict(
+            st, shape_ref=ref["shape"], tip_ref=ref["tip"], obstacle_px=cps[:, 2], obstacle_radius_px=np.full(2, 5.0)
+        )
+        t0 = time.perf_counter()
+        ctl.predict(o)
+        if k >= warmup_steps:
+            times.append(time.perf_counter() - t0)
+            planned += bool(ctl.last_terms.get("avoid"))
+    ms = np.array(times) * 1e3
+    out["modes"]["node_mpc"] = {
+        "median_ms": float(np.median(ms)),
+        "p95_ms": float(np.percentile(ms, 95)),
+        "planning_fraction": planned / len(times),
+    }
     return out

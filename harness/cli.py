@@ -159,8 +159,10 @@ def _add_eval(sub) -> None:
     p.add_argument("--tasks", default="all", help=f"'all' or a comma list of {','.join(TASK_NAMES)}")
     p.add_argument("--seed", type=int, default=0, help="seed of data, training, references and noise (default 0)")
     p.add_argument("--episodes", type=int, default=4, help="regulation episodes (default 4, the paper's count)")
-    p.add_argument("--obstacle-episodes", type=int, default=1, help="obstacle-aware regulation episodes (default 1)")
-    p.add_argument("--self-motion-episodes", type=int, default=1, help="self-motion episodes (default 1)")
+    p.add_argument(
+        "--obstacle-episodes", type=int, default=10, help="obstacle-aware regulation episodes (default 10: a rate)"
+    )
+    p.add_argument("--self-motion-episodes", type=int, default=10, help="self-motion episodes (default 10: a rate)")
     p.add_argument(
         "--samples", type=int, default=1000, help="exploration samples if no dataset is cached (default 1000)"
     )
@@ -232,9 +234,10 @@ def _add_bench(sub) -> None:
     b.set_defaults(func=commands.cmd_bench_env)
     b = bsub.add_parser(
         "control",
-        help="controller step time for each Jacobian mode",
+        help="controller step time for each Jacobian mode and for node_mpc",
         description="Time one step of the node controller (both Jacobians, pseudo-inverses, "
-        "integration) for jacobian=fd, exact and func on recorded states.",
+        "integration) for jacobian=fd, exact and func on recorded states, and one step of node_mpc with "
+        "the obstacle on the body in both views (so that it plans every step).",
     )
     b.add_argument(
         "--checkpoint", default=None, help="self-model checkpoint (default: an untrained model of the default size)"

@@ -5,6 +5,7 @@ trained model get it from the evaluation cache (harness/cache.py), which trains 
 default budget when missing:
 
     node      the paper's overall controller (hybrid law + obstacle escape) on the learned self-models
+    node_mpc  sampling-based MPC over the same self-models with a two-view clearance barrier
     dvik      deep visual inverse kinematics (single-view CNN), the paper's baseline
     sac, ppo  stable-baselines3 policies on the goal-conditioned env
     oracle    the same law as node with the simulator's own one-period Jacobians (simulator only)
@@ -46,6 +47,14 @@ def _node(ctx: ContenderContext) -> Controller:
     from continuum_bench.control.obstacle import ObstacleAwareController
 
     return ObstacleAwareController(
+        ctx.models, ctx.base_px(), replace(ctx.law(), jacobian=ctx.jacobian), control_dt_s=ctx.env.backend.control_dt_s
+    )
+
+
+def _node_mpc(ctx: ContenderContext) -> Controller:
+    from continuum_bench.control.mpc import PredictiveController
+
+    return PredictiveController(
         ctx.models, ctx.base_px(), replace(ctx.law(), jacobian=ctx.jacobian), control_dt_s=ctx.env.backend.control_dt_s
     )
 
@@ -96,6 +105,11 @@ CONTROLLERS: dict[str, ContenderSpec] = {
         build=_node,
         uses_selfmodels=True,
         summary="the paper's method: hybrid law + obstacle escape on the learned self-models",
+    ),
+    "node_mpc": ContenderSpec(
+        build=_node_mpc,
+        uses_selfmodels=True,
+        summary="sampling-based MPC on the learned self-models with a two-view clearance barrier",
     ),
     "dvik": ContenderSpec(
         build=_dvik,

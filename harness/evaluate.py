@@ -24,7 +24,7 @@ class EvalConfig:
     controller: str = "node"
     tasks: tuple[str, ...] = TASK_NAMES
     seed: int = 0
-    episodes: dict = field(default_factory=lambda: {"regulation": 4, "obstacle": 1, "self_motion": 1})
+    episodes: dict = field(default_factory=lambda: {"regulation": 4, "obstacle": 10, "self_motion": 10})
     out_dir: str = "results/eval"
     cache_dir: str = "results/cache"
     n_samples: int = 1000  # exploration samples when no dataset is cached

@@ -35,6 +35,15 @@ def _obstacle_px(info: dict, views) -> np.ndarray:
     return out
 
 
+def _obstacle_radius_px(info: dict, views) -> np.ndarray:
+    out = np.full(len(views), np.nan)
+    for i, v in enumerate(views):
+        r = info.get("encoder", {}).get(v, {}).get("obstacle_radius_px")
+        if r is not None:
+            out[i] = r
+    return out
+
+
 def _reference_cps(shape_ref: np.ndarray, base_px: dict, views) -> dict:
     pts = bezier.split_shape_vector(shape_ref)
     return {v: bezier.with_base(pts[i], base_px[v]) for i, v in enumerate(views)}
@@ -51,6 +60,7 @@ def controller_observation(
     }
     out.update(inst.observation_at(k))
     out["obstacle_px"] = _obstacle_px(info, env.views)
+    out["obstacle_radius_px"] = _obstacle_radius_px(info, env.views)
     if needs_images:
         imgs = env.last_images()
         if imgs is None:

@@ -264,6 +264,35 @@ class PairSolver:
         return y[:e].mean(0), y[e:, :, : self.tip.n_x].mean(0)
 
     @torch.no_grad()
+    def rollout(
+        self, x_s: torch.Tensor, x_p: torch.Tensor, u_seq: torch.Tensor, u_prev: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every member's open-loop prediction of K command sequences over H periods, in one batch.
+
+        Args:
+            x_s: (24,) px, x_p: (3,) m: the current state.
+            u_seq: (K, H, 6) commands, u_seq[:, k] held over period k.
+            u_prev: (6,) the command held over the period before the first (obs["u"]).
+
+        Returns:
+            (shape (E, K, H, 24) px, tip (E, K, H, 3) m): each member's state at the end of every
+            period, each member integrating its own trajectory (their spread is the ensemble's
+            uncertainty).
+        """
+        k, h, m = u_seq.shape
+        folded = self.folded()
+        x = self._x0(x_s, x_p, k)
+        prev = u_prev.reshape(1, m).expand(k, m)
+        e, out = self.shape.n_ensemble, []
+        for step in range(h):
+            p = VectorField.hold(folded, u_seq[:, step], prev if self.shape.uses_prev_u else None)
+            x = self.shape._solve(lambda t, y, p=p: VectorField.rate(p, t, y), x, self.shape.config.solver)
+            out.append(x)
+            prev = u_seq[:, step]
+        y = torch.stack(out, dim=2)  # (2E, K, H, 24)
+        return y[:e], y[e:, :, :, : self.tip.n_x]
+
+    @torch.no_grad()
     def jacobian_fd(self, x_s, x_p, u, delta_u: float = 1e-2, u_prev=None):
         """((x̂_s, J_s), (x̂_p, J_p)) by central differences, like NodeModel.jacobian_fd."""
         m = u.shape[-1]

@@ -55,6 +55,29 @@ def test_eval_smoke_all_tasks(tmp_path):
     assert res["summary"]["regulation"]["episodes"] == 1
 
 
+def test_eval_smoke_node_mpc_reports_rates(tmp_path):
+    cfg = EvalConfig(
+        controller="node_mpc",
+        out_dir=str(tmp_path / "out"),
+        cache_dir=str(tmp_path / "cache"),
+        n_samples=60,
+        node_epochs=20,
+        tasks=("obstacle", "self_motion"),
+        episodes={"obstacle": 1, "self_motion": 1},
+        task_config=TINY,
+        video=False,
+    )
+    res = run_eval(cfg, log=lambda *_: None)
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert metrics["controller"] == "node_mpc"
+    for task in ("obstacle", "self_motion"):
+        rate = res["summary"][task]["success_rate"]
+        assert rate["trials"] == 1 and 0.0 <= rate["ci95_low"] <= rate["ci95_high"] <= 1.0
+        assert res["summary"][task]["contacts"] in (0, 1)
+    assert all(isinstance(e["chatter_periods"], int) for e in metrics["episodes"])
+    assert "Wilson interval" in (tmp_path / "out" / "report.md").read_text()
+
+
 def test_harness_runs_without_ground_truth(tmp_path):
     """A real robot has no simulator truth: the runner scores the sensors and marks 3D/contact unknown."""
     import numpy as np

@@ -1,0 +1,382 @@
+"""Sampling-based model-predictive geometry-aware control on the learned self-models (`node_mpc`).
+
+Every control period, K command sequences U = (u_0 … u_{H−1}) over H periods are rolled out
+through the shape and tip NODE ensembles in one batched RK4 solve (`PairSolver.rollout`), each
+ensemble member integrating its own trajectory, and scored:
+
+    J(U) = Σ_k [ w_s ρ(ē_s,k / σ_s) + w_p ρ(‖x̂_p,k − x_p^d(t_k)‖ / σ_p) + B(s_k) ]
+           + w_Δ Σ_k ‖Δu_k‖² + w_ΔΔ Σ_k ‖Δu_k − Δu_{k−1}‖²,        ρ(x) = √(1 + x²) − 1
+
+- Predictions in "delta" form (`prediction`): the measured state plus the plan's predicted change
+  against holding the current command, x̃_k(U) = x + x̂_k(U) − x̂_k(hold). The models' absolute
+  one-period predictions carry a bias of the order of their held-out error (mm for the tip) that
+  an optimizer would exploit; their differences are what the Jacobian-based law relies on too.
+- ē_s,k: root-mean-square control-point error (px) of the ensemble-mean predicted shape against the
+  reference, which is extrapolated with its rate, x^d(t_k) = x^d + (k + 1) Δt ẋ^d. The pseudo-Huber
+  ρ grows linearly far from the reference, so a distant goal cannot outweigh safety.
+- Clearance, per view v and member e: d_{e,v,k} = min over the discretized predicted curve (p0
+  fixed, p1..p6 predicted) of the distance to the obstacle's predicted image centre, minus its
+  image radius and the robot's half-width (px). Pessimistic over the ensemble: c_{v,k} = mean_e d −
+  κ std_e d (`risk_std`). A 3D contact point projects into both views, so contact needs c_1 < 0 and
+  c_2 < 0: the safety measure is s_k = max_v c_{v,k} (one clear view proves no contact). The
+  barrier B(s) = w_B (1 − s/m)² for s < m (`clearance_margin_px`) grows before contact, and a plan
+  predicted closer than `hard_margin_px` (which covers the prediction error) is refused (a cost of
+  10⁶ per period, larger for deeper predicted overlap): a constraint, not a trade.
+- Moving obstacle: its image centre is extrapolated with the velocity of its last two observations.
+
+Candidates, all feasible by construction (|Δu| ≤ `max_du_per_step` per axis, the servo rate limit
+the hybrid law also respects, and u ∈ [−1, 1]):
+- fixed: the hybrid law's command continued at the same rate (HYBRID), the current command held
+  (HOLD), the best plan of the last period shifted by one period (WARM, the warm start), and 2m
+  two-phase detours (one input ramped up or down at the rate limit for a third of the horizon, then
+  the hybrid law's motion), the sideways moves around an obstacle that random samples rarely find;
+- random: MPPI-style perturbations (random walks of the command change, `noise_std`) around the
+  previous period's weighted mean plan, of which `null_space_fraction` are projected onto the null
+  space of the tip Jacobian and centred on the position controller's own command (body motions
+  that leave the tip to the tip term).
+After each of `iterations` rounds the mean plan becomes the exp(−(J − J_min)/λ)-weighted mean of
+the plans without a predicted contact (λ = `temperature` × their median cost spread). The command
+sent is the first step of the lowest-cost plan. Far from the obstacle (HYBRID's predicted s_k ≥ m
+over the whole horizon), and whenever no obstacle has been seen, the hybrid law's command is sent
+as it is (`hybrid_when_clear`): node_mpc equals the paper's law (control/hybrid.py) wherever the
+obstacle does not matter.
+
+Readings taken: the obstacle's image radius comes from the encoder (`obstacle_radius_px`); a view
+where the obstacle was never seen counts as clear; a view where it was seen and is now hidden keeps
+its last position (as in control/obstacle.py). Why each of these choices, with measurements:
+docs/decisions.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from continuum_bench.contracts import N_INPUTS, N_VIEWS, SHAPE_DIM, TIP_DIM, ControllerInput, input_array
+from continuum_bench.control.hybrid import HybridConfig, HybridController
+from continuum_bench.control.jacobians import damped_pinv
+from continuum_bench.control.obstacle import curve_weights
+from continuum_bench.envs import bezier
+from continuum_bench.selfmodel.node import SelfModels
+
+
+@dataclass(frozen=True, kw_only=True)
+class MpcConfig:
+    """Gains and budget of the predictive controller (see the module docstring for the cost)."""
+
+    horizon: int = 10  # H control periods
+    samples: int = 32  # K sequences per iteration (15 of them fixed candidates)
+    iterations: int = 1
+    noise_std: float = 0.07  # std of the per-period command-change perturbation
+    temperature: float = 0.1  # MPPI λ as a fraction of the samples' cost spread
+    shape_weight: float = 1.0
+    shape_weight_near_obstacle: float = 1.0  # w_s while the obstacle matters (measured best; docs/decisions.md)
+    shape_scale_px: float = 2.0  # σ_s
+    tip_weight: float = 10.0
+    tip_scale_m: float = 2e-3  # σ_p
+    du_weight: float = 0.5  # w_Δ per unit command change squared
+    ddu_weight: float = 20.0  # w_ΔΔ on changes of the command change (against chatter), incl. the last one sent
+    hybrid_weight: float = 0.0  # w_h: cost of departing from the hybrid law's command, per unit squared
+    barrier_weight: float = 200.0  # w_B
+    clearance_margin_px: float = 6.0  # m: the barrier starts this far from contact (px in the image)
+    hard_margin_px: float = 2.0  # plans predicted closer than this are refused (covers the prediction error)
+    risk_std: float = 1.0  # κ of mean − κ std
+    robot_half_width_px: float = 2.5
+    curve_points: int = 30  # points on the discretized predicted curve (both views)
+    max_du_per_step: float = 0.15  # servo rate limit per period (as HybridConfig.max_du_per_step)
+    hybrid_when_clear: bool = True
+    detour_candidates: bool = True  # 2m ramp candidates besides the random samples (`_detours`)
+    null_space_fraction: float = 0.9  # perturbations that move the body but not (to first order) the tip
+    prediction: str = "delta"  # "delta": measured state + the plan's predicted change against holding u
+    seed: int = 0
+
+    def __post_init__(self):
+        ints = {k: getattr(self, k) for k in ("horizon", "samples", "iterations", "curve_points")}
+        if any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in ints.values()):
+            raise ValueError(f"horizon, samples, iterations and curve_points must be integers >= 1, got {ints}")
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
+        if self.samples < 4 + (2 * N_INPUTS if self.detour_candidates else 0):
+            raise ValueError("samples must exceed the fixed candidates (3, plus 12 detours) by at least one")
+        positive = ("shape_scale_px", "tip_scale_m", "clearance_margin_px", "max_du_per_step", "temperature")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in (
+            "noise_std",
+            "shape_weight",
+            "shape_weight_near_obstacle",
+            "tip_weight",
+            "hybrid_weight",
+            "ddu_weight",
+            "du_weight",
+            "barrier_weight",
+            "risk_std",
+            "robot_half_width_px",
+        ):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+
+
+HYBRID, HOLD, WARM = 0, 1, 2  # rows of the fixed candidates in every batch of plans
+CONTACT_COST = 1e6  # per period of predicted contact (plus 1e6 per px of overlap): a constraint, not a trade
+
+
+def _pseudo_huber(x: np.ndarray) -> np.ndarray:
+    """√(1 + x²) − 1: x²/2 near the reference, |x| far from it (so a far reference cannot outweigh safety)."""
+    return np.sqrt(1.0 + x * x) - 1.0
+
+
+PREDICTIONS = ("delta", "absolute")
+
+
+class PredictiveController(HybridController):
+    """node_mpc: MPPI over the learned shape and tip ensembles with a two-view clearance barrier."""
+
+    name = "node_mpc"
+
+    def __init__(
+        self,
+        models: SelfModels,
+        base_px: np.ndarray,
+        config: HybridConfig = HybridConfig(),
+        mpc: MpcConfig = MpcConfig(),
+        control_dt_s: float | None = None,
+    ):
+        super().__init__(models, config, control_dt_s)
+        if models.pair() is None:
+            raise ValueError("node_mpc needs shape and tip self-models of the same architecture (PairSolver)")
+        self.base_px = np.asarray(base_px, dtype=np.float64).reshape(N_VIEWS, 2)
+        self.mpc = mpc
+        self._weights = curve_weights(mpc.curve_points)  # (P, 7)
+        self.reset()
+
+    def reset(self) -> None:
+        super().reset()
+        self._rng = np.random.default_rng(self.mpc.seed)
+        self._plan: np.ndarray | None = None  # (H, 6) MPPI mean plan: the centre of the next samples
+        self._best: np.ndarray | None = None  # (H, 6) the best plan sent last period: the next WARM candidate
+        self._last_du = np.zeros(N_INPUTS)  # the command change sent last period
+        self._last_obstacle = np.full((N_VIEWS, 2), np.nan)
+        self._prev_obstacle = np.full((N_VIEWS, 2), np.nan)
+        self._radius_px = np.full(N_VIEWS, np.nan)
+        self.last_plan: np.ndarray | None = None  # (H, 6) the plan whose first step was sent
+        self.last_prediction: np.ndarray | None = None  # (H, 24) its ensemble-mean predicted shapes
+
+    # -- observation -----------------------------------------------------------------------
+    def _obstacle(self, obs: ControllerInput) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(centre (2, 2) px, velocity (2, 2) px per period, radius (2,) px); NaN where never seen."""
+        seen = obs.get("obstacle_px")
+        velocity = np.zeros((N_VIEWS, 2))
+        if seen is not None:
+            seen = np.asarray(seen, dtype=np.float64).reshape(N_VIEWS, 2)
+            ok = np.isfinite(seen).all(axis=1)
+            self._prev_obstacle = self._last_obstacle.copy()
+            self._last_obstacle[ok] = seen[ok]
+            moving = ok & np.isfinite(self._prev_obstacle).all(axis=1)
+            velocity[moving] = self._last_obstacle[moving] - self._prev_obstacle[moving]
+        radius = obs.get("obstacle_radius_px")
+        if radius is not None:
+            r = np.asarray(radius, dtype=np.float64).reshape(N_VIEWS)
+            self._radius_px[np.isfinite(r)] = r[np.isfinite(r)]
+        return self._last_obstacle.copy(), velocity, self._radius_px.copy()
+
+    # -- sampling --------------------------------------------------------------------------
+    def _feasible(self, u0: np.ndarray, plans: np.ndarray) -> np.ndarray:
+        """Project (K, H, 6) plans onto the rate limit and the bounds, period by period from u0."""
+        out = np.empty_like(plans)
+        prev = np.broadcast_to(u0, plans[:, 0].shape)
+        lim = self.mpc.max_du_per_step
+        for k in range(plans.shape[1]):
+            prev = np.clip(prev + np.clip(plans[:, k] - prev, -lim, lim), -1.0, 1.0)
+            out[:, k] = prev
+        return out
+
+    def _samples(
+        self,
+        u0: np.ndarray,
+        mean: np.ndarray,
+        fixed: list[np.ndarray],
+        n: int,
+        std: float,
+        tip_null: np.ndarray,
+        tip_plan: np.ndarray,
+    ) -> np.ndarray:
+        """The fixed candidates (rows HYBRID, HOLD, WARM) and n random plans around `mean`, all feasible.
+
+        A fraction `null_space_fraction` of the perturbations is projected onto the null space of
+        the tip Jacobian (`tip_null`, 6 × 6) and centred on `tip_plan`, the position controller's own
+        command: body motions that leave the tip to the tip term, to first order.
+        """
+        c = self.mpc
+        steps = self._rng.normal(0.0, std, (n, c.horizon, N_INPUTS))
+        n_null = int(round(c.null_space_fraction * n))
+        steps[:n_null] = steps[:n_null] @ tip_null.T
+        steps = steps.cumsum(axis=1)
+        centres = np.concatenate(
+            [np.broadcast_to(tip_plan, (n_null, *mean.shape)), np.broadcast_to(mean, (n - n_null, *mean.shape))]
+        )
+        random = self._feasible(u0, centres + steps)
+        return np.concatenate([self._feasible(u0, np.stack(fixed)), random])
+
+    def _detours(self, u: np.ndarray, u_hybrid: np.ndarray) -> list[np.ndarray]:
+        """2m structured two-phase candidates: one input ramped up or down at the rate limit for the
+        first third of the horizon (a sideways move out of the obstacle's way), then the hybrid law's
+        motion continued from there. Random perturbations rarely find such plans."""
+        if not self.mpc.detour_candidates:
+            return []
+        h, lim = self.mpc.horizon, self.mpc.max_du_per_step
+        m = max(1, h // 3)
+        k = np.arange(1, h + 1)
+        out = []
+        for j in range(N_INPUTS):
+            for sign in (1.0, -1.0):
+                plan = np.repeat(u[None], h, axis=0) + np.clip(k - m, 0, None)[:, None] * (u_hybrid - u)
+                plan[:, j] = u[j] + sign * lim * np.minimum(k, m) + np.clip(k - m, 0, None) * (u_hybrid[j] - u[j])
+                out.append(plan)
+        return out
+
+    # -- cost --------------------------------------------------------------------------------
+    def _clearance(
+        self, shapes: np.ndarray, centre: np.ndarray, velocity: np.ndarray, radius: np.ndarray
+    ) -> np.ndarray:
+        """Safety measure s (K, H) px: max over views of the pessimistic curve-obstacle clearance."""
+        c = self.mpc
+        e, k, h, _ = shapes.shape
+        cps = bezier.split_shape_vector(shapes)  # (E, K, H, 2, 6, 2)
+        per_view = np.full((k, h, N_VIEWS), np.inf)
+        steps = np.arange(1, h + 1)[:, None]
+        for v in range(N_VIEWS):
+            if not np.isfinite(centre[v]).all():
+                continue
+            full = np.concatenate([np.broadcast_to(self.base_px[v], (e, k, h, 1, 2)), cps[..., v, :, :]], axis=-2)
+            pts = np.einsum("pc,ekhcd->ekhpd", self._weights, full)  # (E, K, H, P, 2)
+            obstacle = centre[v] + steps * velocity[v]  # (H, 2)
+            dist = np.linalg.norm(pts - obstacle[None, None, :, None, :], axis=-1).min(-1)  # (E, K, H)
+            r = radius[v] if np.isfinite(radius[v]) else 0.0
+            d = dist - r - c.robot_half_width_px
+            per_view[..., v] = d.mean(0) - c.risk_std * (d.std(0) if e > 1 else 0.0)
+        return per_view.max(-1)
+
+    def _barrier(self, s: np.ndarray) -> np.ndarray:
+        """B(s) per step: quadratic inside the margin; a predicted contact (s < 0) outweighs any tracking gain."""
+        c = self.mpc
+        b = c.barrier_weight * np.clip(1.0 - s / c.clearance_margin_px, 0.0, None) ** 2
+        inside = s < c.hard_margin_px
+        return np.where(inside, CONTACT_COST * (1.0 + c.hard_margin_px - s) + b, b)
+
+    def _rollout(self, obs: ControllerInput, plans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every member's predicted shapes (E, K, H, 24) and tips (E, K, H, 3) for (K, H, 6) plans."""
+        shape, tip, u = self._state(obs)
+        tip_in = tip if tip is not None else np.zeros(TIP_DIM)
+        with torch.no_grad():
+            ys, yp = self.models.pair().rollout(
+                torch.as_tensor(shape, dtype=torch.float32),
+                torch.as_tensor(tip_in, dtype=torch.float32),
+                torch.as_tensor(plans, dtype=torch.float32),
+                torch.as_tensor(u, dtype=torch.float32),
+            )
+        ys, yp = ys.numpy().astype(np.float64), yp.numpy().astype(np.float64)
+        if self.mpc.prediction == "delta":  # plans[HOLD] holds u: its prediction is the models' drift at rest
+            ys = ys - ys[:, HOLD : HOLD + 1] + shape
+            yp = yp - yp[:, HOLD : HOLD + 1] + tip_in
+        return ys, yp
+
+    def _tracking_costs(self, obs: ControllerInput, plans: np.ndarray, ys: np.ndarray, yp: np.ndarray):
+        """(shape term (K,) without its weight, tip + command-change terms (K,))."""
+        c = self.mpc
+        _, tip, u = self._state(obs)
+        mean_s, mean_p = ys.mean(0), yp.mean(0)  # (K, H, ·)
+        t = (np.arange(1, c.horizon + 1) * self.control_dt_s)[:, None]
+        shape_term = np.zeros(len(plans))
+        other = np.zeros(len(plans))
+        if self.config.use_shape and obs.get("shape_ref") is not None:
+            rate = input_array(obs, "shape_ref_rate", SHAPE_DIM, np.zeros(SHAPE_DIM))
+            ref = input_array(obs, "shape_ref", SHAPE_DIM) + t * rate
+            err = bezier.split_shape_vector(mean_s - ref[None])  # (K, H, 2, 6, 2)
+            rms = np.sqrt((err**2).sum(-1).mean((-1, -2)))  # (K, H) px
+            shape_term = _pseudo_huber(rms / c.shape_scale_px).sum(-1)
+        if self.config.use_tip and tip is not None and obs.get("tip_ref") is not None:
+            rate = input_array(obs, "tip_ref_rate", TIP_DIM, np.zeros(TIP_DIM))
+            ref = input_array(obs, "tip_ref", TIP_DIM) + t * rate
+            dist = np.linalg.norm(mean_p - ref[None], axis=-1)  # (K, H) m
+            other += c.tip_weight * _pseudo_huber(dist / c.tip_scale_m).sum(-1)
+        du = np.diff(np.concatenate([np.broadcast_to(u, (len(plans), 1, N_INPUTS)), plans], axis=1), axis=1)
+        other += c.du_weight * (du**2).sum((-1, -2))
+        ddu = np.diff(np.concatenate([np.broadcast_to(self._last_du, (len(plans), 1, N_INPUTS)), du], axis=1), axis=1)
+        other += c.ddu_weight * (ddu**2).sum((-1, -2))
+        return shape_term, other
+
+    # -- control -----------------------------------------------------------------------------
+    def predict(self, obs: ControllerInput, state=None, episode_start=None, deterministic: bool = True):
+        """SB3-style (action, state): the first command of the best predicted plan (module docstring)."""
+        _, _, u = self._state(obs)
+        action = self._decide(obs)
+        self._last_du = action - u
+        return action.astype(np.float32), state
+
+    def _decide(self, obs: ControllerInput) -> np.ndarray:
+        c = self.mpc
+        _, _, u = self._state(obs)
+        js, jp = self.jacobians(obs)
+        du, terms = self.hybrid_rate(obs, js, jp)
+        self.last_terms = {**terms, "avoid": False}
+        u_hybrid = self.integrate(u, du)
+        tip_null = np.eye(N_INPUTS) - damped_pinv(jp, self.config.pinv_damping_tip_m) @ jp
+        u_tip = self.integrate(u, terms["du_p"])
+        obstacle = self._obstacle(obs)
+        # the hybrid law's command, continued at the same rate (how the paper's law keeps moving)
+        steps = np.arange(1, c.horizon + 1)[:, None]
+        hybrid_plan = self._feasible(u, (u + steps * (u_hybrid - u))[None])[0]
+        tip_plan = self._feasible(u, (u + steps * (u_tip - u))[None])[0]
+        if not np.isfinite(obstacle[0]).all(axis=1).any():  # no obstacle known in either view
+            self._plan = self._best = hybrid_plan
+            self.last_terms = {**self.last_terms, "avoid": False, "mpc": False}
+            return u_hybrid
+        hold = np.repeat(u[None], c.horizon, axis=0)
+        shift = (lambda p: np.concatenate([p[1:], p[-1:]])) if c.horizon > 1 else (lambda p: p)
+        mean = hybrid_plan if self._plan is None else shift(self._plan)
+        warm = hybrid_plan if self._best is None else shift(self._best)
+        best_cost, best_plan, best_pred, s_best = np.inf, None, None, None
+        for it in range(c.iterations):
+            fixed = [hybrid_plan, hold, warm, *self._detours(u, u_hybrid)]
+            plans = self._samples(u, mean, fixed, c.samples - len(fixed), c.noise_std / (1 + it), tip_null, tip_plan)
+            ys, yp = self._rollout(obs, plans)
+            s = self._clearance(ys, *obstacle)
+            if it == 0 and c.hybrid_when_clear and s[HYBRID].min() >= c.clearance_margin_px:
+                self._plan = self._best = hybrid_plan
+                self.last_plan, self.last_prediction = plans[HYBRID], ys[:, HYBRID].mean(0)
+                self.last_terms = {
+                    **self.last_terms,
+                    "avoid": False,
+                    "mpc": True,
+                    "clearance_px": float(s[HYBRID].min()),
+                }
+                return u_hybrid
+            shape_term, other = self._tracking_costs(obs, plans, ys, yp)
+            cost = c.shape_weight_near_obstacle * shape_term + other + self._barrier(s).sum(-1)
+            cost += c.hybrid_weight * ((plans - u_hybrid) ** 2).sum((-1, -2))
+            i = int(np.argmin(cost))
+            if cost[i] < best_cost:
+                best_cost, best_plan, best_pred, s_best = float(cost[i]), plans[i], ys[:, i].mean(0), s[i]
+            # MPPI mean over the plans without a predicted contact (their costs set the temperature)
+            ok = cost < CONTACT_COST
+            if ok.any():
+                spread = max(float(np.median(cost[ok]) - cost[ok].min()), 1e-9)
+                w = np.where(ok, np.exp(-(cost - cost[i]) / (c.temperature * spread)), 0.0)
+                mean = (w[:, None, None] * plans).sum(0) / w.sum()
+            else:
+                mean = plans[i]
+        self._best = best_plan
+        self._plan = self._feasible(u, mean[None])[0]
+        self.last_plan, self.last_prediction = best_plan, best_pred
+        self.last_terms = {
+            **self.last_terms,
+            "avoid": True,
+            "mpc": True,
+            "cost": best_cost,
+            "clearance_px": float(s_best.min()),
+        }
+        return best_plan[0]

@@ -1,0 +1,145 @@
+"""node_mpc: the predictive controller goes around an obstacle that the hybrid law runs into.
+
+A synthetic linear robot makes the geometry exact: two views, each seeing a straight vertical
+body; input 0 bends it sideways in view 1, input 1 in view 2, the others do nothing. The
+reference is a bend in view 1 only, and the obstacle sits on the naive sweep in view 1 and on the
+body in view 2, so the straight way (the hybrid law's) passes through it in both views, which is
+contact. The way around bends the body out of the obstacle in view 2 first.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM
+from continuum_bench.control.hybrid import HybridConfig, HybridController
+from continuum_bench.control.mpc import MpcConfig, PredictiveController
+from continuum_bench.envs import bezier
+
+BASE_PX = np.array([[128.0, 40.0], [128.0, 40.0]])
+RADIUS_PX = np.array([5.0, 5.0])
+DT_S = 0.05
+
+
+def _shape_map() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """x_s = S0 + A u (px), x_p = T0 + C u (m): the linear robot, reached within one period."""
+    points = np.zeros((2, 6, 2))
+    for v in range(2):
+        for i in range(6):
+            points[v, i] = (128.0, 40.0 + 30.0 * (i + 1))
+    s0 = bezier.shape_vector([bezier.with_base(points[v], BASE_PX[v]) for v in range(2)])
+    a = np.zeros((SHAPE_DIM, N_INPUTS))
+    for v in range(2):
+        bent = points.copy()
+        bent[v, :, 0] += 40.0 * (np.arange(1, 7) / 6.0)  # the body bends sideways in view v
+        diff = bezier.shape_vector([bezier.with_base(bent[w], BASE_PX[w]) for w in range(2)]) - s0
+        a[:, v] = diff
+    t0 = np.array([0.0, 0.0, 0.2])
+    c = np.zeros((TIP_DIM, N_INPUTS))
+    c[0, 0] = c[1, 1] = 0.1
+    return s0, a, t0, c
+
+
+class _LinearModels:
+    """Stands in for SelfModels: the controller only asks for pair() and control_dt_s here."""
+
+    control_dt_s = DT_S
+
+    def pair(self):
+        return self
+
+
+class _LinearMixin:
+    def _rollout(self, obs, plans):
+        s0, a, t0, c = _shape_map()
+        return (s0 + plans @ a.T)[None], (t0 + plans @ c.T)[None]
+
+    def jacobians(self, obs):
+        _, a, _, c = _shape_map()
+        return a.copy(), c.copy()
+
+
+class LinearMpc(_LinearMixin, PredictiveController):
+    pass
+
+
+class LinearHybrid(_LinearMixin, HybridController):
+    pass
+
+
+def _closed_loop(controller, obstacle_px: np.ndarray, steps: int = 120):
+    s0, a, t0, c = _shape_map()
+    u_ref = np.zeros(N_INPUTS)
+    u_ref[0] = 1.0
+    ref = {"shape_ref": s0 + a @ u_ref, "tip_ref": t0 + c @ u_ref}
+    u = np.zeros(N_INPUTS)
+    clearance = []
+    probe = PredictiveController.__new__(PredictiveController)  # only for its clearance geometry
+    probe.mpc, probe.base_px = MpcConfig(robot_half_width_px=0.0), BASE_PX
+    from continuum_bench.control.obstacle import curve_weights
+
+    probe._weights = curve_weights(60)
+    controller.reset()
+    for _ in range(steps):
+        obs = {
+            "shape": s0 + a @ u,
+            "tip": t0 + c @ u,
+            "u": u,
+            **ref,
+            "obstacle_px": obstacle_px,
+            "obstacle_radius_px": RADIUS_PX,
+        }
+        action, _ = controller.predict(obs)
+        assert np.all(np.abs(action - u) <= 0.15 + 1e-6) and np.all(np.abs(action) <= 1.0)
+        u = np.asarray(action, dtype=np.float64)
+        shape = (s0 + a @ u)[None, None, None]
+        clearance.append(float(probe._clearance(shape, obstacle_px, np.zeros((2, 2)), RADIUS_PX)[0, 0]))
+    final_px = np.abs((s0 + a @ u) - ref["shape_ref"]).max()
+    return np.array(clearance), final_px
+
+
+@pytest.fixture
+def obstacle_px():
+    # on p4's sweep in view 1 (half-way), on the body in view 2
+    return np.array([[128.0 + 40.0 * (4 / 6) * 0.5, 160.0], [128.0, 160.0]])
+
+
+def test_hybrid_law_runs_into_the_obstacle(obstacle_px):
+    clearance, final_px = _closed_loop(LinearHybrid(_LinearModels(), HybridConfig(), control_dt_s=DT_S), obstacle_px)
+    assert clearance.min() < 0  # overlap in both views: contact
+    assert final_px < 0.5  # it reaches the reference through the obstacle
+
+
+def test_mpc_goes_around_and_reaches_the_reference(obstacle_px):
+    ctl = LinearMpc(_LinearModels(), BASE_PX, HybridConfig(), MpcConfig(), control_dt_s=DT_S)
+    clearance, final_px = _closed_loop(ctl, obstacle_px, steps=200)
+    assert clearance.min() > 0  # one view clear at every step: no contact
+    assert final_px < 2.0
+
+
+def test_far_from_the_obstacle_mpc_sends_the_hybrid_law_command(obstacle_px):
+    far = obstacle_px + 500.0
+    mpc = LinearMpc(_LinearModels(), BASE_PX, HybridConfig(), control_dt_s=DT_S)
+    hybrid = LinearHybrid(_LinearModels(), HybridConfig(), control_dt_s=DT_S)
+    s0, a, t0, c = _shape_map()
+    u = np.zeros(N_INPUTS)
+    obs = {
+        "shape": s0,
+        "tip": t0,
+        "u": u,
+        "shape_ref": s0 + a[:, 0],
+        "tip_ref": t0 + c[:, 0],
+        "obstacle_px": far,
+        "obstacle_radius_px": RADIUS_PX,
+    }
+    np.testing.assert_allclose(mpc.predict(obs)[0], hybrid.predict(obs)[0], atol=1e-6)
+
+
+def test_mpc_config_refuses_bad_values():
+    with pytest.raises(ValueError, match="horizon"):
+        MpcConfig(horizon=0)
+    with pytest.raises(ValueError, match="prediction"):
+        MpcConfig(prediction="magic")
+    with pytest.raises(ValueError, match="clearance_margin_px"):
+        MpcConfig(clearance_margin_px=0.0)
