@@ -106,9 +106,9 @@ def bench_control(checkpoint: str | None = None, steps: int = 300, seed: int = 0
     times, planned = [], 0
     for k in range(warmup_steps + steps):
         st = states[k % len(states)]
-        cps = bezier.split_shape_vector(np.asarray(st["shape"], np.float64))  # (2, 6, 2)
+        cps = bezier.split_shape_vector(np.asarray(st["shape"], np.float64))  # (2, 6, 2); [:, 1] = p2, on the curve
         o = dict(
-            st, shape_ref=ref["shape"], tip_ref=ref["tip"], obstacle_px=cps[:, 2], obstacle_radius_px=np.full(2, 5.0)
+            st, shape_ref=ref["shape"], tip_ref=ref["tip"], obstacle_px=cps[:, 1], obstacle_radius_px=np.full(2, 5.0)
         )
         t0 = time.perf_counter()
         ctl.predict(o)

@@ -106,11 +106,6 @@ CONTROLLERS: dict[str, ContenderSpec] = {
         uses_selfmodels=True,
         summary="the paper's method: hybrid law + obstacle escape on the learned self-models",
     ),
-    "node_mpc": ContenderSpec(
-        build=_node_mpc,
-        uses_selfmodels=True,
-        summary="sampling-based MPC on the learned self-models with a two-view clearance barrier",
-    ),
     "dvik": ContenderSpec(
         build=_dvik,
         uses_selfmodels=False,
@@ -127,6 +122,11 @@ CONTROLLERS: dict[str, ContenderSpec] = {
         build=_broyden,
         uses_selfmodels=False,
         summary="the same law with a probed, Broyden-updated Jacobian (model-free)",
+    ),
+    "node_mpc": ContenderSpec(
+        build=_node_mpc,
+        uses_selfmodels=True,
+        summary="sampling-based MPC on the learned self-models with a two-view clearance barrier",
     ),
 }
 CONTROLLER_NAMES: tuple[str, ...] = tuple(CONTROLLERS)

@@ -6,7 +6,8 @@ at the current time (`TaskInstance.observation_at(k)`), the obstacle's image cen
 the encoder found it (`obstacle_px` (2, 2) px, NaN where not seen) and, for a controller with
 `needs_images`, the camera images and the reference pose's images. It then steps the env with
 the controller's action and records observations, simulator truth (when there is one) and the
-controller's obstacle mode (`last_terms["avoid"]`) into an `EpisodeRecord`.
+controller's obstacle mode (`last_terms["avoid"]`) into an `EpisodeRecord`, with snapshots of both
+views at fixed fractions of the episode and, with an obstacle, at the instant of minimum 3D clearance.
 """
 
 from __future__ import annotations
@@ -109,6 +110,7 @@ def run_episode(
     dt = env.backend.control_dt_s
     n = inst.n_steps
     snap_steps = sorted({min(n - 1, int(round(f * (n - 1)))) for f in SNAPSHOT_FRACTIONS})
+    closest_m, closest = np.inf, None  # the snapshot at the minimum 3D clearance so far (obstacle tasks)
     rows: dict[str, list] = {
         k: [] for k in ("shape", "tip", "tip_true", "u", "backbone", "contact", "clearance", "image_dist", "avoid")
     }
@@ -155,26 +157,32 @@ def run_episode(
                     else image_distances(gt["backbone_m"], np.asarray(obst), gt["camera_matrix"], views)
                 )
             rows["avoid"].append(bool(controller.last_terms.get("avoid", False)))
-            snap = k in snap_steps and env.last_images() is not None
+            clearance = rows["clearance"][-1]
+            closer = bool(np.isfinite(clearance) and clearance < closest_m)
+            snap = (k in snap_steps or closer) and env.last_images() is not None
             ref_cp = _reference_cps(inst.shape_ref[k], base_px, views) if snap or video is not None else None
             if snap:
                 cps = env.control_points()
                 imgs = env.last_images()
-                snapshots.append(
-                    Snapshot(
-                        t_s=(k + 1) * dt,
-                        images=np.stack([imgs[v] for v in views]),
-                        control_points=np.stack([cps[v] for v in views]),
-                        reference_points=np.stack([ref_cp[v] for v in views]),
-                        obstacle_px=_obstacle_px(info, views),
-                    )
+                shot = Snapshot(
+                    t_s=(k + 1) * dt,
+                    images=np.stack([imgs[v] for v in views]),
+                    control_points=np.stack([cps[v] for v in views]),
+                    reference_points=np.stack([ref_cp[v] for v in views]),
+                    obstacle_px=_obstacle_px(info, views),
                 )
+                if k in snap_steps:
+                    snapshots.append(shot)
+                if closer:
+                    closest_m, closest = clearance, shot
             if video is not None:
                 env.set_reference_curves(ref_cp)
                 video.write(env.render())
     finally:
         if video is not None:
             video.close()
+    if closest is not None and all(abs(sn.t_s - closest.t_s) > 1e-9 for sn in snapshots):
+        snapshots = sorted([*snapshots, closest], key=lambda sn: sn.t_s)  # the instant of minimum clearance
     return EpisodeRecord(
         task=inst.task,
         name=inst.name,

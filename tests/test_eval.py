@@ -2,6 +2,8 @@
 
 import json
 
+import numpy as np
+
 from continuum_bench.envs.tasks import TASKS, TaskConfig
 from continuum_bench.harness.evaluate import EvalConfig, run_eval
 
@@ -76,6 +78,11 @@ def test_eval_smoke_node_mpc_reports_rates(tmp_path):
         assert res["summary"][task]["contacts"] in (0, 1)
     assert all(isinstance(e["chatter_periods"], int) for e in metrics["episodes"])
     assert "Wilson interval" in (tmp_path / "out" / "report.md").read_text()
+    from continuum_bench.harness.records import EpisodeRecord
+
+    rec = EpisodeRecord.load(tmp_path / "out" / "episodes" / "obstacle_00.npz")
+    t_closest = rec.t_s[int(np.nanargmin(rec.min_clearance_m))]
+    assert any(abs(s.t_s - t_closest) < 1e-9 for s in rec.snapshots)  # the figure shows the closest instant
 
 
 def test_harness_runs_without_ground_truth(tmp_path):
