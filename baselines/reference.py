@@ -34,6 +34,7 @@ import numpy as np
 
 from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, ControllerInput, input_array
 from continuum_bench.control.hybrid import HybridConfig
+from continuum_bench.control.mpc import MpcConfig, PredictiveController
 from continuum_bench.control.obstacle import ObstacleAwareController, ObstacleConfig
 
 
@@ -153,3 +154,36 @@ class BroydenController(ObstacleAwareController):
         self._prev = (y, u)
         self._k += 1
         return np.clip(action, -1.0, 1.0).astype(np.float32), state
+
+
+class OraclePredictiveController(PredictiveController):
+    """oracle_mpc: the node_mpc planner with the simulator as its model (rollouts and Jacobians).
+
+    It is given callables, never the simulator: `rollout_fn(plans) -> (shapes, tips)`
+    (envs/oracle.py `SimulatorRollout`) and `jacobian_fn(u) -> (J_s, J_p)` (`SimulatorJacobian`).
+    Its predictions are exact, so they are used as they are (`MpcConfig.prediction = "absolute"`).
+    Slow: K·H simulated periods per step.
+    """
+
+    name = "oracle_mpc"
+
+    def __init__(
+        self,
+        jacobian_fn,
+        rollout_fn,
+        base_px: np.ndarray,
+        config: HybridConfig = HybridConfig(),
+        mpc: MpcConfig = MpcConfig(prediction="absolute"),
+        control_dt_s: float = 0.05,
+    ):
+        self.jacobian_fn = jacobian_fn
+        self.rollout_fn = rollout_fn
+        super().__init__(None, base_px, config, mpc, control_dt_s)
+
+    def jacobians(self, obs: dict) -> tuple[np.ndarray, np.ndarray]:
+        _, _, u = self._state(obs)
+        js, jp = self.jacobian_fn(u)
+        return np.asarray(js, np.float64), np.asarray(jp, np.float64)
+
+    def _predict_plans(self, obs, plans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.rollout_fn(plans)

@@ -146,7 +146,7 @@ class PredictiveController(HybridController):
         control_dt_s: float | None = None,
     ):
         super().__init__(models, config, control_dt_s)
-        if models.pair() is None:
+        if models is not None and models.pair() is None:
             raise ValueError("node_mpc needs shape and tip self-models of the same architecture (PairSolver)")
         self.base_px = np.asarray(base_px, dtype=np.float64).reshape(N_VIEWS, 2)
         self.mpc = mpc
@@ -267,8 +267,8 @@ class PredictiveController(HybridController):
         inside = s < c.hard_margin_px
         return np.where(inside, CONTACT_COST * (1.0 + c.hard_margin_px - s) + b, b)
 
-    def _rollout(self, obs: ControllerInput, plans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Every member's predicted shapes (E, K, H, 24) and tips (E, K, H, 3) for (K, H, 6) plans."""
+    def _predict_plans(self, obs: ControllerInput, plans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The model's raw predictions (E, K, H, 24) px and (E, K, H, 3) m; subclasses bring other models."""
         shape, tip, u = self._state(obs)
         tip_in = tip if tip is not None else np.zeros(TIP_DIM)
         with torch.no_grad():
@@ -278,7 +278,13 @@ class PredictiveController(HybridController):
                 torch.as_tensor(plans, dtype=torch.float32),
                 torch.as_tensor(u, dtype=torch.float32),
             )
-        ys, yp = ys.numpy().astype(np.float64), yp.numpy().astype(np.float64)
+        return ys.numpy().astype(np.float64), yp.numpy().astype(np.float64)
+
+    def _rollout(self, obs: ControllerInput, plans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every member's predicted shapes (E, K, H, 24) and tips (E, K, H, 3) for (K, H, 6) plans."""
+        shape, tip, _ = self._state(obs)
+        tip_in = tip if tip is not None else np.zeros(TIP_DIM)
+        ys, yp = self._predict_plans(obs, plans)
         if self.mpc.prediction == "delta":  # plans[HOLD] holds u: its prediction is the models' drift at rest
             ys = ys - ys[:, HOLD : HOLD + 1] + shape
             yp = yp - yp[:, HOLD : HOLD + 1] + tip_in
@@ -339,15 +345,12 @@ class PredictiveController(HybridController):
         shift = (lambda p: np.concatenate([p[1:], p[-1:]])) if c.horizon > 1 else (lambda p: p)
         mean = hybrid_plan if self._plan is None else shift(self._plan)
         warm = hybrid_plan if self._best is None else shift(self._best)
-        best_cost, best_plan, best_pred, s_best = np.inf, None, None, None
-        for it in range(c.iterations):
-            fixed = [hybrid_plan, hold, warm, *self._detours(u, u_hybrid)]
-            plans = self._samples(u, mean, fixed, c.samples - len(fixed), c.noise_std / (1 + it), tip_null, tip_plan)
-            ys, yp = self._rollout(obs, plans)
+        if c.hybrid_when_clear:  # the hybrid law's plan alone first: far from the obstacle nothing else is needed
+            ys, _ = self._rollout(obs, np.stack([hybrid_plan, hold]))
             s = self._clearance(ys, *obstacle)
-            if it == 0 and c.hybrid_when_clear and s[HYBRID].min() >= c.clearance_margin_px:
+            if s[HYBRID].min() >= c.clearance_margin_px:
                 self._plan = self._best = hybrid_plan
-                self.last_plan, self.last_prediction = plans[HYBRID], ys[:, HYBRID].mean(0)
+                self.last_plan, self.last_prediction = hybrid_plan, ys[:, HYBRID].mean(0)
                 self.last_terms = {
                     **self.last_terms,
                     "avoid": False,
@@ -355,6 +358,12 @@ class PredictiveController(HybridController):
                     "clearance_px": float(s[HYBRID].min()),
                 }
                 return u_hybrid
+        best_cost, best_plan, best_pred, s_best = np.inf, None, None, None
+        for it in range(c.iterations):
+            fixed = [hybrid_plan, hold, warm, *self._detours(u, u_hybrid)]
+            plans = self._samples(u, mean, fixed, c.samples - len(fixed), c.noise_std / (1 + it), tip_null, tip_plan)
+            ys, yp = self._rollout(obs, plans)
+            s = self._clearance(ys, *obstacle)
             shape_term, other = self._tracking_costs(obs, plans, ys, yp)
             cost = c.shape_weight_near_obstacle * shape_term + other + self._barrier(s).sum(-1)
             cost += c.hybrid_weight * ((plans - u_hybrid) ** 2).sum((-1, -2))

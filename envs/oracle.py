@@ -81,3 +81,38 @@ class SimulatorJacobian:
             b.restore_state(saved)  # a perturbed step that failed must not poison the real robot
         self.n_calls += 1
         return cols[:SHAPE_DIM], cols[SHAPE_DIM:]
+
+
+class SimulatorRollout:
+    """Callable plans (K, H, 6) -> (shapes (1, K, H, 24) px, tips (1, K, H, 3) m) on the simulator.
+
+    Every plan is played from the current simulator state (saved once and restored after each
+    plan and at the end, so the robot itself is not disturbed): the projected, noise-free shape and
+    the true tip at the end of every period. The `oracle_mpc` model: K·H simulated periods a call.
+    """
+
+    def __init__(self, backend: SimBackend):
+        if not is_sim_backend(backend):
+            raise ValueError("the simulator rollout needs the MuJoCo backend (a SimBackend)")
+        self.backend = backend
+
+    def __call__(self, plans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        plans = np.asarray(plans, dtype=np.float64)
+        if plans.ndim != 3 or plans.shape[-1] != N_INPUTS or not np.isfinite(plans).all():
+            raise ValueError(f"plans must be finite (K, H, {N_INPUTS}), got shape {plans.shape}")
+        b = self.backend
+        k, h, _ = plans.shape
+        shapes, tips = np.zeros((1, k, h, SHAPE_DIM)), np.zeros((1, k, h, TIP_DIM))
+        saved = b.save_state()
+        try:
+            for i in range(k):
+                for j in range(h):
+                    b.apply(np.clip(plans[i, j], -1.0, 1.0))
+                    gt = b.ground_truth()
+                    cps = [projected_control_points(gt["backbone_m"], gt["camera_matrix"][v]) for v in b.views]
+                    shapes[0, i, j] = bezier.shape_vector(cps)
+                    tips[0, i, j] = b.true_tip_m()
+                b.restore_state(saved, recompute=False)
+        finally:
+            b.restore_state(saved)
+        return shapes, tips

@@ -18,7 +18,7 @@ from continuum_bench.control.jacobians import JACOBIAN_MODES
 from continuum_bench.envs.env import OBS_MODES
 from continuum_bench.envs.tasks import TASK_NAMES
 from continuum_bench.harness import commands
-from continuum_bench.harness.contenders import CONTROLLER_NAMES
+from continuum_bench.harness.contenders import CONTROLLER_NAMES, CONTROLLERS
 
 
 def _add_demo(sub) -> None:
@@ -195,8 +195,8 @@ def _add_compare(sub) -> None:
     )
     p.add_argument(
         "--controllers",
-        default=",".join(CONTROLLER_NAMES),
-        help=f"comma list (default all: {','.join(CONTROLLER_NAMES)})",
+        default=",".join(n for n in CONTROLLER_NAMES if not CONTROLLERS[n].slow),
+        help=f"comma list of {','.join(CONTROLLER_NAMES)} (default: all but the slow oracle_mpc)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of references, noise and cached models (default 0)")
     p.add_argument("--references", type=int, default=12, help="random reference shapes (default 12, the paper's)")

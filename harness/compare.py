@@ -40,7 +40,7 @@ from continuum_bench.harness.metrics import episode_metrics
 from continuum_bench.harness.runner import run_episode, unsupported_reason
 
 COMPARISON_SCHEMA_VERSION = 1
-DEFAULT_CONTROLLERS = CONTROLLER_NAMES
+DEFAULT_CONTROLLERS = tuple(n for n in CONTROLLER_NAMES if not CONTROLLERS[n].slow)
 # Thresholds that turn the paper's words into tests (stated in comparison.md with the outcome).
 CLOSE_RATIO = 1.5  # (a) "close": median view-2 error <= 1.5 x median view-1 error + CLOSE_SLACK_PX
 CLOSE_SLACK_PX = 0.5

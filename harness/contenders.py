@@ -6,6 +6,7 @@ default budget when missing:
 
     node      the paper's overall controller (hybrid law + obstacle escape) on the learned self-models
     node_mpc  sampling-based MPC over the same self-models with a two-view clearance barrier
+    oracle_mpc  the node_mpc planner with the simulator as its model (slow)
     dvik      deep visual inverse kinematics (single-view CNN), the paper's baseline
     sac, ppo  stable-baselines3 policies on the goal-conditioned env
     oracle    the same law as node with the simulator's own one-period Jacobians (simulator only)
@@ -68,6 +69,19 @@ def _oracle(ctx: ContenderContext) -> Controller:
     )
 
 
+def _oracle_mpc(ctx: ContenderContext) -> Controller:
+    from continuum_bench.baselines.reference import OraclePredictiveController
+    from continuum_bench.envs.oracle import SimulatorJacobian, SimulatorRollout
+
+    return OraclePredictiveController(
+        SimulatorJacobian(ctx.env.backend),
+        SimulatorRollout(ctx.env.backend),
+        ctx.base_px(),
+        ctx.law(),
+        control_dt_s=ctx.env.backend.control_dt_s,
+    )
+
+
 def _broyden(ctx: ContenderContext) -> Controller:
     from continuum_bench.baselines.reference import BroydenController
 
@@ -98,6 +112,7 @@ class ContenderSpec:
     build: Callable[[ContenderContext], Controller]
     uses_selfmodels: bool  # the factory needs the learned self-models (ctx.models)
     summary: str
+    slow: bool = False  # minutes per episode: left out of `compare`'s default set
 
 
 CONTROLLERS: dict[str, ContenderSpec] = {
@@ -127,6 +142,12 @@ CONTROLLERS: dict[str, ContenderSpec] = {
         build=_node_mpc,
         uses_selfmodels=True,
         summary="sampling-based MPC on the learned self-models with a two-view clearance barrier",
+    ),
+    "oracle_mpc": ContenderSpec(
+        build=_oracle_mpc,
+        uses_selfmodels=False,
+        summary="the node_mpc planner with the simulator as its model (slow; separates planner from model)",
+        slow=True,
     ),
 }
 CONTROLLER_NAMES: tuple[str, ...] = tuple(CONTROLLERS)

@@ -143,3 +143,41 @@ def test_mpc_config_refuses_bad_values():
         MpcConfig(prediction="magic")
     with pytest.raises(ValueError, match="clearance_margin_px"):
         MpcConfig(clearance_margin_px=0.0)
+
+
+def test_simulator_rollout_predicts_the_robot_exactly_and_leaves_it_alone():
+    from continuum_bench.envs.env import TendonRobotEnv
+    from continuum_bench.envs.oracle import SimulatorRollout
+
+    env = TendonRobotEnv(obs_mode="projected")
+    try:
+        env.reset(seed=0)
+        for _ in range(3):
+            env.step(np.full(N_INPUTS, 0.3))
+        b = env.backend
+        before = (b.data.qpos.copy(), b.data.qvel.copy(), b.servo_u.copy())
+        plans = np.random.default_rng(0).uniform(-1, 1, (2, 3, N_INPUTS))
+        shapes, tips = SimulatorRollout(b)(plans)
+        assert shapes.shape == (1, 2, 3, SHAPE_DIM) and tips.shape == (1, 2, 3, TIP_DIM)
+        for now, then in zip((b.data.qpos, b.data.qvel, b.servo_u), before):
+            np.testing.assert_array_equal(now, then)
+        for k in range(3):
+            b.apply(plans[1, k])
+        np.testing.assert_allclose(b.true_tip_m(), tips[0, 1, -1], atol=1e-6)  # solver warm start aside
+        with pytest.raises(ValueError, match="plans must be finite"):
+            SimulatorRollout(b)(np.full((1, 2, N_INPUTS), np.nan))
+    finally:
+        env.close()
+
+
+def test_oracle_mpc_is_a_controller_with_its_own_name():
+    from continuum_bench.contracts import Controller
+    from continuum_bench.envs.env import TendonRobotEnv
+    from continuum_bench.harness.contenders import make_controller
+
+    env = TendonRobotEnv(obs_mode="projected")
+    try:
+        ctl = make_controller("oracle_mpc", None, env)
+        assert isinstance(ctl, Controller) and ctl.name == "oracle_mpc" and ctl.mpc.prediction == "absolute"
+    finally:
+        env.close()
