@@ -387,5 +387,6 @@ class PredictiveController(HybridController):
             "mpc": True,
             "cost": best_cost,
             "clearance_px": float(s_best.min()),
+            "plan_shape_px": best_pred,  # (H, 24) the sent plan's predicted shapes (figures draw them)
         }
         return best_plan[0]

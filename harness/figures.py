@@ -1,9 +1,12 @@
 """The evaluation figures (matplotlib, Agg backend, PNG), written by harness/report.py.
 
-- <name>_views.png: the paper's snapshot figure, one column per Snapshot, rows view1 and view2,
-  reference curve red solid, actual curve blue dashed (the colours of envs.drawing).
+- <name>_views.png: the paper's snapshot figure, one column per Snapshot (fixed fractions of the
+  episode and, with an obstacle, the instant of minimum clearance), rows view1 and view2, reference
+  curve red solid, actual curve blue dashed (the colours of envs.drawing), a planning
+  controller's predicted curves over its horizon purple dotted.
 - <name>_errors.png: shape error per view (px) and tip error (mm) against time, plus image
-  distance and 3D clearance with the obstacle mode and contact shaded when there is an obstacle.
+  distance per view with the warning band and 3D clearance, with the obstacle mode and contact
+  shaded, when there is an obstacle.
 - <name>_tip.png: true tip path against the reference in three orthogonal projections (mm).
 - error_distributions.png: box plots of the per-step shape error per view and the tip error per
   task over all episodes (regulation: only the settled last 20 % of the steps).
@@ -32,6 +35,8 @@ DPI = 120
 ACTUAL_COLOR = tuple(c / 255 for c in ACTUAL_RGB)
 REFERENCE_COLOR = tuple(c / 255 for c in REFERENCE_RGB)
 VIEW_COLORS = ("tab:blue", "tab:orange")
+PLAN_COLOR = "tab:purple"
+WARNING_DISTANCE_PX = 16.0  # the paper's d_w as the tasks and the escape law use it (TaskConfig, ObstacleConfig)
 VIEW_NAMES = ("view1", "view2")
 SETTLED_FRACTION = 0.2  # regulation: the last 20 % of the steps count as settled
 
@@ -66,6 +71,17 @@ def plot_views(rec: EpisodeRecord, path: Path) -> Path:
                     c = bezier.evaluate(act, 30)
                     ax.plot(c[:, 0], c[:, 1], "--", color=ACTUAL_COLOR, lw=1.4)
                     ax.plot(act[:, 0], act[:, 1], "o", color=ACTUAL_COLOR, ms=2.0)
+                if s.planned_points is not None:
+                    for h, plan in enumerate(np.asarray(s.planned_points, dtype=float)):
+                        c = bezier.evaluate(plan[v], 30)
+                        ax.plot(
+                            c[:, 0],
+                            c[:, 1],
+                            ":",
+                            color=PLAN_COLOR,
+                            lw=0.8,
+                            alpha=0.35 + 0.65 * (h + 1) / len(s.planned_points),
+                        )
                 obs = np.asarray(s.obstacle_px[v], dtype=float)
                 if np.isfinite(obs).all():
                     ax.plot(obs[0], obs[1], "x", color="black", ms=6, mew=1.5)
@@ -82,7 +98,9 @@ def plot_views(rec: EpisodeRecord, path: Path) -> Path:
             Line2D([], [], color=ACTUAL_COLOR, ls="--", label="actual"),
             Line2D([], [], color="black", ls="", marker="x", label="obstacle"),
         ]
-        fig.legend(handles=handles, loc="lower center", ncol=3, fontsize=8, frameon=False)
+        if any(sn.planned_points is not None for sn in snaps):
+            handles.append(Line2D([], [], color=PLAN_COLOR, ls=":", label="planned (horizon)"))
+        fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8, frameon=False)
         fig.suptitle(f"{rec.name} ({rec.controller})", fontsize=10)
         fig.tight_layout(rect=(0, 0.05, 1, 0.95))
     except BaseException:
@@ -147,6 +165,13 @@ def plot_errors(rec: EpisodeRecord, path: Path) -> Path:
             dist = np.asarray(rec.image_dist_px, dtype=float)
             for v in range(2):
                 ax.plot(t, dist[:, v], color=VIEW_COLORS[v], lw=1.2, label=f"image distance {VIEW_NAMES[v]}")
+            ax.axhspan(
+                0.0,
+                WARNING_DISTANCE_PX,
+                color="orange",
+                alpha=0.08,
+                label=f"warning band (d_w = {WARNING_DISTANCE_PX:g} px)",
+            )
             ax.set_ylabel("image distance (px)")
             ax.grid(alpha=0.3)
             ax2 = ax.twinx()

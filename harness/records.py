@@ -21,6 +21,7 @@ class Snapshot:
     control_points: np.ndarray  # (2, 7, 2) px, actual, p0 included
     reference_points: np.ndarray  # (2, 7, 2) px, reference, p0 included
     obstacle_px: np.ndarray  # (2, 2) px, NaN where no obstacle is seen
+    planned_points: np.ndarray | None = None  # (H, 2, 7, 2) px: a planning controller's predicted curves
 
 
 @dataclass
@@ -55,6 +56,8 @@ class EpisodeRecord:
         for i, s in enumerate(self.snapshots):
             for k in ("t_s", "images", "control_points", "reference_points", "obstacle_px"):
                 arrays[f"snap{i}_{k}"] = getattr(s, k)
+            if s.planned_points is not None:
+                arrays[f"snap{i}_planned_points"] = s.planned_points
         arrays["n_snapshots"] = len(self.snapshots)
         np.savez_compressed(path, **arrays)
         return path
@@ -68,7 +71,8 @@ class EpisodeRecord:
                 **{
                     k: d.pop(f"snap{i}_{k}")
                     for k in ("t_s", "images", "control_points", "reference_points", "obstacle_px")
-                }
+                },
+                planned_points=d.pop(f"snap{i}_planned_points", None),
             )
             for i in range(int(d.pop("n_snapshots")))
         ]

@@ -45,6 +45,14 @@ def _obstacle_radius_px(info: dict, views) -> np.ndarray:
     return out
 
 
+def _planned_cps(plan_shape_px: np.ndarray, base_px: dict, views) -> np.ndarray:
+    """(H, 24) predicted shapes -> (H, 2, 7, 2) control points with the base."""
+    pts = bezier.split_shape_vector(plan_shape_px)  # (H, 2, 6, 2)
+    return np.stack(
+        [np.stack([bezier.with_base(pts[h, i], base_px[v]) for i, v in enumerate(views)]) for h in range(len(pts))]
+    )
+
+
 def _reference_cps(shape_ref: np.ndarray, base_px: dict, views) -> dict:
     pts = bezier.split_shape_vector(shape_ref)
     return {v: bezier.with_base(pts[i], base_px[v]) for i, v in enumerate(views)}
@@ -164,12 +172,14 @@ def run_episode(
             if snap:
                 cps = env.control_points()
                 imgs = env.last_images()
+                plan = controller.last_terms.get("plan_shape_px")  # (H, 24) of a planning controller
                 shot = Snapshot(
                     t_s=(k + 1) * dt,
                     images=np.stack([imgs[v] for v in views]),
                     control_points=np.stack([cps[v] for v in views]),
                     reference_points=np.stack([ref_cp[v] for v in views]),
                     obstacle_px=_obstacle_px(info, views),
+                    planned_points=None if plan is None else _planned_cps(np.asarray(plan), base_px, views),
                 )
                 if k in snap_steps:
                     snapshots.append(shot)

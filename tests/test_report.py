@@ -257,3 +257,16 @@ def test_chatter_counts_the_longest_run_of_sign_reversals():
     assert metrics.chatter_periods(u) == 5
     assert metrics.chatter_periods(u * 0.01) == 0  # below the deadband
     assert metrics.chatter_periods(u[:2]) == 0
+
+
+def test_planned_curves_survive_save_load_and_are_drawn(tmp_path, records):
+    from dataclasses import replace
+
+    rec = records[2]
+    snap = rec.snapshots[0]
+    plan = np.repeat(snap.control_points[None], 3, axis=0) + np.arange(3)[:, None, None, None]  # (H, 2, 7, 2)
+    rec = replace(rec, snapshots=[replace(snap, planned_points=plan), *rec.snapshots[1:]])
+    back = EpisodeRecord.load(rec.save(tmp_path / "planned.npz"))
+    np.testing.assert_array_equal(back.snapshots[0].planned_points, plan)
+    assert all(s.planned_points is None for s in back.snapshots[1:])
+    assert figures.plot_views(back, tmp_path / "views.png").stat().st_size > 0
