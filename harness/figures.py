@@ -72,7 +72,7 @@ def plot_views(rec: EpisodeRecord, path: Path) -> Path:
                     ax.plot(c[:, 0], c[:, 1], "--", color=ACTUAL_COLOR, lw=1.4)
                     ax.plot(act[:, 0], act[:, 1], "o", color=ACTUAL_COLOR, ms=2.0)
                 if s.planned_points is not None:
-                    for h, plan in enumerate(np.asarray(s.planned_points, dtype=float)):
+                    for step, plan in enumerate(np.asarray(s.planned_points, dtype=float)):
                         c = bezier.evaluate(plan[v], 30)
                         ax.plot(
                             c[:, 0],
@@ -80,7 +80,7 @@ def plot_views(rec: EpisodeRecord, path: Path) -> Path:
                             ":",
                             color=PLAN_COLOR,
                             lw=0.8,
-                            alpha=0.35 + 0.65 * (h + 1) / len(s.planned_points),
+                            alpha=0.35 + 0.65 * (step + 1) / len(s.planned_points),
                         )
                 obs = np.asarray(s.obstacle_px[v], dtype=float)
                 if np.isfinite(obs).all():
