@@ -61,6 +61,8 @@ from continuum_bench.control.obstacle import curve_weights
 from continuum_bench.envs import bezier
 from continuum_bench.selfmodel.node import SelfModels
 
+PREDICTIONS = ("delta", "absolute")  # MpcConfig.prediction: see the module docstring
+
 
 @dataclass(frozen=True, kw_only=True)
 class MpcConfig:
@@ -78,7 +80,6 @@ class MpcConfig:
     tip_scale_m: float = 2e-3  # σ_p
     du_weight: float = 0.5  # w_Δ per unit command change squared
     ddu_weight: float = 20.0  # w_ΔΔ on changes of the command change (against chatter), incl. the last one sent
-    hybrid_weight: float = 0.0  # w_h: cost of departing from the hybrid law's command, per unit squared
     barrier_weight: float = 200.0  # w_B
     clearance_margin_px: float = 6.0  # m: the barrier starts this far from contact (px in the image)
     hard_margin_px: float = 2.0  # plans predicted closer than this are refused (covers the prediction error)
@@ -109,7 +110,6 @@ class MpcConfig:
             "shape_weight",
             "shape_weight_near_obstacle",
             "tip_weight",
-            "hybrid_weight",
             "ddu_weight",
             "du_weight",
             "barrier_weight",
@@ -127,9 +127,6 @@ CONTACT_COST = 1e6  # per period of predicted contact (plus 1e6 per px of overla
 def _pseudo_huber(x: np.ndarray) -> np.ndarray:
     """√(1 + x²) − 1: x²/2 near the reference, |x| far from it (so a far reference cannot outweigh safety)."""
     return np.sqrt(1.0 + x * x) - 1.0
-
-
-PREDICTIONS = ("delta", "absolute")
 
 
 class PredictiveController(HybridController):
@@ -162,8 +159,6 @@ class PredictiveController(HybridController):
         self._last_obstacle = np.full((N_VIEWS, 2), np.nan)
         self._prev_obstacle = np.full((N_VIEWS, 2), np.nan)
         self._radius_px = np.full(N_VIEWS, np.nan)
-        self.last_plan: np.ndarray | None = None  # (H, 6) the plan whose first step was sent
-        self.last_prediction: np.ndarray | None = None  # (H, 24) its ensemble-mean predicted shapes
 
     # -- observation -----------------------------------------------------------------------
     def _obstacle(self, obs: ControllerInput) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -350,7 +345,6 @@ class PredictiveController(HybridController):
             s = self._clearance(ys, *obstacle)
             if s[HYBRID].min() >= c.clearance_margin_px:
                 self._plan = self._best = hybrid_plan
-                self.last_plan, self.last_prediction = hybrid_plan, ys[:, HYBRID].mean(0)
                 self.last_terms = {
                     **self.last_terms,
                     "avoid": False,
@@ -366,7 +360,6 @@ class PredictiveController(HybridController):
             s = self._clearance(ys, *obstacle)
             shape_term, other = self._tracking_costs(obs, plans, ys, yp)
             cost = c.shape_weight_near_obstacle * shape_term + other + self._barrier(s).sum(-1)
-            cost += c.hybrid_weight * ((plans - u_hybrid) ** 2).sum((-1, -2))
             i = int(np.argmin(cost))
             if cost[i] < best_cost:
                 best_cost, best_plan, best_pred, s_best = float(cost[i]), plans[i], ys[:, i].mean(0), s[i]
@@ -380,7 +373,6 @@ class PredictiveController(HybridController):
                 mean = plans[i]
         self._best = best_plan
         self._plan = self._feasible(u, mean[None])[0]
-        self.last_plan, self.last_prediction = best_plan, best_pred
         self.last_terms = {
             **self.last_terms,
             "avoid": True,

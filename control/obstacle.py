@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from continuum_bench.contracts import N_INPUTS, N_VIEWS, POINTS_PER_VIEW, SHAPE_DIM
+from continuum_bench.contracts import N_INPUTS, N_SEGMENTS, N_VIEWS, POINTS_PER_VIEW, SHAPE_DIM
 from continuum_bench.control.hybrid import HybridConfig, HybridController
 from continuum_bench.control.jacobians import damped_pinv
 from continuum_bench.envs import bezier
@@ -43,7 +43,7 @@ class ObstacleConfig:
     n_curve_points: int = 90  # K, points on the discretized curve (30 per segment)
 
 
-def curve_weights(n_points: int, n_segments: int = bezier.N_SEGMENTS) -> np.ndarray:
+def curve_weights(n_points: int, n_segments: int = N_SEGMENTS) -> np.ndarray:
     """(K, 2M+1) Bernstein weights of K points spread uniformly in the curve parameter."""
     per = max(2, n_points // n_segments)
     rows = []

@@ -11,9 +11,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from continuum_bench.contracts import N_INPUTS, VIEWS, GroundTruth
-
-__all__ = ["N_INPUTS", "VIEWS", "Backend", "SimBackend", "SimulationError", "is_sim_backend"]
+from continuum_bench.contracts import GroundTruth
 
 
 class SimulationError(RuntimeError):

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from continuum_bench.contracts import N_SEGMENTS, N_VIEWS, POINTS_PER_VIEW, SHAPE_DIM  # noqa: F401  (re-exported)
+from continuum_bench.contracts import N_SEGMENTS, N_VIEWS
 
 
 def evaluate(control_points: np.ndarray, samples_per_segment: int = 20) -> np.ndarray:

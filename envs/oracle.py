@@ -29,6 +29,13 @@ from continuum_bench.envs.backend import SimBackend, is_sim_backend
 from continuum_bench.envs.projection import projected_control_points
 
 
+def measure(backend: SimBackend) -> tuple[np.ndarray, np.ndarray]:
+    """The noise-free response: projected shape vector (24,) px and true tip (3,) m."""
+    gt = backend.ground_truth()
+    cps = [projected_control_points(gt["backbone_m"], gt["camera_matrix"][v]) for v in backend.views]
+    return bezier.shape_vector(cps), backend.true_tip_m()
+
+
 class SimulatorJacobian:
     """Callable u -> (J_s, J_p) by 2m perturbed one-period simulations from a saved simulator state."""
 
@@ -45,11 +52,6 @@ class SimulatorJacobian:
         self.delta_u = float(delta_u)
         self.hold_periods = int(hold_periods)  # 1: the one-period Jacobian; more: toward the static one
         self.n_calls = 0
-
-    def _response(self) -> np.ndarray:
-        gt = self.backend.ground_truth()
-        cps = [projected_control_points(gt["backbone_m"], gt["camera_matrix"][v]) for v in self.backend.views]
-        return np.concatenate([bezier.shape_vector(cps), self.backend.true_tip_m()])
 
     def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(J_s (24, 6) px per unit command, J_p (3, 6) m per unit command) at the held command u (6,).
@@ -74,7 +76,7 @@ class SimulatorJacobian:
                     uu[j] = val
                     for _ in range(self.hold_periods):
                         b.apply(uu)
-                    out.append(self._response())
+                    out.append(np.concatenate(measure(b)))
                     b.restore_state(saved, recompute=False)
                 cols[:, j] = (out[0] - out[1]) / (hi - lo)
         finally:
@@ -108,10 +110,7 @@ class SimulatorRollout:
             for i in range(k):
                 for j in range(h):
                     b.apply(np.clip(plans[i, j], -1.0, 1.0))
-                    gt = b.ground_truth()
-                    cps = [projected_control_points(gt["backbone_m"], gt["camera_matrix"][v]) for v in b.views]
-                    shapes[0, i, j] = bezier.shape_vector(cps)
-                    tips[0, i, j] = b.true_tip_m()
+                    shapes[0, i, j], tips[0, i, j] = measure(b)
                 b.restore_state(saved, recompute=False)
         finally:
             b.restore_state(saved)
