@@ -64,25 +64,39 @@ class SimulatorJacobian:
         u = np.asarray(u, dtype=np.float64).reshape(-1)
         if u.shape != (N_INPUTS,) or not np.isfinite(u).all():
             raise ValueError(f"u must be {N_INPUTS} finite numbers, got shape {u.shape}")
-        b = self.backend
-        saved = b.save_state()
-        cols = np.zeros((SHAPE_DIM + TIP_DIM, N_INPUTS))
-        try:
-            for j in range(N_INPUTS):
-                hi, lo = min(u[j] + self.delta_u, 1.0), max(u[j] - self.delta_u, -1.0)
-                out = []
-                for val in (hi, lo):
-                    uu = u.copy()
-                    uu[j] = val
-                    for _ in range(self.hold_periods):
-                        b.apply(uu)
-                    out.append(np.concatenate(measure(b)))
-                    b.restore_state(saved, recompute=False)
-                cols[:, j] = (out[0] - out[1]) / (hi - lo)
-        finally:
-            b.restore_state(saved)  # a perturbed step that failed must not poison the real robot
+        cols = central_differences(
+            self.backend, u, lambda b: np.concatenate(measure(b)), self.delta_u, self.hold_periods
+        )
         self.n_calls += 1
         return cols[:SHAPE_DIM], cols[SHAPE_DIM:]
+
+
+def central_differences(
+    backend: SimBackend, u: np.ndarray, measure_fn, delta_u: float, hold_periods: int = 1
+) -> np.ndarray:
+    """d measure_fn / du (m, 6) at the held command u (6,), by 2·6 perturbed runs from the current state.
+
+    Each run holds the perturbed command (clipped to [−1, 1]) for `hold_periods` periods and calls
+    `measure_fn(backend) -> (m,)`; the difference is divided by the clipped span. The backend is
+    returned exactly to its state before the call, also when a trial step fails.
+    """
+    saved = backend.save_state()
+    cols = []
+    try:
+        for j in range(N_INPUTS):
+            hi, lo = min(u[j] + delta_u, 1.0), max(u[j] - delta_u, -1.0)
+            out = []
+            for val in (hi, lo):
+                uu = u.copy()
+                uu[j] = val
+                for _ in range(hold_periods):
+                    backend.apply(uu)
+                out.append(np.asarray(measure_fn(backend), dtype=np.float64).reshape(-1))
+                backend.restore_state(saved, recompute=False)
+            cols.append((out[0] - out[1]) / (hi - lo))
+    finally:
+        backend.restore_state(saved)  # a perturbed step that failed must not poison the real robot
+    return np.stack(cols, axis=1)
 
 
 class SimulatorRollout:

@@ -38,6 +38,13 @@ import numpy as np
 from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM
 from continuum_bench.envs.backend import is_sim_backend
 from continuum_bench.envs.camera import project
+from continuum_bench.envs.witness import (
+    Witness,
+    WitnessConfig,
+    obstacle_witness,
+    reset_options,
+    self_motion_witness,
+)
 
 if TYPE_CHECKING:
     from continuum_bench.envs.env import TendonRobotEnv
@@ -58,7 +65,8 @@ class TaskConfig:
     self_motion_duration_s: float = 10.0
     self_motion_approach_m: float = 0.07  # obstacle start distance from the body
     self_motion_speed_m_s: float = 0.01
-    max_draws: int = 200  # rejection-sampling attempts for an obstacle episode
+    max_draws: int = 200  # rejection-sampling attempts for one obstacle or self-motion instance
+    witness: WitnessConfig = WitnessConfig()  # the witness search and its bars (envs/witness.py)
 
 
 @dataclass
@@ -76,7 +84,13 @@ class TaskInstance:
     reference_u: np.ndarray | None = None  # (6,) or (T, 6): the command that produced the reference
     goal_images: dict | None = None  # view -> (H, W, 3) image of a static reference pose
     shape_objective: bool = True  # False: the controller gets no shape reference (self-motion: shape free)
+    settle_steps: int = 40  # periods the start command is held at reset (with initial_u)
+    witness: Witness | None = None  # obstacle and self-motion: the command sequence that solves it
     info: dict = field(default_factory=dict)
+
+    def reset_options(self) -> dict:
+        """The env reset options the episode starts from (initial command, obstacle's first position)."""
+        return reset_options(self.initial_u, self.obstacle_path_m, self.settle_steps)
 
     def observation_at(self, k: int) -> dict:
         """What the controller is given before control period k: the reference at the current time.
@@ -234,17 +248,27 @@ def _naive_backbones(
 def obstacle_tasks(
     env: TendonRobotEnv, planner_env: TendonRobotEnv, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()
 ) -> list[TaskInstance]:
-    """Regulation past a static obstacle; `planner_env` is a projected-mode env (no rendering)."""
+    """Regulation past a static obstacle; `planner_env` is a projected-mode env (no rendering).
+
+    A draw is kept when the obstacle placement rules hold and a witness is found; the instance's
+    `info` counts the draws and those rejected for want of a witness (`no_witness`).
+
+    Raises:
+        RuntimeError: no draw was kept in `cfg.max_draws`.
+    """
     _require_simulator(env, "obstacle")
     dt = env.backend.control_dt_s
     n_steps = int(round(cfg.obstacle_duration_s / dt))
     cams = env.backend.camera_matrices()
     r_obs = env.backend.obstacle_radius_m
+    margin = cfg.warning_distance_px + 2.0
     out = []
     for i in range(n):
+        no_witness = 0
         for draw in range(cfg.max_draws):  # noqa: B007  (the count is recorded below)
             u = rng.uniform(-cfg.reference_u_max, cfg.reference_u_max, N_INPUTS)
             seed = int(rng.integers(2**31 - 1))
+            witness_rng = np.random.default_rng(int(rng.integers(2**31 - 1)))
             path = _naive_backbones(planner_env, None, u, 20, seed)
             start_bb, end_bb = _straight_backbone(planner_env, seed), path[-1]
             mid = path[len(path) // 2]
@@ -253,14 +277,21 @@ def obstacle_tasks(
             ok = (
                 _point_polyline_distance(p, start_bb) >= cfg.obstacle_clear_m + r_obs
                 and _point_polyline_distance(p, end_bb) >= cfg.obstacle_clear_m + r_obs
+                and max(image_distances(start_bb, p, cams, env.views)) > margin
+                and max(image_distances(end_bb, p, cams, env.views)) > margin
             )
-            margin = cfg.warning_distance_px + 2.0
-            ok = ok and max(image_distances(start_bb, p, cams, env.views)) > margin
-            ok = ok and max(image_distances(end_bb, p, cams, env.views)) > margin
-            if ok:
+            if not ok:
+                continue
+            obstacle_path = np.repeat(p[None], n_steps, axis=0)
+            witness = obstacle_witness(planner_env, u, obstacle_path, witness_rng, cfg.settle_steps, cfg.witness)
+            if witness is not None:
                 break
+            no_witness += 1
         else:
-            raise RuntimeError(f"no obstacle placement found in {cfg.max_draws} draws; relax TaskConfig")
+            raise RuntimeError(
+                f"no solvable obstacle placement found in {cfg.max_draws} draws ({no_witness} had no witness); "
+                "raise TaskConfig.max_draws or relax the placement rules"
+            )
         ref = _static_reference(env, u, seed, cfg)
         out.append(
             TaskInstance(
@@ -271,8 +302,10 @@ def obstacle_tasks(
                         n_steps=n_steps,
                         initial_u=None,
                         reference_u=u,
-                        obstacle_path_m=np.repeat(p[None], n_steps, axis=0),
-                        info={"draws": draw + 1},
+                        obstacle_path_m=obstacle_path,
+                        settle_steps=cfg.settle_steps,
+                        witness=witness,
+                        info={"draws": draw + 1, "no_witness": no_witness},
                     ),
                     ref,
                     n_steps,
@@ -288,25 +321,41 @@ def _straight_backbone(planner_env: TendonRobotEnv, seed: int) -> np.ndarray:
 
 
 def self_motion_tasks(
-    env: TendonRobotEnv, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()
+    env: TendonRobotEnv, planner_env: TendonRobotEnv, rng: np.random.Generator, n: int, cfg: TaskConfig = TaskConfig()
 ) -> list[TaskInstance]:
+    """Tip held while the obstacle sweeps through the body; `planner_env` (projected) searches the witness.
+
+    A draw without a witness is rejected and counted in the instance's `info["no_witness"]`.
+
+    Raises:
+        RuntimeError: no draw had a witness in `cfg.max_draws`.
+    """
     _require_simulator(env, "self_motion")
     dt = env.backend.control_dt_s
     n_steps = int(round(cfg.self_motion_duration_s / dt))
+    body_radius_m = planner_env.backend.robot.disk_radius_m
     out = []
     for i in range(n):
-        u = rng.uniform(-0.6 * cfg.reference_u_max, 0.6 * cfg.reference_u_max, N_INPUTS)
-        ref = _static_reference(env, u, int(rng.integers(2**31 - 1)), cfg)
-        bb = ref["backbone"]
-        j = int(rng.integers(int(0.4 * len(bb)), int(0.7 * len(bb))))
-        target = bb[j]
-        tangent = bb[min(j + 1, len(bb) - 1)] - bb[max(j - 1, 0)]
-        heading = rng.uniform(0, 2 * np.pi)
-        d = np.array([np.cos(heading), np.sin(heading), 0.0])
-        d -= tangent * (d @ tangent) / max(tangent @ tangent, 1e-12)  # perpendicular to the body
-        d /= np.linalg.norm(d)
-        travel = np.minimum(np.arange(1, n_steps + 1) * dt * cfg.self_motion_speed_m_s, cfg.self_motion_approach_m)
-        path = target + d * (cfg.self_motion_approach_m - travel)[:, None]
+        for draw in range(cfg.max_draws):  # noqa: B007  (the count is recorded below)
+            u = rng.uniform(-0.6 * cfg.reference_u_max, 0.6 * cfg.reference_u_max, N_INPUTS)
+            ref = _static_reference(env, u, int(rng.integers(2**31 - 1)), cfg)
+            bb = ref["backbone"]
+            j = int(rng.integers(int(0.4 * len(bb)), int(0.7 * len(bb))))
+            target = bb[j]
+            tangent = bb[min(j + 1, len(bb) - 1)] - bb[max(j - 1, 0)]
+            heading = rng.uniform(0, 2 * np.pi)
+            d = np.array([np.cos(heading), np.sin(heading), 0.0])
+            d -= tangent * (d @ tangent) / max(tangent @ tangent, 1e-12)  # perpendicular to the body
+            d /= np.linalg.norm(d)
+            travel = np.minimum(np.arange(1, n_steps + 1) * dt * cfg.self_motion_speed_m_s, cfg.self_motion_approach_m)
+            path = target + d * (cfg.self_motion_approach_m - travel)[:, None]
+            witness = self_motion_witness(planner_env, u, path, body_radius_m, cfg.settle_steps, cfg.witness)
+            if witness is not None:
+                break
+        else:
+            raise RuntimeError(
+                f"no self-motion draw had a witness in {cfg.max_draws} draws; raise TaskConfig.max_draws"
+            )
         out.append(
             TaskInstance(
                 **_constant(
@@ -317,6 +366,9 @@ def self_motion_tasks(
                         initial_u=u,
                         reference_u=u,
                         obstacle_path_m=path,
+                        settle_steps=cfg.settle_steps,
+                        witness=witness,
+                        info={"draws": draw + 1, "no_witness": draw},
                     ),
                     ref,
                     n_steps,
@@ -365,7 +417,7 @@ TASKS: dict[str, TaskSpec] = {
         summary="regulation past a static obstacle on the naive path",
     ),
     "self_motion": TaskSpec(
-        build=lambda env, planner, rng, n, cfg: self_motion_tasks(env, rng, n, cfg),
+        build=self_motion_tasks,
         default_episodes=1,
         fixed_instances=False,
         needs_simulator=True,

@@ -200,7 +200,10 @@ def _add_compare(sub) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of references, noise and cached models (default 0)")
     p.add_argument("--references", type=int, default=12, help="random reference shapes (default 12, the paper's)")
-    p.add_argument("--obstacle-episodes", type=int, default=1, help="obstacle cases (default 1)")
+    p.add_argument("--obstacle-episodes", type=int, default=10, help="obstacle instances (default 10: a rate)")
+    p.add_argument(
+        "--self-motion-episodes", type=int, default=10, help="self-motion instances (default 10; none with --no-tasks)"
+    )
     p.add_argument("--no-tasks", action="store_true", help="skip the tracking and self-motion tasks")
     p.add_argument(
         "--checkpoint",

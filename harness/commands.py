@@ -210,6 +210,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         seed=args.seed,
         n_references=args.references,
         n_obstacle=args.obstacle_episodes,
+        n_self_motion=args.self_motion_episodes,
         include_tasks=not args.no_tasks,
         out_dir=args.out,
         cache_dir=args.cache,

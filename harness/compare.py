@@ -3,8 +3,10 @@
 The paper's comparison: N (default 12) random reachable reference shapes, recorded on the robot at
 random commands like the regulation task, each run for the regulation duration (10 s) from the
 straight pose; the final maximum shape error per view is the score. Then the obstacle case
-(contact or not, minimum 3D clearance). Optionally (`include_tasks`) the tracking and self-motion
-tasks too, for the contenders that can run them (DVIK needs a static goal image, so it cannot track).
+cases (default 10; contact or not, minimum 3D clearance). Optionally (`include_tasks`) the tracking
+and self-motion (default 10) tasks too, for the contenders that can run them (DVIK needs a static
+goal image, so it cannot track). Obstacle and self-motion rates come with 95 % Wilson intervals,
+and the instances' witnesses (envs/witness.py) are reported as the "witness" row.
 
 All contenders see the same task instances (recorded once), the same episode seeds
 (`seed * 1000 + i`) and the same number of control periods. Controllers that need a checkpoint are
@@ -14,8 +16,9 @@ The paper's four comparative claims become tests on the medians of the final max
 the references (`paper_claims`): (a) node's view-2 error is close to its view-1 error, median
 view 2 ≤ `CLOSE_RATIO` × median view 1 + `CLOSE_SLACK_PX`; (b) DVIK's view-2 error is much larger
 than its view-1 error, median view 2 ≥ `MUCH_LARGER_RATIO` × median view 1; (c) node's view-1
-median is smaller than DVIK's; (d) node has no contact in any obstacle episode and DVIK has contact
-in at least one. A claim whose contenders did not run is "not tested".
+median is smaller than DVIK's; (d) node has no contact in any obstacle instance and DVIK has
+contact in at least one, stated with both contact-free rates (and node_mpc's). A claim whose
+contenders did not run is "not tested".
 
 Outputs in `out_dir`: comparison.json (per-episode metrics per contender, summary, the paper's
 claims with the numbers and whether each reproduced), comparison.md (the table and the claims),
@@ -35,9 +38,10 @@ import numpy as np
 from continuum_bench.envs.tasks import TaskConfig, obstacle_tasks, regulation_tasks, self_motion_tasks, tracking_tasks
 from continuum_bench.harness.cache import ensure_selfmodels
 from continuum_bench.harness.contenders import CONTROLLER_NAMES, CONTROLLERS, make_controller
-from continuum_bench.harness.evaluate import EvalConfig, _jsonable
+from continuum_bench.harness.evaluate import EvalConfig, _jsonable, instance_metrics, summarize_witnesses
 from continuum_bench.harness.metrics import episode_metrics
 from continuum_bench.harness.runner import run_episode, unsupported_reason
+from continuum_bench.harness.stats import success_rate
 
 COMPARISON_SCHEMA_VERSION = 1
 DEFAULT_CONTROLLERS = tuple(n for n in CONTROLLER_NAMES if not CONTROLLERS[n].slow)
@@ -53,7 +57,8 @@ class CompareConfig:
     controllers: tuple[str, ...] = DEFAULT_CONTROLLERS
     seed: int = 0
     n_references: int = 12
-    n_obstacle: int = 1
+    n_obstacle: int = 10
+    n_self_motion: int = 10  # with include_tasks
     include_tasks: bool = True  # also tracking (both paths) and self-motion
     out_dir: str = "results/compare"
     cache_dir: str = "results/cache"
@@ -66,8 +71,8 @@ class CompareConfig:
         unknown = [c for c in self.controllers if c not in CONTROLLERS]
         if unknown or not self.controllers:
             raise ValueError(f"unknown controllers {unknown}; choose from {', '.join(CONTROLLER_NAMES)}")
-        if self.n_references < 1 or self.n_obstacle < 0:
-            raise ValueError("need n_references >= 1 and n_obstacle >= 0")
+        if self.n_references < 1 or self.n_obstacle < 0 or self.n_self_motion < 0:
+            raise ValueError("need n_references >= 1, n_obstacle >= 0 and n_self_motion >= 0")
 
 
 def build_instances(env, planner, cfg: CompareConfig) -> list:
@@ -79,7 +84,9 @@ def build_instances(env, planner, cfg: CompareConfig) -> list:
     ]
     out = refs + obstacle_tasks(env, planner, rng, cfg.n_obstacle, cfg.task_config)
     if cfg.include_tasks:
-        out += tracking_tasks(env, rng, cfg.task_config) + self_motion_tasks(env, rng, 1, cfg.task_config)
+        out += tracking_tasks(env, rng, cfg.task_config) + self_motion_tasks(
+            env, planner, rng, cfg.n_self_motion, cfg.task_config
+        )
     return out
 
 
@@ -99,6 +106,18 @@ def summarize_contender(episodes: list[dict]) -> dict:
                 "regulation_passed": int(sum(e["success"] for e in refs)),
             }
         )
+    for task in ("obstacle", "self_motion"):
+        eps = [e for e in episodes if e["task"] == task]
+        if eps:
+            passed = sum(bool(e["success"]) for e in eps)
+            free = sum(e["contact"] is False for e in eps)
+            out[f"{task}_rates"] = {
+                "episodes": len(eps),
+                "passed": passed,
+                "success_rate": success_rate(passed, len(eps)).as_dict(),
+                "contact_free": free,
+                "contact_free_rate": success_rate(free, len(eps)).as_dict(),
+            }
     obst = [e for e in episodes if e["task"] == "obstacle"]
     if obst:
         out["obstacle"] = [
@@ -166,18 +185,28 @@ def paper_claims(summary: dict) -> list[dict]:
             "reproduced": None if m is None or d is None else bool(m[0] < d[0]),
         }
     )
-    no, do = (None if s is None else s.get("obstacle") for s in (node, dvik))
+    rates = {
+        n: summary[n]["obstacle_rates"] for n in ("node", "node_mpc", "dvik") if "obstacle_rates" in summary.get(n, {})
+    }
+    tested = "node" in rates and "dvik" in rates
     claims.append(
         {
             "id": "d",
             "claim": "with the obstacle, the self-model controller avoids contact and DVIK does not",
-            "test": "no contact in any obstacle episode (node) and contact in at least one (dvik)",
-            "numbers": None
-            if not no or not do
-            else {"node_contact": [e["contact"] for e in no], "dvik_contact": [e["contact"] for e in do]},
+            "test": "no contact in any obstacle instance (node, the paper's controller) and contact in at least "
+            "one (dvik); contact-free rates with 95 % Wilson intervals, node_mpc's beside when it ran",
+            "numbers": {
+                n: f"{r['contact_free']}/{r['episodes']} contact-free "
+                f"({100 * r['contact_free_rate']['ci95_low']:.0f}-{100 * r['contact_free_rate']['ci95_high']:.0f} %)"
+                for n, r in rates.items()
+            }
+            or None,
             "reproduced": None
-            if not no or not do
-            else bool(not any(e["contact"] for e in no) and any(e["contact"] for e in do)),
+            if not tested
+            else bool(
+                rates["node"]["contact_free"] == rates["node"]["episodes"]
+                and rates["dvik"]["contact_free"] < rates["dvik"]["episodes"]
+            ),
         }
     )
     return claims
@@ -194,7 +223,7 @@ def run_compare(cfg: CompareConfig, log=print) -> dict:
     )
     env = TendonRobotEnv(obs_mode="image")
     planner = TendonRobotEnv(obs_mode="projected")
-    results: dict = {"episodes": {}, "skipped": {}, "wall_s": {}}
+    results: dict = {"episodes": {}, "skipped": {}, "wall_s": {}, "witness": {}}
     try:
         # Every contender's artefacts first, so a failure to train shows before the long part.
         controllers = {}
@@ -203,6 +232,10 @@ def run_compare(cfg: CompareConfig, log=print) -> dict:
             controllers[name] = make_controller(name, models, env, "fd", ecfg, log)
         log("recording the shared references on the robot ...")
         instances = build_instances(env, planner, cfg)
+        certified = [{"task": i.task, **instance_metrics(i, cfg.task_config)} for i in instances if i.witness]
+        results["witness"] = {
+            t: summarize_witnesses([e for e in certified if e["task"] == t]) for t in ("obstacle", "self_motion")
+        }
         for name, ctrl in controllers.items():
             t0 = time.perf_counter()
             eps, skipped = [], []
@@ -288,6 +321,13 @@ def plot_boxplots(summary: dict, out: Path) -> list[Path]:
     return paths
 
 
+def _rate_cell(r: dict | None, key: str, word: str) -> str:
+    if not r:
+        return "–"
+    rate = r[f"{key}_rate"] if f"{key}_rate" in r else r["success_rate"]
+    return f"{r[key]}/{r['episodes']} {word} ({100 * rate['ci95_low']:.0f}–{100 * rate['ci95_high']:.0f} %)"
+
+
 def _f(x, digits=2, scale=1.0):
     return "–" if x is None else f"{scale * x:.{digits}f}"
 
@@ -302,27 +342,39 @@ def markdown(c: dict) -> str:
         "shape error = largest control-point distance in the view.",
         "",
         "| controller | final shape err view 1 median (px) | view 2 median (px) | tip final median (mm) "
-        "| references within bars | obstacle: contact (min clearance mm) | tracking max shape px / mean tip mm "
-        "| self-motion drift (mm) |",
+        "| references within bars | obstacle: contact-free (95 % CI), min clearance "
+        "| tracking max shape px / mean tip mm | self-motion: within bars (95 % CI), worst drift |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for name in c["controllers"]:
         d = s.get(name, {})
         med = d.get("median_final_shape_px") or [None, None]
-        obst = (
-            "; ".join(
-                f"{'yes' if o['contact'] else 'no'} ({_f(o['min_clearance_m'], 1, 1e3)})" for o in d.get("obstacle", [])
-            )
-            or "–"
-        )
+        obst = _rate_cell(d.get("obstacle_rates"), "contact_free", "contact-free")
+        clear = [o["min_clearance_m"] for o in d.get("obstacle", []) if o["min_clearance_m"] is not None]
+        if clear:
+            obst += f", min {_f(min(clear), 1, 1e3)} mm"
         trk = (
             "; ".join(f"{max(t['max_shape_px']):.1f} / {t['mean_tip_mm']:.1f}" for t in d.get("tracking", [])) or "n/a"
         )
-        sm = "; ".join(_f(t["tip_drift_max_mm"], 1) for t in d.get("self_motion", [])) or "–"
+        sm = _rate_cell(d.get("self_motion_rates"), "passed", "passed")
+        drifts = [t["tip_drift_max_mm"] for t in d.get("self_motion", []) if t["tip_drift_max_mm"] is not None]
+        if drifts:
+            sm += f", worst drift {max(drifts):.1f} mm"
         lines.append(
             f"| {name} | {_f(med[0])} | {_f(med[1])} | {_f(d.get('median_final_tip_mm'))} | "
             f"{d.get('regulation_passed', '–')}/{d.get('references', 0)} | {obst} | {trk} | {sm} |"
         )
+    w = c.get("witness") or {}
+    wo, ws = w.get("obstacle"), w.get("self_motion")
+    if wo or ws:
+        obst = "–"
+        if wo:
+            free = wo["instances"] - wo["contacts"]
+            obst = f"{free}/{wo['instances']} contact-free, min {wo['min_clearance_mm']:.1f} mm"
+        sm = "–"
+        if ws:
+            sm = f"{ws['within_bars']}/{ws['instances']} passed, worst drift {ws['worst_tip_drift_mm']:.1f} mm"
+        lines.append(f"| witness (simulator plan, upper bound) | – | – | – | – | {obst} | – | {sm} |")
     lines += ["", "## The paper's claims", ""]
     for cl in c["claims"]:
         verdict = {True: "reproduced", False: "not reproduced", None: "not tested"}[cl["reproduced"]]

@@ -10,13 +10,14 @@ from pathlib import Path
 import numpy as np
 
 from continuum_bench.envs.tasks import TASK_NAMES, TaskConfig, build_tasks
+from continuum_bench.envs.witness import WITNESS_BARS
 from continuum_bench.harness.cache import ensure_selfmodels
 from continuum_bench.harness.contenders import CONTROLLERS, make_controller
 from continuum_bench.harness.metrics import BARS, episode_metrics
 from continuum_bench.harness.runner import run_episode, unsupported_reason
 from continuum_bench.harness.stats import success_rate
 
-RESULTS_SCHEMA_VERSION = 1
+RESULTS_SCHEMA_VERSION = 2  # 2: per-episode "witness" and "instance", per-task "witness"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -58,6 +59,32 @@ class EvalConfig:
             raise ValueError(f"episodes must map task names to counts >= 0, got {bad}")
 
 
+def instance_metrics(inst, task_config: TaskConfig) -> dict:
+    """What the instance itself records: its witness's metrics and bars, and how many draws it took."""
+    w = inst.witness
+    out: dict = {"instance": dict(inst.info), "witness": None}
+    if w is not None:
+        out["witness"] = {**w.metrics.as_dict(), "within_bars": WITNESS_BARS[inst.task](w.metrics, task_config.witness)}
+    return out
+
+
+def summarize_witnesses(episodes: list[dict]) -> dict | None:
+    """The witnesses' numbers over a task's episodes (None: the task has no witnesses)."""
+    ws = [e["witness"] for e in episodes if e.get("witness")]
+    if not ws:
+        return None
+    return {
+        "instances": len(ws),
+        "within_bars": sum(bool(w["within_bars"]) for w in ws),
+        "contacts": sum(bool(w["contact"]) for w in ws),
+        "min_clearance_mm": 1e3 * min(w["min_clearance_m"] for w in ws),
+        "worst_final_shape_px": max(max(w["final_shape_err_px"]) for w in ws),
+        "worst_final_tip_mm": 1e3 * max(w["final_tip_err_m"] for w in ws),
+        "worst_tip_drift_mm": 1e3 * max(w["tip_drift_max_m"] for w in ws),
+        "draws_without_witness": sum(int((e.get("instance") or {}).get("no_witness", 0)) for e in episodes),
+    }
+
+
 def summarize(episodes: list[dict]) -> dict:
     out = {}
     for task in TASK_NAMES:
@@ -79,6 +106,7 @@ def summarize(episodes: list[dict]) -> dict:
             "worst_mean_tip_mm": 1e3 * max(e["tip_err_m"]["mean"] for e in eps),
             "worst_max_tip_mm": 1e3 * max(e["tip_err_m"]["max"] for e in eps),
             "any_contact": any(e["contact"] for e in eps),
+            "witness": summarize_witnesses(eps),
         }
     return out
 
@@ -110,6 +138,7 @@ def run_eval(cfg: EvalConfig, log=print) -> dict:
             )
             rec.save(out / "episodes" / f"{inst.name}.npz")
             m = episode_metrics(rec)
+            m.update(instance_metrics(inst, cfg.task_config))
             records.append(rec)
             metrics.append(m)
             log(

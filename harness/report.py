@@ -181,6 +181,23 @@ def _summary_table(episodes: list[dict]) -> list[str]:
             _num(m.get("wall_s"), 2),
         ]
         lines.append("| " + " | ".join(_cell(c) for c in row) + " |")
+        w = m.get("witness")
+        if w:
+            wrow = [
+                DASH,
+                f"{m.get('name', DASH)} (witness)",
+                _pair(w, "final_shape_err_px") if m.get("task") == "obstacle" else DASH,
+                DASH,
+                f"{_num(w.get('final_tip_err_m'), 2, 1e3)} / – / –" if m.get("task") == "obstacle" else DASH,
+                DASH,
+                "yes" if w.get("contact") else "no",
+                _num(w.get("min_clearance_m"), 2, 1e3),
+                _num(w.get("tip_drift_max_m"), 2, 1e3) if m.get("task") == "self_motion" else DASH,
+                "✓" if w.get("within_bars") else "✗",
+                DASH,
+                DASH,
+            ]
+            lines.append("| " + " | ".join(_cell(c) for c in wrow) + " |")
     return lines
 
 
@@ -199,6 +216,18 @@ def _bars_section(episodes: list[dict]) -> list[str]:
         else:
             status = "no episodes"
         lines.append(f"- **{task}**: {bar_s}{extra}: {status}")
+        ws = [m["witness"] for m in eps if m.get("witness")]
+        if ws:
+            ok = sum(bool(w.get("within_bars")) for w in ws)
+            rejected = sum(int((m.get("instance") or {}).get("no_witness", 0)) for m in eps)
+            clear = min(w["min_clearance_m"] for w in ws)
+            drift = max(w["tip_drift_max_m"] for w in ws)
+            lines.append(
+                f"  - witnesses (the simulator's own plan, the upper bound): {ok} / {len(ws)} within their bars, "
+                f"{sum(bool(w.get('contact')) for w in ws)} with contact, smallest clearance {1e3 * clear:.1f} mm"
+                + (f", worst tip drift {1e3 * drift:.2f} mm" if task == "self_motion" else "")
+                + f"; {rejected} draws rejected for want of a witness"
+            )
         for m in eps:
             failed = [k for k, ok in (m.get("bars") or {}).items() if not ok]
             if failed:
@@ -260,7 +289,10 @@ def _markdown(
     lines.append("")
     lines.append(
         "Shape errors are the largest control-point distance per view; tip errors use the "
-        "tracker's tip; ✓/✗ is the episode against the bars below; – means not applicable."
+        "tracker's tip; ✓/✗ is the episode against the bars below; – means not applicable. A "
+        "(witness) row is the instance's certificate replayed on the simulator (projected, true "
+        "physics; errors against the settled reference pose) with ✓/✗ against the witness bars "
+        "(envs/witness.py)."
     )
     lines.append("")
     lines += _bars_section(episodes)

@@ -96,14 +96,9 @@ def run_episode(
     controller_name: str = "",
     video_path: Path | None = None,
     progress: bool = True,
-    settle_steps: int = 40,
 ) -> EpisodeRecord:
-    """Reset the env for the task, run the closed loop for inst.n_steps, return the record."""
-    options: dict = {}
-    if inst.initial_u is not None:
-        options.update(initial_u=inst.initial_u, settle_steps=settle_steps)
-    if inst.obstacle_path_m is not None:
-        options["obstacle_m"] = inst.obstacle_path_m[0]
+    """Reset the env for the task (`inst.reset_options()`), run the closed loop for inst.n_steps, return the record."""
+    options = inst.reset_options()
     if not isinstance(controller, Controller):
         raise TypeError(
             f"{type(controller).__name__} is not a Controller: it needs name, needs_images, needs_shape_reference, "

@@ -9,6 +9,23 @@ import continuum_bench  # noqa: E402,F401  (registers env ids)
 
 
 @pytest.fixture(scope="session")
+def tiny_tasks():
+    """A TaskConfig with every task a few periods long (smoke runs); obstacle episodes fit a 5-period-leg witness."""
+    from continuum_bench.envs.tasks import TaskConfig
+    from continuum_bench.envs.witness import WitnessConfig
+
+    return TaskConfig(
+        regulation_duration_s=0.6,
+        tracking_duration_s=1.0,
+        obstacle_duration_s=1.0,
+        self_motion_duration_s=0.6,
+        settle_steps=4,
+        average_frames=2,
+        witness=WitnessConfig(leg_periods=5),
+    )
+
+
+@pytest.fixture(scope="session")
 def sim_backend():
     from continuum_bench.envs.mujoco_backend import MujocoBackend, SimConfig
 

@@ -9,17 +9,8 @@ from continuum_bench.baselines.reference import BroydenConfig, BroydenController
 from continuum_bench.contracts import BaseController
 from continuum_bench.envs.env import TendonRobotEnv
 from continuum_bench.envs.oracle import SimulatorJacobian
-from continuum_bench.envs.tasks import TaskConfig
 from continuum_bench.harness.compare import CompareConfig, markdown, paper_claims, run_compare
-
-TINY = TaskConfig(
-    regulation_duration_s=0.6,
-    tracking_duration_s=1.0,
-    obstacle_duration_s=0.6,
-    self_motion_duration_s=0.6,
-    settle_steps=4,
-    average_frames=2,
-)
+from continuum_bench.harness.stats import success_rate
 
 
 @pytest.fixture(scope="module")
@@ -69,15 +60,16 @@ def test_broyden_probes_each_input_then_updates():
     assert np.all(np.abs(a) <= 1.0)
 
 
-def test_compare_smoke_and_claims(tmp_path):
+def test_compare_smoke_and_claims(tmp_path, tiny_tasks):
     cfg = CompareConfig(
         controllers=("oracle", "broyden"),
         n_references=2,
         n_obstacle=1,
+        n_self_motion=1,
         include_tasks=True,
         out_dir=str(tmp_path / "cmp"),
         cache_dir=str(tmp_path / "cache"),
-        task_config=TINY,
+        task_config=tiny_tasks,
     )
     res = run_compare(cfg, log=lambda *_: None)
     out = tmp_path / "cmp"
@@ -97,12 +89,15 @@ def test_compare_smoke_and_claims(tmp_path):
 
 
 def test_paper_claims_follow_the_numbers():
-    def s(v1, v2, contact):
-        return {"median_final_shape_px": [v1, v2], "obstacle": [{"contact": contact}]}
+    def s(v1, v2, contact_free, n=10):
+        rate = success_rate(contact_free, n).as_dict()
+        rates = {"episodes": n, "contact_free": contact_free, "contact_free_rate": rate}
+        return {"median_final_shape_px": [v1, v2], "obstacle_rates": rates}
 
-    claims = {c["id"]: c["reproduced"] for c in paper_claims({"node": s(1.0, 1.2, False), "dvik": s(3.0, 9.0, True)})}
-    assert claims == {"a": True, "b": True, "c": True, "d": True}
-    claims = {c["id"]: c["reproduced"] for c in paper_claims({"node": s(1.0, 5.0, True), "dvik": s(0.5, 0.6, False)})}
+    out = paper_claims({"node": s(1.0, 1.2, 10), "dvik": s(3.0, 9.0, 6)})
+    assert {c["id"]: c["reproduced"] for c in out} == {"a": True, "b": True, "c": True, "d": True}
+    assert out[3]["numbers"] == {"node": "10/10 contact-free (72-100 %)", "dvik": "6/10 contact-free (31-83 %)"}
+    claims = {c["id"]: c["reproduced"] for c in paper_claims({"node": s(1.0, 5.0, 9), "dvik": s(0.5, 0.6, 10)})}
     assert claims == {"a": False, "b": False, "c": False, "d": False}
     assert "not tested" in markdown(
         {

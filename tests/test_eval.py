@@ -4,32 +4,23 @@ import json
 
 import numpy as np
 
-from continuum_bench.envs.tasks import TASKS, TaskConfig
+from continuum_bench.envs.tasks import TASKS
 from continuum_bench.harness.evaluate import EvalConfig, run_eval
 
-TINY = TaskConfig(
-    regulation_duration_s=0.6,
-    tracking_duration_s=1.0,
-    obstacle_duration_s=0.6,
-    self_motion_duration_s=0.6,
-    settle_steps=4,
-    average_frames=2,
-)
 
-
-def test_eval_smoke_all_tasks(tmp_path):
+def test_eval_smoke_all_tasks(tmp_path, tiny_tasks):
     cfg = EvalConfig(
         out_dir=str(tmp_path / "out"),
         cache_dir=str(tmp_path / "cache"),
         n_samples=60,
         node_epochs=20,
         episodes={"regulation": 1, "obstacle": 1, "self_motion": 1},
-        task_config=TINY,
+        task_config=tiny_tasks,
     )
     res = run_eval(cfg, log=lambda *_: None)
     out = tmp_path / "out"
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["schema_version"] == 1 and metrics["controller"] == "node" and metrics["seed"] == 0
+    assert metrics["schema_version"] == 2 and metrics["controller"] == "node" and metrics["seed"] == 0
     tasks = [e["task"] for e in metrics["episodes"]]
     assert sorted(set(tasks)) == sorted(TASKS) and tasks.count("tracking") == 2
     for e in metrics["episodes"]:
@@ -57,7 +48,7 @@ def test_eval_smoke_all_tasks(tmp_path):
     assert res["summary"]["regulation"]["episodes"] == 1
 
 
-def test_eval_smoke_node_mpc_reports_rates(tmp_path):
+def test_eval_smoke_node_mpc_reports_rates(tmp_path, tiny_tasks):
     cfg = EvalConfig(
         controller="node_mpc",
         out_dir=str(tmp_path / "out"),
@@ -66,7 +57,7 @@ def test_eval_smoke_node_mpc_reports_rates(tmp_path):
         node_epochs=20,
         tasks=("obstacle", "self_motion"),
         episodes={"obstacle": 1, "self_motion": 1},
-        task_config=TINY,
+        task_config=tiny_tasks,
         video=False,
     )
     res = run_eval(cfg, log=lambda *_: None)
@@ -85,7 +76,7 @@ def test_eval_smoke_node_mpc_reports_rates(tmp_path):
     assert any(abs(s.t_s - t_closest) < 1e-9 for s in rec.snapshots)  # the figure shows the closest instant
 
 
-def test_harness_runs_without_ground_truth(tmp_path):
+def test_harness_runs_without_ground_truth(tmp_path, tiny_tasks):
     """A real robot has no simulator truth: the runner scores the sensors and marks 3D/contact unknown."""
     import numpy as np
     import pytest
@@ -103,7 +94,7 @@ def test_harness_runs_without_ground_truth(tmp_path):
 
     env = TendonRobotEnv(backend=Blind(), obs_mode="image")
     try:
-        inst = regulation_tasks(env, np.random.default_rng(0), 1, TINY)[0]
+        inst = regulation_tasks(env, np.random.default_rng(0), 1, tiny_tasks)[0]
 
         class Hold(BaseController):
             def predict(self, obs, state=None, episode_start=None, deterministic=True):
@@ -114,6 +105,6 @@ def test_harness_runs_without_ground_truth(tmp_path):
         assert not rec.has_ground_truth and m["contact"] is None
         assert m["shape_err_px"]["final_max"][0] > 0 and np.isfinite(m["tip_err_m"]["final"])
         with pytest.raises(ValueError, match="simulated 3D backbone"):
-            self_motion_tasks(env, np.random.default_rng(0), 1, TINY)
+            self_motion_tasks(env, env, np.random.default_rng(0), 1, tiny_tasks)
     finally:
         env.close()

@@ -74,13 +74,14 @@ def test_harness_episode_matches_mujoco():
         tip_ref_rate=z3,
         backbone_ref=np.zeros((31, 3)),
         initial_u=np.array([0.2, 0.0, -0.2, 0.1, 0.0, 0.0]),
+        settle_steps=10,
     )
     sim_env = TendonRobotEnv(backend="mujoco", sim_config=SimConfig(**NOISE_FREE))
-    rec_sim = run_episode(sim_env, Scripted(acts), inst, seed=9, progress=False, settle_steps=10)
+    rec_sim = run_episode(sim_env, Scripted(acts), inst, seed=9, progress=False)
     sim_env.close()
     with SimRig() as rig:
         env = TendonRobotEnv(backend="hardware", rig=rig)
-        rec_hw = run_episode(env, Scripted(acts), inst, seed=9, progress=False, settle_steps=10)
+        rec_hw = run_episode(env, Scripted(acts), inst, seed=9, progress=False)
         assert env.backend.ground_truth()["source"] == "simulation-in-the-loop"
         env.close()
     d_px = float(np.abs(rec_sim.shape - rec_hw.shape).max())

@@ -1,6 +1,7 @@
 """Task instances hand the controller the reference at the current time; self-motion has no shape goal."""
 
 import numpy as np
+import pytest
 
 from continuum_bench.envs.tasks import TaskInstance
 
@@ -35,3 +36,65 @@ def test_without_a_shape_objective_only_the_tip_reference_is_given():
     obs = _instance(shape_objective=False).observation_at(2)
     assert "shape_ref" not in obs and "shape_ref_rate" not in obs
     assert obs["tip_ref"][0] == 1.0
+
+
+def test_certified_instances_replay_their_witness_without_contact(tiny_tasks):
+    """The witness stored with an instance, played through the harness in image mode, solves it."""
+    from continuum_bench.contracts import BaseController
+    from continuum_bench.envs.env import TendonRobotEnv
+    from continuum_bench.envs.tasks import build_tasks
+    from continuum_bench.envs.witness import WITNESS_BARS, reference_pose
+    from continuum_bench.harness.runner import run_episode
+
+    class Replay(BaseController):
+        def __init__(self, u_seq):
+            super().__init__()
+            self.u_seq, self.k = u_seq, 0
+
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            self.k += 1
+            return self.u_seq[self.k - 1].astype(np.float32), state
+
+    env, planner = TendonRobotEnv(obs_mode="image"), TendonRobotEnv(obs_mode="projected")
+    try:
+        episodes = {"obstacle": 1, "self_motion": 1}
+        insts = build_tasks(env, planner, tuple(episodes), np.random.default_rng(4), episodes, tiny_tasks)
+        assert [i.task for i in insts] == ["obstacle", "self_motion"]
+        for inst in insts:
+            w = inst.witness
+            assert w is not None and w.u.shape == (inst.n_steps, 6)
+            assert WITNESS_BARS[inst.task](w.metrics, tiny_tasks.witness)
+            assert inst.info["draws"] >= 1 + inst.info["no_witness"]
+            rec = run_episode(env, Replay(w.u), inst, seed=0, progress=False)
+            assert not rec.contact.any()
+            # the physics is deterministic: the image-mode episode is the witness's own replay (to the
+            # float32 rounding of the actions)
+            assert np.nanmin(rec.min_clearance_m) == pytest.approx(w.metrics.min_clearance_m, abs=1e-6)
+            if inst.task == "obstacle":
+                assert w.metrics.min_clearance_m >= tiny_tasks.witness.min_clearance_m
+                _, tip_ref = reference_pose(planner, inst.reference_u, inst.settle_steps)
+                assert np.linalg.norm(rec.tip_true[-1] - tip_ref) <= tiny_tasks.witness.tip_tol_m
+            else:
+                drift = np.linalg.norm(rec.tip_true - rec.tip_true[0], axis=1).max()
+                assert drift <= tiny_tasks.witness.drift_tol_m
+    finally:
+        env.close()
+        planner.close()
+
+
+def test_draws_without_a_witness_are_rejected_and_counted(tiny_tasks):
+    from dataclasses import replace
+
+    from continuum_bench.envs.env import TendonRobotEnv
+    from continuum_bench.envs.tasks import obstacle_tasks
+
+    impossible = replace(tiny_tasks, max_draws=40, witness=replace(tiny_tasks.witness, min_clearance_m=1.0))
+    env = TendonRobotEnv(obs_mode="projected")
+    try:
+        with pytest.raises(RuntimeError, match=r"had no witness") as err:
+            obstacle_tasks(env, env, np.random.default_rng(0), 1, impossible)
+        assert "(0 had no witness)" not in str(err.value)  # placements were found, none certified
+        with pytest.raises(ValueError, match="too short"):
+            obstacle_tasks(env, env, np.random.default_rng(0), 1, replace(tiny_tasks, obstacle_duration_s=0.3))
+    finally:
+        env.close()
