@@ -29,7 +29,9 @@ the hybrid law also respects, and u ∈ [−1, 1]):
 - fixed: the hybrid law's command continued at the same rate (HYBRID), the current command held
   (HOLD), the best plan of the last period shifted by one period (WARM, the warm start), and 2m
   two-phase detours (one input ramped up or down at the rate limit for a third of the horizon, then
-  the hybrid law's motion), the sideways moves around an obstacle that random samples rarely find;
+  the hybrid law's motion), the sideways moves around an obstacle that random samples rarely find,
+  and 6 staged plans (the hybrid law solved with the inputs of one or two segments only, as the
+  obstacle witnesses move one segment at a time);
 - random: MPPI-style perturbations (random walks of the command change, `noise_std`) around the
   previous period's weighted mean plan, of which `null_space_fraction` are projected onto the null
   space of the tip Jacobian and centred on the position controller's own command (body motions
@@ -89,6 +91,7 @@ class MpcConfig:
     max_du_per_step: float = 0.15  # servo rate limit per period (as HybridConfig.max_du_per_step)
     hybrid_when_clear: bool = True
     detour_candidates: bool = True  # 2m ramp candidates besides the random samples (`_detours`)
+    staged_candidates: bool = True  # the hybrid law on one or two segments only (`_staged`)
     null_space_fraction: float = 0.9  # perturbations that move the body but not (to first order) the tip
     prediction: str = "delta"  # "delta": measured state + the plan's predicted change against holding u
     seed: int = 0
@@ -99,8 +102,12 @@ class MpcConfig:
             raise ValueError(f"horizon, samples, iterations and curve_points must be integers >= 1, got {ints}")
         if self.prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
-        if self.samples < 4 + (2 * N_INPUTS if self.detour_candidates else 0):
-            raise ValueError("samples must exceed the fixed candidates (3, plus 12 detours) by at least one")
+        fixed = 3 + (2 * N_INPUTS if self.detour_candidates else 0)
+        fixed += len(SEGMENT_SUBSETS) if self.staged_candidates else 0
+        if self.samples <= fixed:
+            raise ValueError(
+                f"samples must exceed the fixed candidates (3, 12 detours, 6 staged: {fixed} here) by at least one"
+            )
         positive = ("shape_scale_px", "tip_scale_m", "clearance_margin_px", "max_du_per_step", "temperature")
         for name in positive:
             if not getattr(self, name) > 0:
@@ -121,6 +128,8 @@ class MpcConfig:
 
 
 HYBRID, HOLD, WARM = 0, 1, 2  # rows of the fixed candidates in every batch of plans
+# The staged candidates move these segments only (0 = base segment): every non-empty proper subset.
+SEGMENT_SUBSETS = ((0,), (1,), (2,), (0, 1), (1, 2), (0, 2))
 CONTACT_COST = 1e6  # per period of predicted contact (plus 1e6 per px of overlap): a constraint, not a trade
 
 
@@ -233,6 +242,22 @@ class PredictiveController(HybridController):
                 out.append(plan)
         return out
 
+    def _staged(self, obs: ControllerInput, u: np.ndarray, js: np.ndarray, jp: np.ndarray) -> list[np.ndarray]:
+        """The hybrid law solved with one or two segments' inputs only (`SEGMENT_SUBSETS`), each
+        continued over the horizon: the segment-by-segment paths around an obstacle that the
+        full law's straight way to the reference blocks."""
+        if not self.mpc.staged_candidates:
+            return []
+        steps = np.arange(1, self.mpc.horizon + 1)[:, None]
+        out = []
+        for segments in SEGMENT_SUBSETS:
+            mask = np.zeros(N_INPUTS)
+            for seg in segments:
+                mask[2 * seg : 2 * seg + 2] = 1.0
+            du, _ = self.hybrid_rate(obs, js * mask, jp * mask)
+            out.append(u + steps * (self.integrate(u, du * mask) - u))
+        return out
+
     # -- cost --------------------------------------------------------------------------------
     def _clearance(
         self, shapes: np.ndarray, centre: np.ndarray, velocity: np.ndarray, radius: np.ndarray
@@ -247,9 +272,9 @@ class PredictiveController(HybridController):
             if not np.isfinite(centre[v]).all():
                 continue
             full = np.concatenate([np.broadcast_to(self.base_px[v], (e, k, h, 1, 2)), cps[..., v, :, :]], axis=-2)
-            pts = np.einsum("pc,ekhcd->ekhpd", self._weights, full)  # (E, K, H, P, 2)
             obstacle = centre[v] + steps * velocity[v]  # (H, 2)
-            dist = np.linalg.norm(pts - obstacle[None, None, :, None, :], axis=-1).min(-1)  # (E, K, H)
+            rel = np.matmul(self._weights, full - obstacle[None, None, :, None, :])  # (E, K, H, P, 2); Σ weights = 1
+            dist = np.sqrt(np.einsum("ekhpd,ekhpd->ekhp", rel, rel).min(-1))  # (E, K, H)
             r = radius[v] if np.isfinite(radius[v]) else 0.0
             d = dist - r - c.robot_half_width_px
             per_view[..., v] = d.mean(0) - c.risk_std * (d.std(0) if e > 1 else 0.0)
@@ -352,9 +377,10 @@ class PredictiveController(HybridController):
                     "clearance_px": float(s[HYBRID].min()),
                 }
                 return u_hybrid
+        staged = self._staged(obs, u, js, jp)
         best_cost, best_plan, best_pred, s_best = np.inf, None, None, None
         for it in range(c.iterations):
-            fixed = [hybrid_plan, hold, warm, *self._detours(u, u_hybrid)]
+            fixed = [hybrid_plan, hold, warm, *self._detours(u, u_hybrid), *staged]
             plans = self._samples(u, mean, fixed, c.samples - len(fixed), c.noise_std / (1 + it), tip_null, tip_plan)
             ys, yp = self._rollout(obs, plans)
             s = self._clearance(ys, *obstacle)

@@ -14,13 +14,22 @@ shape is reachable and is what the encoder reports for that pose). Durations and
    hit a static obstacle: the obstacle is placed on the body of that naive path half-way, and the
    draw is kept only if the obstacle centre is at least `obstacle_clear_m` plus its radius from the
    start and reference backbones and, in at least one view, more than `warning_distance_px` + 2 px
-   from each of them, so the reference is reached only by passing it. Simulation only. 15 s.
+   from each of them, so the reference is reached only by passing it, and only if a witness is
+   found (below). Simulation only. 15 s.
 4. self_motion: the robot starts on a reference pose, holds its tip, and the obstacle moves toward
    the middle of its body (a random horizontal heading made perpendicular to the body's local
    tangent) at `self_motion_speed_m_s`, from
    `self_motion_approach_m` away to where the body was. The controller also gets the start shape as
    its shape reference (`TaskInstance.shape_objective=True`): the paper's overall controller, whose
-   shape term is on whenever one view is clear of the obstacle. Simulation only. 10 s.
+   shape term is on whenever one view is clear of the obstacle. A draw is kept only if a witness
+   is found (below). Simulation only. 10 s.
+Certified instances: every obstacle and self-motion instance carries a `Witness`
+(envs/witness.py), a command sequence found on the simulator in the projected `planner_env` that
+solves it (obstacle: no contact, 3D clearance ≥ 5 mm, ends within the regulation bars;
+self-motion: no contact, tip within 3 mm of its start), with its own replayed metrics: the proof
+the instance is solvable and the upper bound for every controller. Draws without one are rejected
+and counted (`TaskInstance.info["no_witness"]`). A witness replays exactly through the harness
+(`TaskInstance.reset_options()` is the episode's start; the physics is deterministic).
 References carry `*_ref[k]`, the value expected at the end of control period k, and rates by
 central differences. The controller is given the reference of the current time,
 `TaskInstance.observation_at(k)` = `*_ref[k − 1]`. Readings and measurements: docs/decisions.md
@@ -34,6 +43,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
+from tqdm import tqdm
 
 from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM
 from continuum_bench.envs.backend import is_sim_backend
@@ -263,7 +273,7 @@ def obstacle_tasks(
     r_obs = env.backend.obstacle_radius_m
     margin = cfg.warning_distance_px + 2.0
     out = []
-    for i in range(n):
+    for i in tqdm(range(n), desc="certifying obstacle instances", unit="instance", leave=False):
         no_witness = 0
         for draw in range(cfg.max_draws):  # noqa: B007  (the count is recorded below)
             u = rng.uniform(-cfg.reference_u_max, cfg.reference_u_max, N_INPUTS)
@@ -335,7 +345,7 @@ def self_motion_tasks(
     n_steps = int(round(cfg.self_motion_duration_s / dt))
     body_radius_m = planner_env.backend.robot.disk_radius_m
     out = []
-    for i in range(n):
+    for i in tqdm(range(n), desc="certifying self-motion instances", unit="instance", leave=False):
         for draw in range(cfg.max_draws):  # noqa: B007  (the count is recorded below)
             u = rng.uniform(-0.6 * cfg.reference_u_max, 0.6 * cfg.reference_u_max, N_INPUTS)
             ref = _static_reference(env, u, int(rng.integers(2**31 - 1)), cfg)

@@ -265,7 +265,7 @@ def self_motion_witness(
     motion = obstacle_path_m[-1] - obstacle_path_m[0]
     motion = motion / max(float(np.linalg.norm(motion)), 1e-12)
     u = np.asarray(initial_u, dtype=np.float64).copy()
-    seq = []
+    seq, tip_first = [], None
 
     def response(bk) -> np.ndarray:
         return np.concatenate([bk.true_tip_m(), bk.backbone_m().reshape(-1)])
@@ -298,6 +298,10 @@ def self_motion_witness(
             u = np.clip(u + du, -1.0, 1.0)
         seq.append(u.copy())
         b.apply(u)
+        tip = b.true_tip_m()
+        tip_first = tip if tip_first is None else tip_first
+        if np.linalg.norm(tip - tip_first) > cfg.drift_tol_m:
+            return None  # the walk lost the tip (the drift is measured from the first period): no witness
     u_seq = np.asarray(seq)
     m = replay(env, u_seq, initial_u, obstacle_path_m, None, settle_steps)
     return Witness(u=u_seq, metrics=m) if self_motion_ok(m, cfg) else None

@@ -69,20 +69,24 @@ def instance_metrics(inst, task_config: TaskConfig) -> dict:
 
 
 def summarize_witnesses(episodes: list[dict]) -> dict | None:
-    """The witnesses' numbers over a task's episodes (None: the task has no witnesses)."""
+    """The witnesses' numbers over one task's episodes (None: no witnesses); the bars' quantities of that task."""
     ws = [e["witness"] for e in episodes if e.get("witness")]
     if not ws:
         return None
-    return {
+    out = {
         "instances": len(ws),
         "within_bars": sum(bool(w["within_bars"]) for w in ws),
         "contacts": sum(bool(w["contact"]) for w in ws),
         "min_clearance_mm": 1e3 * min(w["min_clearance_m"] for w in ws),
-        "worst_final_shape_px": max(max(w["final_shape_err_px"]) for w in ws),
-        "worst_final_tip_mm": 1e3 * max(w["final_tip_err_m"] for w in ws),
-        "worst_tip_drift_mm": 1e3 * max(w["tip_drift_max_m"] for w in ws),
+        "draws": sum(int((e.get("instance") or {}).get("draws", 0)) for e in episodes),
         "draws_without_witness": sum(int((e.get("instance") or {}).get("no_witness", 0)) for e in episodes),
     }
+    if episodes[0]["task"] == "self_motion":
+        out["worst_tip_drift_mm"] = 1e3 * max(w["tip_drift_max_m"] for w in ws)
+    else:
+        out["worst_final_shape_px"] = max(max(w["final_shape_err_px"]) for w in ws)
+        out["worst_final_tip_mm"] = 1e3 * max(w["final_tip_err_m"] for w in ws)
+    return out
 
 
 def summarize(episodes: list[dict]) -> dict:

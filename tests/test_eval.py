@@ -68,7 +68,15 @@ def test_eval_smoke_node_mpc_reports_rates(tmp_path, tiny_tasks):
         assert rate["trials"] == 1 and 0.0 <= rate["ci95_low"] <= rate["ci95_high"] <= 1.0
         assert res["summary"][task]["contacts"] in (0, 1)
     assert all(isinstance(e["chatter_periods"], int) for e in metrics["episodes"])
-    assert "Wilson interval" in (tmp_path / "out" / "report.md").read_text()
+    report = (tmp_path / "out" / "report.md").read_text()
+    assert "Wilson interval" in report
+    # every certified instance's witness is reported beside the controller's numbers
+    for e in metrics["episodes"]:
+        assert e["witness"]["within_bars"] is True and e["instance"]["draws"] >= 1
+        assert f"{e['name']} (witness)" in report
+    for task in ("obstacle", "self_motion"):
+        assert res["summary"][task]["witness"]["within_bars"] == 1
+    assert "draws rejected for want of a witness" in report
     from continuum_bench.harness.records import EpisodeRecord
 
     rec = EpisodeRecord.load(tmp_path / "out" / "episodes" / "obstacle_00.npz")
