@@ -52,11 +52,12 @@ docs/decisions.md.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import combinations
 
 import numpy as np
 import torch
 
-from continuum_bench.contracts import N_INPUTS, N_VIEWS, SHAPE_DIM, TIP_DIM, ControllerInput, input_array
+from continuum_bench.contracts import N_INPUTS, N_SEGMENTS, N_VIEWS, SHAPE_DIM, TIP_DIM, ControllerInput, input_array
 from continuum_bench.control.hybrid import HybridConfig, HybridController
 from continuum_bench.control.jacobians import damped_pinv
 from continuum_bench.control.obstacle import curve_weights
@@ -129,7 +130,7 @@ class MpcConfig:
 
 HYBRID, HOLD, WARM = 0, 1, 2  # rows of the fixed candidates in every batch of plans
 # The staged candidates move these segments only (0 = base segment): every non-empty proper subset.
-SEGMENT_SUBSETS = ((0,), (1,), (2,), (0, 1), (1, 2), (0, 2))
+SEGMENT_SUBSETS = tuple(c for n in range(1, N_SEGMENTS) for c in combinations(range(N_SEGMENTS), n))
 CONTACT_COST = 1e6  # per period of predicted contact (plus 1e6 per px of overlap): a constraint, not a trade
 
 

@@ -13,8 +13,9 @@ exactly, in any observation mode):
 - obstacle (`obstacle_witness`): detours in command space. A candidate is a piecewise-linear
   command path from the start through one or two waypoints to the reference command, each leg
   `leg_periods` long, then held. Waypoints, tried in order: the segment-staged paths (the three
-  segments' reference commands applied one segment at a time, in all 6 orders), the paths that
-  first bend away from the obstacle, then `n_random_waypoints` random waypoints from the passed
+  segments' reference commands applied one segment at a time, in all 6 orders), 6 waypoints half
+  way to the reference with one segment bent `detour_u` against or beyond its reference direction,
+  then `n_random_waypoints` random waypoints around the half-way command from the passed
   generator. A candidate is abandoned at its first period under the clearance bar; the first one
   whose whole episode replays within the bars is the witness.
 - self-motion (`self_motion_witness`): a closed-loop null-space walk on the simulator, recorded.
@@ -38,7 +39,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from continuum_bench.contracts import N_INPUTS
+from continuum_bench.contracts import N_INPUTS, N_SEGMENTS
 from continuum_bench.envs.oracle import measure
 
 if TYPE_CHECKING:
@@ -181,14 +182,14 @@ def _legs(points: list[np.ndarray], leg_periods: int, n_steps: int) -> np.ndarra
 def detour_waypoints(u_ref: np.ndarray, rng: np.random.Generator, cfg: WitnessConfig) -> list[list[np.ndarray]]:
     """Candidate waypoint lists (without start and end), structured ones first."""
     out: list[list[np.ndarray]] = []
-    for order in permutations(range(3)):  # one segment at a time
+    for order in permutations(range(N_SEGMENTS)):  # one segment at a time
         u, pts = np.zeros(N_INPUTS), []
         for s in order[:-1]:
             u = u.copy()
             u[2 * s : 2 * s + 2] = u_ref[2 * s : 2 * s + 2]
             pts.append(u)
         out.append(pts)
-    for s in range(3):  # bend one segment the other way first
+    for s in range(N_SEGMENTS):  # one segment against, or beyond, its reference direction
         for sign in (1.0, -1.0):
             w = 0.5 * u_ref.copy()
             w[2 * s : 2 * s + 2] = -sign * cfg.detour_u * np.sign(u_ref[2 * s : 2 * s + 2] + 1e-9)

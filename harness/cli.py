@@ -184,11 +184,11 @@ def _add_eval(sub) -> None:
 def _add_compare(sub) -> None:
     p = sub.add_parser(
         "compare",
-        help="run every contender on the same references and obstacle case; write the comparison",
+        help="run every contender on the same references and obstacle instances; write the comparison",
         description="The paper's comparison: N random reachable reference shapes (final shape error "
-        "per view) and the obstacle case (contact, minimum clearance), plus tracking and self-motion "
-        "for the contenders that can do them; the same references, seeds and time budget for every "
-        "controller, image observations. Trains missing baselines into the cache with their default "
+        "per view) and certified obstacle instances (contact-free rate with its 95 % Wilson interval, "
+        "minimum clearance), plus tracking and self-motion for the contenders that can do them; the "
+        "same references, instances, seeds and time budget for every controller, image observations. Trains missing baselines into the cache with their default "
         "budgets first (README.md gives the training times). Writes "
         "OUT/comparison.json, OUT/comparison.md (table and the paper's claims, reproduced or not) and "
         "OUT/boxplot_view1.png, OUT/boxplot_view2.png.",
