@@ -188,8 +188,9 @@ def _add_compare(sub) -> None:
         description="The paper's comparison: N random reachable reference shapes (final shape error "
         "per view) and certified obstacle instances (contact-free rate with its 95 % Wilson interval, "
         "minimum clearance), plus tracking and self-motion for the contenders that can do them; the "
-        "same references, instances, seeds and time budget for every controller, image observations. Trains missing baselines into the cache with their default "
-        "budgets first (README.md gives the training times). Writes "
+        "same references, instances, seeds and time budget for every controller, image observations. "
+        "Trains missing baselines into the cache with their default budgets first (README.md gives "
+        "the training times). Writes "
         "OUT/comparison.json, OUT/comparison.md (table and the paper's claims, reproduced or not) and "
         "OUT/boxplot_view1.png, OUT/boxplot_view2.png.",
     )
