@@ -145,15 +145,18 @@ def _add_eval(sub) -> None:
         help="run the paper's four tasks with a controller; write metrics, report, figures, videos",
         description="Evaluate a controller on the four tasks of the paper (regulation, tracking, "
         "obstacle-aware regulation, self-motion) on the simulated robot in image mode. Collects "
-        "data and trains the self-models first when the cache has none for this seed. Writes "
+        "data and trains the self-models first when the cache has none for this seed. Every "
+        "obstacle and self-motion instance is certified by a witness found on the simulator "
+        "(reported beside the controller's numbers); draws without one are rejected. Writes "
         "OUT/metrics.json, OUT/report.md, OUT/figures/*.png, OUT/videos/*.mp4, OUT/episodes/*.npz.",
     )
     p.add_argument(
         "--controller",
         default="node",
         choices=CONTROLLER_NAMES,
-        help="controller to evaluate (default node: the paper's method; dvik, sac, ppo: baselines, trained "
-        "into the cache when missing; oracle: the simulator's Jacobian; broyden: model-free)",
+        help="controller to evaluate (default node); "
+        + "; ".join(f"{name}: {spec.summary}" for name, spec in CONTROLLERS.items())
+        + " (dvik, sac, ppo are trained into the cache when missing)",
     )
     p.add_argument("--checkpoint", default=None, help="checkpoint for dvik/sac/ppo instead of the cached one")
     p.add_argument("--tasks", default="all", help=f"'all' or a comma list of {','.join(TASK_NAMES)}")
