@@ -5,20 +5,29 @@ controllers (harness/contenders.py CONTROLLERS), tasks (envs/tasks.py TASKS), hy
 (control/hybrid.py LAWS), Jacobian modes (control/jacobians.py JACOBIAN_MODES), RL algorithms
 (baselines/rl ALGOS) and observation modes (envs/env.py OBS_MODES). The handlers are in
 harness/commands.py.
+
+When stderr is not a terminal (a log file, CI), progress bars redraw at most every
+`LOG_PROGRESS_INTERVAL_S` seconds (tqdm's `TQDM_MININTERVAL`, unless already set), so a log holds
+a progress line per half minute instead of one per update.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
-from continuum_bench.baselines.rl.config import ALGOS
-from continuum_bench.control.hybrid import LAWS
-from continuum_bench.control.jacobians import JACOBIAN_MODES
-from continuum_bench.envs.env import OBS_MODES
-from continuum_bench.envs.tasks import TASK_NAMES
-from continuum_bench.harness import commands
-from continuum_bench.harness.contenders import CONTROLLER_NAMES, CONTROLLERS
+LOG_PROGRESS_INTERVAL_S = 30
+if not sys.stderr.isatty():  # before tqdm is imported: it reads its defaults from the environment then
+    os.environ.setdefault("TQDM_MININTERVAL", str(LOG_PROGRESS_INTERVAL_S))
+
+from continuum_bench.baselines.rl.config import ALGOS  # noqa: E402
+from continuum_bench.control.hybrid import LAWS  # noqa: E402
+from continuum_bench.control.jacobians import JACOBIAN_MODES  # noqa: E402
+from continuum_bench.envs.env import OBS_MODES  # noqa: E402
+from continuum_bench.envs.tasks import TASK_NAMES  # noqa: E402
+from continuum_bench.harness import commands  # noqa: E402
+from continuum_bench.harness.contenders import CONTROLLER_NAMES, CONTROLLERS  # noqa: E402
 
 
 def _add_demo(sub) -> None:

@@ -8,9 +8,16 @@ if [ ! -x .venv/bin/python ]; then
   "$PYTHON" -m venv .venv
 fi
 . .venv/bin/activate
-python -m pip install --quiet --upgrade pip
-python -m pip install --quiet "torch==2.13.0"
-python -m pip install --quiet -e ".[dev]"
+# Install once; again only when pyproject.toml (dependencies, entry points) changes. The package is
+# installed editable, so code changes need no reinstall.
+STAMP=".venv/.installed-pyproject.sha256"
+WANT="$(sha256sum pyproject.toml | cut -d' ' -f1)"
+if [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; then
+  python -m pip install --quiet --upgrade pip
+  python -m pip install --quiet "torch==2.13.0"
+  python -m pip install --quiet -e ".[dev]"
+  echo "$WANT" > "$STAMP"
+fi
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 python - <<'PY'
 import os
