@@ -14,6 +14,7 @@ a progress line per half minute instead of one per update.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 
@@ -30,6 +31,39 @@ from continuum_bench.harness import commands  # noqa: E402
 from continuum_bench.harness.contenders import CONTROLLER_NAMES, CONTROLLERS  # noqa: E402
 
 
+def _count(minimum: int):
+    """argparse type: an integer >= minimum (counts, budgets, seeds)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
+def _positive(unit: str):
+    """argparse type: a finite number > 0 (a duration in `unit`)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a number of {unit} > 0, got {text!r}") from None
+        if not math.isfinite(value) or value <= 0:
+            raise argparse.ArgumentTypeError(f"must be a finite number of {unit} > 0, got {text}")
+        return value
+
+    return parse
+
+
+COUNT, NON_NEGATIVE = _count(1), _count(0)  # counts and budgets; seeds and optional counts
+
+
 def _add_demo(sub) -> None:
     p = sub.add_parser(
         "demo",
@@ -39,8 +73,8 @@ def _add_demo(sub) -> None:
         "period and write DEMO/demo.mp4, DEMO/demo.png (three instants) and DEMO/demo.json.",
     )
     p.add_argument("--out", default="results/demo", help="output folder (default: results/demo)")
-    p.add_argument("--duration-s", type=float, default=6.0, help="episode length in seconds (default 6)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the env's noise (default 0)")
+    p.add_argument("--duration-s", type=_positive("seconds"), default=6.0, help="episode length in seconds (default 6)")
+    p.add_argument("--seed", type=NON_NEGATIVE, default=0, help="seed of the env's noise (default 0)")
     p.add_argument("--no-obstacle", action="store_true", help="leave the red obstacle out of the scene")
     p.set_defaults(func=commands.cmd_demo)
 
@@ -53,8 +87,8 @@ def _add_collect(sub) -> None:
         "(command held over each control period) and save samples (x_s(t0), u(t0), x_s(t+)) and "
         "(x_p(t0), u(t0), x_p(t+)) to an .npz with schema version, env config and seed.",
     )
-    p.add_argument("--samples", type=int, default=1000, help="number of samples (default 1000, the paper's)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--samples", type=COUNT, default=1000, help="number of samples (default 1000, the paper's)")
+    p.add_argument("--seed", type=NON_NEGATIVE, default=0)
     p.add_argument(
         "--obs-mode",
         choices=OBS_MODES,
@@ -81,10 +115,10 @@ def _add_train(sub) -> None:
     t.add_argument(
         "--out", default="results/cache/selfmodel.pt", help="checkpoint path (a .json sidecar is written too)"
     )
-    t.add_argument("--epochs", type=int, default=None, help="training iterations (default: NodeConfig's)")
+    t.add_argument("--epochs", type=COUNT, default=None, help="training iterations (default: NodeConfig's)")
     t.add_argument(
         "--ensemble",
-        type=int,
+        type=COUNT,
         default=None,
         help="NODEs per model, averaged (default: NodeConfig's; 1 = the paper's single NODE)",
     )
@@ -94,7 +128,7 @@ def _add_train(sub) -> None:
         help="the paper's f_NN(x, u, t): do not give the nets the "
         "command held over the previous period (docs/decisions.md explains the default)",
     )
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--seed", type=NON_NEGATIVE, default=0)
     t.set_defaults(func=commands.cmd_train_selfmodel)
     t = tsub.add_parser(
         "dvik",
@@ -110,9 +144,11 @@ def _add_train(sub) -> None:
         help="image-mode dataset from `continuum-bench collect` (schema v2, with view-1 frames)",
     )
     t.add_argument("--out", default="results/cache/dvik.pt", help="checkpoint path (a .json sidecar is written too)")
-    t.add_argument("--epochs", type=int, default=None, help="training epochs (default: DvikConfig's)")
-    t.add_argument("--pairs-per-epoch", type=int, default=None, help="training pairs per epoch (default: DvikConfig's)")
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--epochs", type=COUNT, default=None, help="training epochs (default: DvikConfig's)")
+    t.add_argument(
+        "--pairs-per-epoch", type=COUNT, default=None, help="training pairs per epoch (default: DvikConfig's)"
+    )
+    t.add_argument("--seed", type=NON_NEGATIVE, default=0)
     t.set_defaults(func=commands.cmd_train_dvik)
     t = tsub.add_parser(
         "rl",
@@ -126,21 +162,23 @@ def _add_train(sub) -> None:
     t.add_argument("--algo", choices=tuple(ALGOS), default="sac", help="algorithm (default sac)")
     t.add_argument(
         "--timesteps",
-        type=int,
+        type=COUNT,
         default=None,
         help="env steps (default: the documented budget, 25000 for sac, 100000 for ppo)",
     )
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--seed", type=NON_NEGATIVE, default=0)
     t.add_argument("--her", action="store_true", help="SAC with HER (HerReplayBuffer, 'future' relabelling)")
-    t.add_argument("--episode-steps", type=int, default=None, help="control periods per training episode (default 50)")
-    t.add_argument("--eval-episodes", type=int, default=None, help="fixed goals per periodic evaluation (default 8)")
+    t.add_argument(
+        "--episode-steps", type=COUNT, default=None, help="control periods per training episode (default 50)"
+    )
+    t.add_argument("--eval-episodes", type=COUNT, default=None, help="fixed goals per periodic evaluation (default 8)")
     t.add_argument("--out", default=None, help="output folder (default results/rl/ALGO[_her]_seedS)")
     t.add_argument(
         "--tensorboard", default=None, metavar="DIR", help="also write TensorBoard logs to DIR (needs tensorboard)"
     )
     t.add_argument(
         "--max-wall-min",
-        type=float,
+        type=_positive("minutes"),
         default=None,
         help="stop training early after this many minutes (recorded in the sidecar)",
     )
@@ -169,16 +207,18 @@ def _add_eval(sub) -> None:
     )
     p.add_argument("--checkpoint", default=None, help="checkpoint for dvik/sac/ppo instead of the cached one")
     p.add_argument("--tasks", default="all", help=f"'all' or a comma list of {','.join(TASK_NAMES)}")
-    p.add_argument("--seed", type=int, default=0, help="seed of data, training, references and noise (default 0)")
-    p.add_argument("--episodes", type=int, default=4, help="regulation episodes (default 4, the paper's count)")
     p.add_argument(
-        "--obstacle-episodes", type=int, default=10, help="obstacle-aware regulation episodes (default 10: a rate)"
+        "--seed", type=NON_NEGATIVE, default=0, help="seed of data, training, references and noise (default 0)"
     )
-    p.add_argument("--self-motion-episodes", type=int, default=10, help="self-motion episodes (default 10: a rate)")
+    p.add_argument("--episodes", type=COUNT, default=4, help="regulation episodes (default 4, the paper's count)")
     p.add_argument(
-        "--samples", type=int, default=1000, help="exploration samples if no dataset is cached (default 1000)"
+        "--obstacle-episodes", type=COUNT, default=10, help="obstacle-aware regulation episodes (default 10: a rate)"
     )
-    p.add_argument("--epochs", type=int, default=None, help="self-model training iterations if none is cached")
+    p.add_argument("--self-motion-episodes", type=COUNT, default=10, help="self-motion episodes (default 10: a rate)")
+    p.add_argument(
+        "--samples", type=COUNT, default=1000, help="exploration samples if no dataset is cached (default 1000)"
+    )
+    p.add_argument("--epochs", type=COUNT, default=None, help="self-model training iterations if none is cached")
     p.add_argument("--jacobian", choices=JACOBIAN_MODES, default="fd", help="Jacobian of the self-models (default fd)")
     p.add_argument(
         "--law",
@@ -211,11 +251,18 @@ def _add_compare(sub) -> None:
         default=",".join(n for n in CONTROLLER_NAMES if not CONTROLLERS[n].slow),
         help=f"comma list of {','.join(CONTROLLER_NAMES)} (default: all but the slow oracle_mpc)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of references, noise and cached models (default 0)")
-    p.add_argument("--references", type=int, default=12, help="random reference shapes (default 12, the paper's)")
-    p.add_argument("--obstacle-episodes", type=int, default=10, help="obstacle instances (default 10: a rate)")
     p.add_argument(
-        "--self-motion-episodes", type=int, default=10, help="self-motion instances (default 10; none with --no-tasks)"
+        "--seed", type=NON_NEGATIVE, default=0, help="seed of references, noise and cached models (default 0)"
+    )
+    p.add_argument("--references", type=COUNT, default=12, help="random reference shapes (default 12, the paper's)")
+    p.add_argument(
+        "--obstacle-episodes", type=NON_NEGATIVE, default=10, help="obstacle instances (default 10: a rate; 0: none)"
+    )
+    p.add_argument(
+        "--self-motion-episodes",
+        type=NON_NEGATIVE,
+        default=10,
+        help="self-motion instances (default 10; none with --no-tasks)",
     )
     p.add_argument("--no-tasks", action="store_true", help="skip the tracking and self-motion tasks")
     p.add_argument(
@@ -226,7 +273,7 @@ def _add_compare(sub) -> None:
         help="use this checkpoint for a contender (repeatable), e.g. dvik=my_dvik.pt",
     )
     p.add_argument(
-        "--samples", type=int, default=1000, help="exploration samples if no dataset is cached (default 1000)"
+        "--samples", type=COUNT, default=1000, help="exploration samples if no dataset is cached (default 1000)"
     )
     p.add_argument("--out", default="results/compare", help="results folder (default results/compare)")
     p.add_argument("--cache", default="results/cache", help="where datasets and checkpoints are cached")
@@ -243,9 +290,9 @@ def _add_bench(sub) -> None:
         "obs_mode=projected; print control steps per second, the real-time factor "
         "(simulated seconds per wall second) and the encoder's time per view.",
     )
-    b.add_argument("--steps", type=int, default=200, help="timed control steps per mode (default 200)")
-    b.add_argument("--seed", type=int, default=0)
-    b.add_argument("--repeats", type=int, default=5, help="timed runs per mode; the median is reported (default 5)")
+    b.add_argument("--steps", type=COUNT, default=200, help="timed control steps per mode (default 200)")
+    b.add_argument("--seed", type=NON_NEGATIVE, default=0)
+    b.add_argument("--repeats", type=COUNT, default=5, help="timed runs per mode; the median is reported (default 5)")
     b.add_argument("--json", action="store_true", help="print the results as JSON")
     b.set_defaults(func=commands.cmd_bench_env)
     b = bsub.add_parser(
@@ -258,8 +305,8 @@ def _add_bench(sub) -> None:
     b.add_argument(
         "--checkpoint", default=None, help="self-model checkpoint (default: an untrained model of the default size)"
     )
-    b.add_argument("--steps", type=int, default=300, help="timed steps per mode (default 300)")
-    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--steps", type=COUNT, default=300, help="timed steps per mode (default 300)")
+    b.add_argument("--seed", type=NON_NEGATIVE, default=0)
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=commands.cmd_bench_control)
 
@@ -273,6 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Benchmark and Gymnasium env for vision-based control of a simulated "
         "three-segment tendon-driven continuum robot seen by two 256x256 cameras.",
     )
+    parser.add_argument("--debug", action="store_true", help="show the full traceback of an error")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (_add_demo, _add_collect, _add_train, _add_eval, _add_compare, _add_bench):
         add(sub)
@@ -280,10 +328,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def user_errors() -> tuple[type[BaseException], ...]:
+    """Exceptions that describe something the user can fix (bad input, a missing file, no GL, a
+    dropped hardware link, a failed encoding): printed as one line, exit status 2."""
+    from continuum_bench.envs.env import EncodingError
+    from continuum_bench.envs.gl import RenderingUnavailableError
+    from continuum_bench.envs.hardware.cameras import CameraError
+    from continuum_bench.envs.hardware.link import LinkError
+
+    return (ValueError, OSError, RenderingUnavailableError, EncodingError, LinkError, CameraError)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one subcommand. A user error (`user_errors`) is printed as one line with exit status 2;
+    `--debug` shows its traceback instead."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except user_errors() as exc:
+        if args.debug:
+            raise
+        print(f"continuum-bench {args.command}: error: {exc} (--debug shows the traceback)", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

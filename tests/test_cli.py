@@ -78,5 +78,36 @@ def test_collect_and_train_from_the_command_line(tmp_path, capsys):
     )
     paper = node.load_selfmodels(tmp_path / "p.pt")
     assert not paper.shape.uses_prev_u and paper.shape.n_ensemble == 1
-    with pytest.raises(SystemExit, match="n_ensemble"):
+    with pytest.raises(SystemExit) as exc:
         main(["train", "selfmodel", "--data", str(data), "--out", str(tmp_path / "q.pt"), "--ensemble", "0"])
+    assert exc.value.code == 2 and "--ensemble: must be an integer >= 1, got 0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["bench", "env", "--steps", "0"], "--steps: must be an integer >= 1, got 0"),
+        (["bench", "env", "--repeats", "0"], "--repeats: must be an integer >= 1, got 0"),
+        (["bench", "control", "--steps", "-2"], "--steps: must be an integer >= 1, got -2"),
+        (["demo", "--duration-s", "nan"], "--duration-s: must be a finite number of seconds > 0"),
+        (["demo", "--duration-s", "0"], "--duration-s: must be a finite number of seconds > 0"),
+        (["eval", "--episodes", "0"], "--episodes: must be an integer >= 1, got 0"),
+        (["eval", "--seed", "-1"], "--seed: must be an integer >= 0, got -1"),
+        (["collect", "--samples", "many"], "--samples: must be an integer >= 1, got 'many'"),
+    ],
+)
+def test_bad_counts_and_durations_are_refused_before_anything_runs(argv, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_a_user_error_is_one_line_and_debug_shows_the_traceback(tmp_path, capsys):
+    argv = ["eval", "--controller", "dvik", "--checkpoint", str(tmp_path / "missing.pt"), "--tasks", "regulation"]
+    argv += ["--episodes", "1", "--no-video", "--out", str(tmp_path / "out")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "missing.pt" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    with pytest.raises((ValueError, OSError)):
+        main(["--debug", *argv])
