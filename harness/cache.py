@@ -54,10 +54,19 @@ def ensure_dataset(cfg: CacheSettings, log=print):
     return ds
 
 
-def ensure_selfmodels(cfg: CacheSettings, log=print):
-    """Load the cached checkpoint for this seed, or train one (on the cached or a new dataset) and cache it."""
+def ensure_selfmodels(cfg: CacheSettings, log=print, checkpoint: str | None = None):
+    """(models, path): the checkpoint the user named, else the cached one for this seed, else one
+    trained (on the cached or a new dataset) and cached.
+
+    Raises:
+        CheckpointError: the named checkpoint is missing or unusable (it is never replaced).
+    """
     from continuum_bench.selfmodel import node, training
 
+    if checkpoint is not None:
+        models = node.load_selfmodels(checkpoint)
+        log(f"self-models: loaded {checkpoint} (named, not the cache)")
+        return models, Path(checkpoint)
     ckpt_path = Path(cfg.cache_dir) / f"selfmodel_n{cfg.n_samples}_seed{cfg.seed}.pt"
     if ckpt_path.exists():
         try:

@@ -205,7 +205,12 @@ def _add_eval(sub) -> None:
         + "; ".join(f"{name}: {spec.summary}" for name, spec in CONTROLLERS.items())
         + " (dvik, sac, ppo are trained into the cache when missing)",
     )
-    p.add_argument("--checkpoint", default=None, help="checkpoint for dvik/sac/ppo instead of the cached one")
+    p.add_argument(
+        "--checkpoint",
+        default=None,
+        help="load this checkpoint instead of the cache: self-models for node/node_mpc (from `train selfmodel`), "
+        "or a dvik/sac/ppo checkpoint; refused for controllers with nothing to load",
+    )
     p.add_argument("--tasks", default="all", help=f"'all' or a comma list of {','.join(TASK_NAMES)}")
     p.add_argument(
         "--seed", type=NON_NEGATIVE, default=0, help="seed of data, training, references and noise (default 0)"

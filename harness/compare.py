@@ -38,7 +38,13 @@ import numpy as np
 from continuum_bench.envs.tasks import TaskConfig, obstacle_tasks, regulation_tasks, self_motion_tasks, tracking_tasks
 from continuum_bench.harness.cache import ensure_selfmodels
 from continuum_bench.harness.contenders import CONTROLLER_NAMES, CONTROLLERS, make_controller
-from continuum_bench.harness.evaluate import EvalConfig, _jsonable, instance_metrics, summarize_witnesses
+from continuum_bench.harness.evaluate import (
+    EvalConfig,
+    _jsonable,
+    check_checkpoints,
+    instance_metrics,
+    summarize_witnesses,
+)
 from continuum_bench.harness.metrics import episode_metrics
 from continuum_bench.harness.runner import run_episode, unsupported_reason
 from continuum_bench.harness.stats import success_rate
@@ -71,6 +77,7 @@ class CompareConfig:
         unknown = [c for c in self.controllers if c not in CONTROLLERS]
         if unknown or not self.controllers:
             raise ValueError(f"unknown controllers {unknown}; choose from {', '.join(CONTROLLER_NAMES)}")
+        check_checkpoints(self.checkpoints)
         if self.n_references < 1 or self.n_obstacle < 0 or self.n_self_motion < 0:
             raise ValueError("need n_references >= 1, n_obstacle >= 0 and n_self_motion >= 0")
 
@@ -228,7 +235,9 @@ def run_compare(cfg: CompareConfig, log=print) -> dict:
         # Every contender's artefacts first, so a failure to train shows before the long part.
         controllers = {}
         for name in cfg.controllers:
-            models = ensure_selfmodels(ecfg, log)[0] if CONTROLLERS[name].uses_selfmodels else None
+            models = None
+            if CONTROLLERS[name].uses_selfmodels:
+                models = ensure_selfmodels(ecfg, log, cfg.checkpoints.get(name))[0]
             controllers[name] = make_controller(name, models, env, "fd", ecfg, log)
         log("recording the shared references on the robot ...")
         instances = build_instances(env, planner, cfg)

@@ -113,6 +113,7 @@ class ContenderSpec:
     uses_selfmodels: bool  # the factory needs the learned self-models (ctx.models)
     summary: str
     slow: bool = False  # minutes per episode: left out of `compare`'s default set
+    takes_checkpoint: bool = True  # False: nothing trained to load (it uses the simulator or learns online)
 
 
 CONTROLLERS: dict[str, ContenderSpec] = {
@@ -132,11 +133,13 @@ CONTROLLERS: dict[str, ContenderSpec] = {
         build=_oracle,
         uses_selfmodels=False,
         summary="the same law with the simulator's one-period Jacobian (upper bound)",
+        takes_checkpoint=False,
     ),
     "broyden": ContenderSpec(
         build=_broyden,
         uses_selfmodels=False,
         summary="the same law with a probed, Broyden-updated Jacobian (model-free)",
+        takes_checkpoint=False,
     ),
     "node_mpc": ContenderSpec(
         build=_node_mpc,
@@ -148,6 +151,7 @@ CONTROLLERS: dict[str, ContenderSpec] = {
         uses_selfmodels=False,
         summary="the node_mpc planner with the simulator as its model (slow; separates planner from model)",
         slow=True,
+        takes_checkpoint=False,
     ),
 }
 CONTROLLER_NAMES: tuple[str, ...] = tuple(CONTROLLERS)

@@ -57,6 +57,18 @@ class EvalConfig:
         }
         if bad:
             raise ValueError(f"episodes must map task names to counts >= 0, got {bad}")
+        check_checkpoints(self.checkpoints)
+
+
+def check_checkpoints(checkpoints: dict) -> None:
+    """Raises ValueError for a checkpoint named for a controller that is unknown or has none to load."""
+    for name in checkpoints:
+        if name not in CONTROLLERS:
+            raise ValueError(f"checkpoint given for unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
+        if not CONTROLLERS[name].takes_checkpoint:
+            raise ValueError(
+                f"{name} has no checkpoint to load ({CONTROLLERS[name].summary}); drop --checkpoint for it"
+            )
 
 
 def instance_metrics(inst, task_config: TaskConfig) -> dict:
@@ -122,7 +134,11 @@ def run_eval(cfg: EvalConfig, log=print) -> dict:
     t_start = time.perf_counter()
     out = Path(cfg.out_dir)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
-    models, ckpt = ensure_selfmodels(cfg, log) if CONTROLLERS[cfg.controller].uses_selfmodels else (None, None)
+    models, ckpt = (
+        ensure_selfmodels(cfg, log, cfg.checkpoints.get(cfg.controller))
+        if CONTROLLERS[cfg.controller].uses_selfmodels
+        else (None, None)
+    )
     env = TendonRobotEnv(obs_mode="image", render_mode="rgb_array" if cfg.video else None)
     planner = TendonRobotEnv(obs_mode="projected")
     try:
@@ -159,7 +175,9 @@ def run_eval(cfg: EvalConfig, log=print) -> dict:
         "controller": cfg.controller,
         "seed": cfg.seed,
         "config": _jsonable(asdict(cfg)),
-        "selfmodel": None if models is None else {"checkpoint": str(ckpt), **models.meta.get("report", {})},
+        "selfmodel": None
+        if models is None
+        else {"checkpoint": str(ckpt), "sha256": models.meta.get("sha256"), **models.meta.get("report", {})},
         "bars": BARS,
         "episodes": metrics,
         "summary": summarize(metrics),

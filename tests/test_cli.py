@@ -78,6 +78,19 @@ def test_collect_and_train_from_the_command_line(tmp_path, capsys):
     )
     paper = node.load_selfmodels(tmp_path / "p.pt")
     assert not paper.shape.uses_prev_u and paper.shape.n_ensemble == 1
+    # a named checkpoint is what eval loads (not the cache, which stays empty); a missing one is an error
+    from continuum_bench.checkpoint import CheckpointError
+    from continuum_bench.harness.cache import ensure_selfmodels
+    from continuum_bench.harness.evaluate import EvalConfig
+
+    named = {"node": str(tmp_path / "m.pt")}
+    empty = EvalConfig(controller="node", cache_dir=str(tmp_path / "empty"), checkpoints=named)
+    models, path = ensure_selfmodels(empty, lambda *_: None, empty.checkpoints["node"])
+    assert path == tmp_path / "m.pt" and models.meta["sha256"] and not (tmp_path / "empty").exists()
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        ensure_selfmodels(empty, lambda *_: None, str(tmp_path / "nope.pt"))
+    with pytest.raises(ValueError, match="oracle has no checkpoint to load"):
+        EvalConfig(controller="oracle", checkpoints={"oracle": str(tmp_path / "m.pt")})
     with pytest.raises(SystemExit) as exc:
         main(["train", "selfmodel", "--data", str(data), "--out", str(tmp_path / "q.pt"), "--ensemble", "0"])
     assert exc.value.code == 2 and "--ensemble: must be an integer >= 1, got 0" in capsys.readouterr().err
