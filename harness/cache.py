@@ -2,7 +2,9 @@
 
 Files under `cache_dir` (default results/cache):
     dataset_v{schema}_n{samples}_seed{seed}.npz   exploration data (selfmodel/dataset.py)
-    selfmodel_n{samples}_seed{seed}.pt (+ .json)   shape and tip self-models
+    selfmodel_n{samples}_seed{seed}_{key}.pt (+ .json)   shape and tip self-models; key = the first
+                                                   10 hex digits of the SHA-256 of every training
+                                                   setting (NodeConfig) and the dataset file name
     dvik_n{samples}_seed{seed}.pt (+ .json)        DVIK
     rl_{algo}_seed{seed}/                          SB3 model.zip + model.json
 A cached file that cannot be used (`CheckpointError`, `DatasetError`: older schema, corrupt) is
@@ -12,6 +14,9 @@ errors are raised.
 
 from __future__ import annotations
 
+import hashlib
+import json
+from dataclasses import asdict
 from pathlib import Path
 from typing import Protocol
 
@@ -67,25 +72,32 @@ def ensure_selfmodels(cfg: CacheSettings, log=print, checkpoint: str | None = No
         models = node.load_selfmodels(checkpoint)
         log(f"self-models: loaded {checkpoint} (named, not the cache)")
         return models, Path(checkpoint)
-    ckpt_path = Path(cfg.cache_dir) / f"selfmodel_n{cfg.n_samples}_seed{cfg.seed}.pt"
-    if ckpt_path.exists():
-        try:
-            models = node.load_selfmodels(ckpt_path)
-            log(f"self-models: loaded {ckpt_path}")
-            return models, ckpt_path
-        except CheckpointError as exc:
-            log(f"self-models: {exc}; training again")
-    ds = ensure_dataset(cfg, log)
     node_cfg = (
         node.NodeConfig(seed=cfg.seed)
         if cfg.node_epochs is None
         else node.NodeConfig(seed=cfg.seed, epochs=cfg.node_epochs)
     )
+    key = selfmodel_key(node_cfg, dataset_path(cfg))
+    ckpt_path = Path(cfg.cache_dir) / f"selfmodel_n{cfg.n_samples}_seed{cfg.seed}_{key}.pt"
+    if ckpt_path.exists():
+        try:
+            models = node.load_selfmodels(ckpt_path)
+            log(f"self-models: loaded {ckpt_path} (cache key {key}: {node_cfg}, {dataset_path(cfg).name})")
+            return models, ckpt_path
+        except CheckpointError as exc:
+            log(f"self-models: {exc}; training again")
+    ds = ensure_dataset(cfg, log)
     models, report = training.train_selfmodels(ds, node_cfg)
     node.save_selfmodels(models, ckpt_path)
     log(f"self-models: trained in {report['train_s_total']:.0f} s -> {ckpt_path}")
     log(format_training_report(report))
     return models, ckpt_path
+
+
+def selfmodel_key(node_cfg, dataset_file: Path) -> str:
+    """10 hex digits of the SHA-256 of every training setting and the dataset's cache file name."""
+    blob = json.dumps({"node_config": asdict(node_cfg), "dataset": dataset_file.name}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:10]
 
 
 def format_training_report(rep: dict) -> str:

@@ -45,6 +45,14 @@ def test_eval_smoke_all_tasks(tmp_path, tiny_tasks):
     logs = []
     run_eval(cfg, log=logs.append)
     assert any("loaded" in line for line in logs)
+    # the cache key holds every training setting: other epochs are another entry, trained anew
+    from dataclasses import replace
+
+    from continuum_bench.harness.cache import ensure_selfmodels
+
+    logs = []
+    _, path = ensure_selfmodels(replace(cfg, node_epochs=21), logs.append)
+    assert any("trained" in line for line in logs) and str(path) != metrics["selfmodel"]["checkpoint"]
     assert res["summary"]["regulation"]["episodes"] == 1
 
 
