@@ -9,13 +9,16 @@ Files under `cache_dir` (default results/cache):
     rl_{algo}_seed{seed}/                          SB3 model.zip + model.json
 A cached file that cannot be used (`CheckpointError`, `DatasetError`: older schema, corrupt) is
 replaced by a fresh one; a checkpoint the user named (`checkpoints`) is never replaced: its
-errors are raised.
+errors are raised. Every cache entry is checked and built under its own file lock
+(`<entry>.lock`, `cache_lock`), so concurrent runs on one cache build it once.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
 from typing import Protocol
@@ -33,6 +36,26 @@ class CacheSettings(Protocol):
     checkpoints: dict
 
 
+@contextmanager
+def cache_lock(entry: Path, log=print) -> Iterator[None]:
+    """Hold the lock of one cache entry (`<entry>.lock`, the filelock package) while it is checked
+    and, if missing, built: concurrent runs on one cache build an entry once; the others wait,
+    then load it."""
+    from filelock import FileLock, Timeout
+
+    entry.parent.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(f"{entry}.lock")
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        log(f"waiting for another run to finish {entry} ...")
+        lock.acquire()
+    try:
+        yield
+    finally:
+        lock.release()
+
+
 def dataset_path(cfg: CacheSettings) -> Path:
     """Cache file of the exploration data; the schema version is in the name, so switching code
     versions does not re-collect over the other version's file."""
@@ -43,9 +66,14 @@ def dataset_path(cfg: CacheSettings) -> Path:
 
 def ensure_dataset(cfg: CacheSettings, log=print):
     """The cached exploration dataset for this seed, or a freshly collected (and cached) one."""
+    path = dataset_path(cfg)
+    with cache_lock(path, log):
+        return _dataset(cfg, path, log)
+
+
+def _dataset(cfg: CacheSettings, path: Path, log):
     from continuum_bench.selfmodel import dataset
 
-    path = dataset_path(cfg)
     if path.exists():
         try:
             ds = dataset.load(path)
@@ -66,7 +94,7 @@ def ensure_selfmodels(cfg: CacheSettings, log=print, checkpoint: str | None = No
     Raises:
         CheckpointError: the named checkpoint is missing or unusable (it is never replaced).
     """
-    from continuum_bench.selfmodel import node, training
+    from continuum_bench.selfmodel import node
 
     if checkpoint is not None:
         models = node.load_selfmodels(checkpoint)
@@ -79,6 +107,13 @@ def ensure_selfmodels(cfg: CacheSettings, log=print, checkpoint: str | None = No
     )
     key = selfmodel_key(node_cfg, dataset_path(cfg))
     ckpt_path = Path(cfg.cache_dir) / f"selfmodel_n{cfg.n_samples}_seed{cfg.seed}_{key}.pt"
+    with cache_lock(ckpt_path, log):
+        return _selfmodels(cfg, node_cfg, key, ckpt_path, log)
+
+
+def _selfmodels(cfg: CacheSettings, node_cfg, key: str, ckpt_path: Path, log):
+    from continuum_bench.selfmodel import node, training
+
     if ckpt_path.exists():
         try:
             models = node.load_selfmodels(ckpt_path)
@@ -113,9 +148,16 @@ def format_training_report(rep: dict) -> str:
 
 def ensure_dvik(cfg: CacheSettings, log=print) -> Path:
     """The DVIK checkpoint for this seed (cached), trained on the same exploration data when missing."""
+    if "dvik" in cfg.checkpoints:  # named by the user: loaded or refused, never built (no lock)
+        return _dvik(cfg, Path(cfg.checkpoints["dvik"]), log)
+    path = Path(cfg.cache_dir) / f"dvik_n{cfg.n_samples}_seed{cfg.seed}.pt"
+    with cache_lock(path, log):
+        return _dvik(cfg, path, log)
+
+
+def _dvik(cfg: CacheSettings, path: Path, log) -> Path:
     from continuum_bench.baselines import dvik
 
-    path = Path(cfg.checkpoints.get("dvik") or Path(cfg.cache_dir) / f"dvik_n{cfg.n_samples}_seed{cfg.seed}.pt")
     if path.exists():
         try:
             dvik.load_dvik_net(path)
@@ -139,7 +181,16 @@ def ensure_rl(cfg: CacheSettings, algo: str, log=print) -> Path:
     from continuum_bench.baselines import rl
 
     rl_cfg = rl.RlConfig(algo=algo, seed=cfg.seed)
-    out = Path(cfg.checkpoints.get(algo) or Path(cfg.cache_dir) / f"rl_{algo}_seed{cfg.seed}")
+    if algo in cfg.checkpoints:  # named by the user: loaded or refused, never built (no lock)
+        return _rl(cfg, algo, rl_cfg, Path(cfg.checkpoints[algo]), log)
+    out = Path(cfg.cache_dir) / f"rl_{algo}_seed{cfg.seed}"
+    with cache_lock(out, log):
+        return _rl(cfg, algo, rl_cfg, out, log)
+
+
+def _rl(cfg: CacheSettings, algo: str, rl_cfg, out: Path, log) -> Path:
+    from continuum_bench.baselines import rl
+
     try:
         rl.resolve_checkpoint(out)  # the same lookup load_rl_controller does (folder, model.zip or model.json)
         log(f"{algo}: loaded {out}")
