@@ -176,6 +176,8 @@ class TendonRobotEnv(gym.Env):
             raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if include_images and obs_mode != "image":
+            raise ValueError("include_images=True needs obs_mode='image' (the projected mode renders no images)")
         self.config = EnvConfig(obs_mode=obs_mode, include_images=include_images, encoder=encoder_config)
         self.obs_mode = obs_mode
         self.render_mode = render_mode
@@ -224,19 +226,34 @@ class TendonRobotEnv(gym.Env):
         if options.get("obstacle_m") is not None:
             # Encode the unobstructed pose first, so a view the obstacle occludes has values to hold.
             self._observe()
+        settle = options.get("settle_steps", 30)
+        if "settle_steps" in options:
+            if options.get("initial_u") is None:
+                raise ValueError("settle_steps needs initial_u (the command to settle at)")
+            if isinstance(settle, bool) or not isinstance(settle, (int, np.integer)) or settle < 0:
+                raise ValueError(f"settle_steps must be an integer >= 0, got {settle!r}")
         if options.get("initial_u") is not None:
             u0 = self._validate_action(options["initial_u"])[0]
-            for _ in range(int(options.get("settle_steps", 30))):
+            for _ in range(int(settle)):
                 self.backend.apply(u0)
             self._u = u0
         if "obstacle_m" in options:
             self.backend.set_obstacle(options["obstacle_m"])
+            clearance = self.backend.ground_truth().get("min_clearance_m") if is_sim_backend(self.backend) else None
+            if clearance is not None and clearance < 0:
+                self.backend.set_obstacle(None)
+                raise ValueError(
+                    f"obstacle_m={list(options['obstacle_m'])} overlaps the robot at reset (clearance "
+                    f"{1e3 * clearance:.1f} mm); place it clear of the body"
+                )
 
     def _validate_action(self, action) -> tuple[np.ndarray, bool]:
-        try:
-            u = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"action must be {N_INPUTS} numbers, got {action!r}") from exc
+        raw = np.asarray(action)
+        if raw.dtype.kind not in "iuf":  # bool, complex, strings and objects are not commands
+            raise ValueError(
+                f"action must be {N_INPUTS} real numbers (int or float), got dtype {raw.dtype}: {action!r}"
+            )
+        u = raw.astype(np.float64)
         if u.shape != (N_INPUTS,):
             raise ValueError(f"action must have shape ({N_INPUTS},), got {u.shape}")
         if not np.isfinite(u).all():

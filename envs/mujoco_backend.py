@@ -150,6 +150,21 @@ class SimConfig:
     tip_noise_std_m: float = 2e-4  # tracker noise per axis (MicronTracker H3-60: ~0.25 mm RMS)
     render: bool = True  # False: no OpenGL context (projected observations only)
 
+    def __post_init__(self):
+        """Raises ValueError naming the field: control_dt_s must be finite and > 0, the noise levels
+        finite and >= 0 (0 turns a noise off), the booleans booleans."""
+        if not (
+            isinstance(self.control_dt_s, (int, float)) and math.isfinite(self.control_dt_s) and self.control_dt_s > 0
+        ):
+            raise ValueError(f"control_dt_s must be a finite number of seconds > 0, got {self.control_dt_s!r}")
+        for name in ("image_noise_std", "tip_noise_std_m"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"{name} must be a finite number >= 0 (0: no noise), got {v!r}")
+        for name in ("cable_friction", "render"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+
 
 class MujocoBackend:
     """Backend protocol implementation on the MJCF in assets/ (see envs/backend.py).
