@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from continuum_bench.checkpoint import write_json
 from continuum_bench.envs.tasks import TASK_NAMES, TaskConfig, build_tasks
 from continuum_bench.envs.witness import WITNESS_BARS
 from continuum_bench.harness.cache import ensure_selfmodels
@@ -127,12 +128,73 @@ def summarize(episodes: list[dict]) -> dict:
     return out
 
 
+RUN_ARTEFACTS = ("metrics.json", "report.md", "manifest.json", "episodes", "figures", "videos")
+
+
+def start_run(out: Path, cfg: EvalConfig, log=print) -> None:
+    """Make `out` a fresh results folder: a previous run's artefacts (`RUN_ARTEFACTS`) are removed,
+    so the folder is never a mix of runs, and manifest.json records this run (status "running"
+    until `finish_run`).
+
+    Raises:
+        ValueError: `out` holds other files but is not a results folder of this tool (no
+            manifest.json or metrics.json): nothing is removed.
+    """
+    import platform
+    import shutil
+    import sys
+    from datetime import datetime, timezone
+    from importlib.metadata import version
+
+    if out.exists() and any(out.iterdir()):
+        if not ((out / "manifest.json").exists() or (out / "metrics.json").exists()):
+            raise ValueError(
+                f"{out} is not empty and holds no earlier continuum-bench run (no manifest.json or metrics.json); "
+                "choose another --out"
+            )
+        for name in RUN_ARTEFACTS:
+            p = out / name
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+        log(f"{out}: removed the previous run's results")
+    out.mkdir(parents=True, exist_ok=True)
+    versions = {"python": platform.python_version()}
+    for pkg in ("continuum-bench", "numpy", "torch", "mujoco", "gymnasium"):
+        try:
+            versions[pkg] = version(pkg)
+        except Exception:  # noqa: BLE001  (not installed as a distribution)
+            versions[pkg] = None
+    write_json(
+        out / "manifest.json",
+        {
+            "command": sys.argv,
+            "controller": cfg.controller,
+            "seed": cfg.seed,
+            "versions": versions,
+            "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "status": "running",
+        },
+    )
+
+
+def finish_run(out: Path) -> None:
+    """Mark the run in out/manifest.json complete, with its end time."""
+    from datetime import datetime, timezone
+
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest.update(status="complete", finished=datetime.now(timezone.utc).isoformat(timespec="seconds"))
+    write_json(out / "manifest.json", manifest)
+
+
 def run_eval(cfg: EvalConfig, log=print) -> dict:
     from continuum_bench.envs.env import TendonRobotEnv
     from continuum_bench.harness.report import write_report
 
     t_start = time.perf_counter()
     out = Path(cfg.out_dir)
+    start_run(out, cfg, log)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     models, ckpt = (
         ensure_selfmodels(cfg, log, cfg.checkpoints.get(cfg.controller))
@@ -183,8 +245,9 @@ def run_eval(cfg: EvalConfig, log=print) -> dict:
         "summary": summarize(metrics),
         "wall_s": time.perf_counter() - t_start,
     }
-    (out / "metrics.json").write_text(json.dumps(_jsonable(results), indent=2))
     write_report(out, results, records)
+    write_json(out / "metrics.json", _jsonable(results))  # last: a folder with metrics.json is a complete run
+    finish_run(out)
     return results
 
 

@@ -1,8 +1,10 @@
 """End-to-end smoke run of `continuum-bench eval` with tiny budgets: every task, every artefact."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from continuum_bench.envs.tasks import TASKS
 from continuum_bench.harness.evaluate import EvalConfig, run_eval
@@ -42,12 +44,21 @@ def test_eval_smoke_all_tasks(tmp_path, tiny_tasks):
     assert (out / "report.md").read_text().count("regulation_00") >= 1
     assert (out / "figures" / "error_distributions.png").exists()
     # the second run uses the cache instead of collecting and training again
+    (out / "episodes" / "stale_from_an_older_run.npz").write_bytes(b"x")
     logs = []
     run_eval(cfg, log=logs.append)
     assert any("loaded" in line for line in logs)
+    # the folder holds this run only, and says so
+    assert not (out / "episodes" / "stale_from_an_older_run.npz").exists()
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "complete" and manifest["seed"] == 0 and manifest["versions"]["numpy"]
+    foreign = tmp_path / "not_results"
+    foreign.mkdir()
+    (foreign / "thesis.tex").write_text("keep me")
+    with pytest.raises(ValueError, match="holds no earlier continuum-bench run"):
+        run_eval(replace(cfg, out_dir=str(foreign)), log=lambda *_: None)
+    assert (foreign / "thesis.tex").read_text() == "keep me"
     # the cache key holds every training setting: other epochs are another entry, trained anew
-    from dataclasses import replace
-
     from continuum_bench.harness.cache import ensure_selfmodels
 
     logs = []
