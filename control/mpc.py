@@ -72,7 +72,7 @@ class MpcConfig:
     """Gains and budget of the predictive controller (see the module docstring for the cost)."""
 
     horizon: int = 10  # H control periods
-    samples: int = 32  # K sequences per iteration (15 of them fixed candidates)
+    samples: int = 32  # K sequences per iteration (21 of them fixed candidates, 11 random)
     iterations: int = 1
     noise_std: float = 0.07  # std of the per-period command-change perturbation
     temperature: float = 0.1  # MPPI λ as a fraction of the samples' cost spread

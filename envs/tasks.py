@@ -220,6 +220,7 @@ def tracking_tasks(env: TendonRobotEnv, rng: np.random.Generator, cfg: TaskConfi
                 backbone_ref=np.asarray(bbs),
                 initial_u=cmds[0],
                 reference_u=cmds[1:],
+                settle_steps=cfg.settle_steps,
             )
         )
     return out

@@ -19,7 +19,8 @@ exactly, in any observation mode):
   generator. A candidate is abandoned at its first period under the clearance bar; the first one
   whose whole episode replays within the bars is the witness.
 - self-motion (`self_motion_witness`): a closed-loop null-space walk on the simulator, recorded.
-  Every period the one-period Jacobians of the tip and of every backbone point are measured by
+  Whenever the body is short of its target clearance or the tip is off by more than 0.3 × the
+  drift bar, the one-period Jacobians of the tip and of every backbone point are measured by
   central differences from a saved simulator state (as envs/oracle.py does); the command moves
   the body point nearest the obstacle's remaining sweep away from it, in the null space of the tip
   Jacobian, until the clearance to the sweep reaches `target_clearance_m`, and corrects the tip
@@ -40,7 +41,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from continuum_bench.contracts import N_INPUTS, N_SEGMENTS
-from continuum_bench.envs.oracle import measure
+from continuum_bench.envs import bezier
+from continuum_bench.envs.oracle import central_differences, measure
 
 if TYPE_CHECKING:
     from continuum_bench.envs.env import TendonRobotEnv
@@ -93,8 +95,9 @@ def reset_options(initial_u: np.ndarray | None, obstacle_path_m: np.ndarray | No
     return options
 
 
-def _shape_err_px(shape: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
-    d = np.linalg.norm((shape - ref).reshape(2, -1, 2), axis=-1).max(-1)
+def shape_error_px(shape: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
+    """Per view, the largest control-point distance (px) between two shape vectors (24,)."""
+    d = np.linalg.norm(bezier.split_shape_vector(shape) - bezier.split_shape_vector(ref), axis=-1).max(-1)
     return float(d[0]), float(d[1])
 
 
@@ -140,7 +143,7 @@ def replay(
     if reference is None:
         err_px, err_m = (0.0, 0.0), 0.0
     else:
-        err_px, err_m = _shape_err_px(shape, reference[0]), float(np.linalg.norm(tip - reference[1]))
+        err_px, err_m = shape_error_px(shape, reference[0]), float(np.linalg.norm(tip - reference[1]))
     return WitnessMetrics(
         contact=bool(contact),
         min_clearance_m=float(clear),
@@ -174,7 +177,7 @@ def _legs(points: list[np.ndarray], leg_periods: int, n_steps: int) -> np.ndarra
     for a, b in zip(points[:-1], points[1:]):
         s = np.arange(1, leg_periods + 1)[:, None] / leg_periods
         out.append(a + (b - a) * s)
-    seq = np.concatenate(out) if out else np.zeros((0, N_INPUTS))
+    seq = np.concatenate(out)
     hold = np.repeat(points[-1][None], max(n_steps - len(seq), 0), axis=0)
     return np.clip(np.concatenate([seq, hold])[:n_steps], -1.0, 1.0)
 
@@ -215,7 +218,7 @@ def obstacle_witness(
     n_steps = len(obstacle_path_m)
     if n_steps < 3 * cfg.leg_periods:
         raise ValueError(
-            f"an obstacle episode of {n_steps} periods is too short for a two-leg detour and its settling "
+            f"an obstacle episode of {n_steps} periods is too short for a detour and its settling "
             f"(3 x WitnessConfig.leg_periods = {3 * cfg.leg_periods}); lengthen obstacle_duration_s or "
             "shorten leg_periods"
         )
@@ -256,8 +259,6 @@ def self_motion_witness(
     Args:
         body_radius_m: the robot's largest cross-section radius (the disks), for the clearance estimate.
     """
-    from continuum_bench.envs.oracle import central_differences
-
     n_steps = len(obstacle_path_m)
     env.reset(options=reset_options(initial_u, obstacle_path_m, settle_steps))
     b = env.backend
@@ -288,7 +289,8 @@ def self_motion_witness(
                 away = bb[i] - q[i]
                 dirs = [away / np.linalg.norm(away)] if np.linalg.norm(away) > 1e-6 else []
                 if not dirs:  # the body point is on the sweep's end: any direction off it will do
-                    dirs = [motion, *np.linalg.svd(motion[None])[2][1:], *(-np.linalg.svd(motion[None])[2][1:])]
+                    side = np.linalg.svd(motion[None])[2][1:]  # the two directions across the motion
+                    dirs = [motion, *side, *(-side)]
                 grads = [null @ (j_bb[i].T @ n) for n in dirs]
                 g = max(grads, key=np.linalg.norm)
                 gain = float(np.linalg.norm(g))  # clearance per unit step along g / |g|

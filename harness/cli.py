@@ -354,7 +354,11 @@ def main(argv: list[str] | None = None) -> int:
     except user_errors() as exc:
         if args.debug:
             raise
-        print(f"continuum-bench {args.command}: error: {exc} (--debug shows the traceback)", file=sys.stderr)
+        print(
+            f"continuum-bench {args.command}: error: {exc} (`continuum-bench --debug {args.command} ...` "
+            "shows the traceback)",
+            file=sys.stderr,
+        )
         return 2
 
 

@@ -2,8 +2,8 @@
 
 The paper's comparison: N (default 12) random reachable reference shapes, recorded on the robot at
 random commands like the regulation task, each run for the regulation duration (10 s) from the
-straight pose; the final maximum shape error per view is the score. Then the obstacle case
-cases (default 10; contact or not, minimum 3D clearance). Optionally (`include_tasks`) the tracking
+straight pose; the final maximum shape error per view is the score. Then the obstacle
+instances (default 10; contact or not, minimum 3D clearance). Optionally (`include_tasks`) the tracking
 and self-motion (default 10) tasks too, for the contenders that can run them (DVIK needs a static
 goal image, so it cannot track). Obstacle and self-motion rates come with 95 % Wilson intervals,
 and the instances' witnesses (envs/witness.py) are reported as the "witness" row.
@@ -49,7 +49,7 @@ from continuum_bench.harness.metrics import episode_metrics
 from continuum_bench.harness.runner import run_episode, unsupported_reason
 from continuum_bench.harness.stats import success_rate
 
-COMPARISON_SCHEMA_VERSION = 1
+COMPARISON_SCHEMA_VERSION = 2  # 2: obstacle/self-motion rates, witnesses, claim (d) as rates
 DEFAULT_CONTROLLERS = tuple(n for n in CONTROLLER_NAMES if not CONTROLLERS[n].slow)
 # Thresholds that turn the paper's words into tests (stated in comparison.md with the outcome).
 CLOSE_RATIO = 1.5  # (a) "close": median view-2 error <= 1.5 x median view-1 error + CLOSE_SLACK_PX

@@ -131,14 +131,36 @@ def summarize(episodes: list[dict]) -> dict:
 RUN_ARTEFACTS = ("metrics.json", "report.md", "manifest.json", "episodes", "figures", "videos")
 
 
+MANIFEST_TOOL = "continuum-bench eval"
+
+
+def _is_results_folder(out: Path) -> bool:
+    """Whether `out` holds an earlier run of this tool (its manifest.json, or a metrics.json of ours)."""
+    for name, key in (("manifest.json", "tool"), ("metrics.json", "bars")):
+        try:
+            d = json.loads((out / name).read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(d, dict) and (d.get(key) == MANIFEST_TOOL if key == "tool" else key in d):
+            return True
+    return False
+
+
+def check_out_dir(out: Path) -> None:
+    """Raises ValueError when `out` holds files but no earlier run of this tool (nothing is touched)."""
+    if out.exists() and any(out.iterdir()) and not _is_results_folder(out):
+        raise ValueError(
+            f"{out} is not empty and holds no earlier continuum-bench eval run (manifest.json); choose another --out"
+        )
+
+
 def start_run(out: Path, cfg: EvalConfig, log=print) -> None:
     """Make `out` a fresh results folder: a previous run's artefacts (`RUN_ARTEFACTS`) are removed,
     so the folder is never a mix of runs, and manifest.json records this run (status "running"
     until `finish_run`).
 
     Raises:
-        ValueError: `out` holds other files but is not a results folder of this tool (no
-            manifest.json or metrics.json): nothing is removed.
+        ValueError: see `check_out_dir`.
     """
     import platform
     import shutil
@@ -146,12 +168,8 @@ def start_run(out: Path, cfg: EvalConfig, log=print) -> None:
     from datetime import datetime, timezone
     from importlib.metadata import version
 
+    check_out_dir(out)
     if out.exists() and any(out.iterdir()):
-        if not ((out / "manifest.json").exists() or (out / "metrics.json").exists()):
-            raise ValueError(
-                f"{out} is not empty and holds no earlier continuum-bench run (no manifest.json or metrics.json); "
-                "choose another --out"
-            )
         for name in RUN_ARTEFACTS:
             p = out / name
             if p.is_dir():
@@ -169,6 +187,7 @@ def start_run(out: Path, cfg: EvalConfig, log=print) -> None:
     write_json(
         out / "manifest.json",
         {
+            "tool": MANIFEST_TOOL,
             "command": sys.argv,
             "controller": cfg.controller,
             "seed": cfg.seed,
@@ -179,12 +198,12 @@ def start_run(out: Path, cfg: EvalConfig, log=print) -> None:
     )
 
 
-def finish_run(out: Path) -> None:
-    """Mark the run in out/manifest.json complete, with its end time."""
+def finish_run(out: Path, status: str) -> None:
+    """Mark the run in out/manifest.json "complete" or "failed", with its end time."""
     from datetime import datetime, timezone
 
     manifest = json.loads((out / "manifest.json").read_text())
-    manifest.update(status="complete", finished=datetime.now(timezone.utc).isoformat(timespec="seconds"))
+    manifest.update(status=status, finished=datetime.now(timezone.utc).isoformat(timespec="seconds"))
     write_json(out / "manifest.json", manifest)
 
 
@@ -194,8 +213,7 @@ def run_eval(cfg: EvalConfig, log=print) -> dict:
 
     t_start = time.perf_counter()
     out = Path(cfg.out_dir)
-    start_run(out, cfg, log)
-    (out / "episodes").mkdir(parents=True, exist_ok=True)
+    check_out_dir(out)
     models, ckpt = (
         ensure_selfmodels(cfg, log, cfg.checkpoints.get(cfg.controller))
         if CONTROLLERS[cfg.controller].uses_selfmodels
@@ -203,8 +221,12 @@ def run_eval(cfg: EvalConfig, log=print) -> dict:
     )
     env = TendonRobotEnv(obs_mode="image", render_mode="rgb_array" if cfg.video else None)
     planner = TendonRobotEnv(obs_mode="projected")
+    started = False
     try:
         controller = make_controller(cfg.controller, models, env, cfg.jacobian, cfg, log)
+        start_run(out, cfg, log)  # only now, when everything loaded: a failed start keeps the last run
+        started = True
+        (out / "episodes").mkdir(parents=True, exist_ok=True)
         rng = np.random.default_rng(cfg.seed)
         log("recording the task references on the robot ...")
         instances = build_tasks(env, planner, tuple(cfg.tasks), rng, dict(cfg.episodes), cfg.task_config)
@@ -229,6 +251,10 @@ def run_eval(cfg: EvalConfig, log=print) -> dict:
                 f"tip final {m['tip_err_m']['final'] * 1e3:5.2f} mm mean {m['tip_err_m']['mean'] * 1e3:5.2f} mm  "
                 f"contact {m['contact']}  {'PASS' if m['success'] else 'FAIL'}  ({rec.wall_s:.0f} s)"
             )
+    except BaseException:
+        if started:
+            finish_run(out, "failed")
+        raise
     finally:
         env.close()
         planner.close()
@@ -246,8 +272,8 @@ def run_eval(cfg: EvalConfig, log=print) -> dict:
         "wall_s": time.perf_counter() - t_start,
     }
     write_report(out, results, records)
-    write_json(out / "metrics.json", _jsonable(results))  # last: a folder with metrics.json is a complete run
-    finish_run(out)
+    write_json(out / "metrics.json", _jsonable(results))  # after every other result file
+    finish_run(out, "complete")
     return results
 
 

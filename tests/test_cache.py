@@ -1,5 +1,6 @@
 """The evaluation cache under concurrent runs: every run succeeds and each entry is built once."""
 
+import os
 import subprocess
 import sys
 
@@ -23,7 +24,7 @@ def test_two_runs_on_one_empty_cache_both_succeed_and_train_once(tmp_path):
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,
-            env={**__import__("os").environ, "MUJOCO_GL": "egl"},
+            env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")},
         )
         for _ in range(2)
     ]

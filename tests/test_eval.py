@@ -55,7 +55,7 @@ def test_eval_smoke_all_tasks(tmp_path, tiny_tasks):
     foreign = tmp_path / "not_results"
     foreign.mkdir()
     (foreign / "thesis.tex").write_text("keep me")
-    with pytest.raises(ValueError, match="holds no earlier continuum-bench run"):
+    with pytest.raises(ValueError, match="holds no earlier continuum-bench eval run"):
         run_eval(replace(cfg, out_dir=str(foreign)), log=lambda *_: None)
     assert (foreign / "thesis.tex").read_text() == "keep me"
     # the cache key holds every training setting: other epochs are another entry, trained anew

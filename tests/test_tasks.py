@@ -98,3 +98,16 @@ def test_draws_without_a_witness_are_rejected_and_counted(tiny_tasks):
             obstacle_tasks(env, env, np.random.default_rng(0), 1, replace(tiny_tasks, obstacle_duration_s=0.3))
     finally:
         env.close()
+
+
+def test_witness_shape_error_is_the_benchmarks_per_view_error():
+    from continuum_bench.envs.witness import shape_error_px
+    from continuum_bench.harness.metrics import shape_error_per_view_px
+
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(100, 30, 24), rng.normal(100, 30, 24)
+    assert np.allclose(shape_error_px(a, b), shape_error_per_view_px(a, b))
+    moved = a.copy()
+    moved[0] += 1.5  # u of p1 in view 1 ...
+    moved[12] += 1.5  # ... and its v: one point moved by 1.5·√2 px in view 1, none in view 2
+    assert np.allclose(shape_error_px(moved, a), (1.5 * np.sqrt(2), 0.0))
