@@ -314,10 +314,18 @@ def load_dvik_net(path: str | Path) -> DvikNet:
 
 
 def load_dvik(path: str | Path, beta: float | None = None) -> DvikController:
-    """A closed-loop DVIK controller from a checkpoint (beta overrides the trained config's)."""
+    """A closed-loop DVIK controller from a checkpoint (beta overrides the trained config's).
+
+    Its `checkpoint` attribute records what was loaded: path, sha256 of the weights, DvikConfig.
+
+    Raises:
+        CheckpointError: as `load_dvik_net`.
+    """
     net = load_dvik_net(path)
     cfg = net.config if beta is None else replace(net.config, beta=beta)
-    return DvikController(net, cfg)
+    controller = DvikController(net, cfg)
+    controller.checkpoint = {"path": str(path), "sha256": net.meta["sha256"], "config": net.meta.get("dvik_config")}
+    return controller
 
 
 # -- controller ------------------------------------------------------------------------------------
@@ -332,6 +340,7 @@ class DvikController:
         self.model = model.eval()
         self.cfg = cfg if cfg is not None else model.config
         self.meta = getattr(model, "meta", None)
+        self.checkpoint: dict | None = None  # what `load_dvik` loaded (path, sha256, config)
         self.reset()
 
     def reset(self) -> None:

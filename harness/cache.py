@@ -6,7 +6,7 @@ Files under `cache_dir` (default results/cache):
                                                    10 hex digits of the SHA-256 of every training
                                                    setting (NodeConfig) and the dataset file name
     dvik_n{samples}_seed{seed}.pt (+ .json)        DVIK
-    rl_{algo}_seed{seed}/                          SB3 model.zip + model.json
+    rl_{algo}_seed{seed}/                          model.json + policy.pt (+ SB3's model.zip)
 A cached file that cannot be used (`CheckpointError`, `DatasetError`: older schema, corrupt) is
 replaced by a fresh one; a checkpoint the user named (`checkpoints`) is never replaced: its
 errors are raised. Every cache entry is checked and built under its own file lock
@@ -192,7 +192,7 @@ def _rl(cfg: CacheSettings, algo: str, rl_cfg, out: Path, log) -> Path:
     from continuum_bench.baselines import rl
 
     try:
-        rl.resolve_checkpoint(out)  # the same lookup load_rl_controller does (folder, model.zip or model.json)
+        rl.load_policy(out)  # what load_rl_controller reads, fully checked: a corrupt entry is retrained
         log(f"{algo}: loaded {out}")
         return out
     except CheckpointError:

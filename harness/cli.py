@@ -156,8 +156,9 @@ def _add_train(sub) -> None:
         description="Train SAC or PPO (stable-baselines3, `pip install -e .[rl]`) on "
         "ContinuumBench/TendonRobotGoal-v0 with projected observations (no rendering), reward "
         "-(mean control-point error/10 px + tip error/10 mm). Evaluates on fixed goals during "
-        "training and writes OUT/model.zip (SB3 save), OUT/model.json (config, observation "
-        "scale, versions, learning curve data) and OUT/learning_curve.png.",
+        "training and writes OUT/model.json (config, observation scale, versions, learning curve "
+        "data), OUT/policy.pt (the policy's tensors: what eval loads), OUT/model.zip (SB3's "
+        "pickled save, to resume training with SB3; never loaded here) and OUT/learning_curve.png.",
     )
     t.add_argument("--algo", choices=tuple(ALGOS), default="sac", help="algorithm (default sac)")
     t.add_argument(

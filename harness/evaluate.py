@@ -266,6 +266,7 @@ def run_eval(cfg: EvalConfig, log=print) -> dict:
         "selfmodel": None
         if models is None
         else {"checkpoint": str(ckpt), "sha256": models.meta.get("sha256"), **models.meta.get("report", {})},
+        "checkpoint": getattr(controller, "checkpoint", None),  # a contender's own weights (DVIK, RL): as loaded
         "bars": BARS,
         "episodes": metrics,
         "summary": summarize(metrics),

@@ -195,6 +195,8 @@ def test_checkpoint_roundtrip_and_refusals(trained_synthetic, tmp_path):
     torch.load(path, weights_only=True)  # plain tensors and strings only
     ctrl = dvik.load_dvik(path)
     assert isinstance(ctrl, dvik.DvikController) and ctrl.cfg == net.config
+    saved = json.loads(path.with_suffix(".json").read_text())
+    assert ctrl.checkpoint == {"path": str(path), "sha256": saved["sha256"], "config": saved["dvik_config"]}
     x, u = torch.rand(2, 2, 128, 128), torch.zeros(2, 6)
     with torch.no_grad():
         torch.testing.assert_close(ctrl.model(x, u), net(x, u))

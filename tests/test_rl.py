@@ -71,8 +71,10 @@ def test_train_save_load_predict(trained, algo):
     assert side["schema"] == rl.SCHEMA and side["algo"] == algo and side["config"]["algo"] == algo
     assert side["timesteps_done"] >= side["config"]["timesteps"] and "stable_baselines3" in side["versions"]
     assert [h["timesteps"] for h in side["eval_history"]][0] == 0 and len(side["eval_history"]) == 2
+    assert side["policy_file"] == rl.POLICY_FILE and (d / rl.POLICY_FILE).is_file()
     ctrl = rl.load_rl_controller(d)
-    model, _ = rl.load_model(d / rl.MODEL_FILE)
+    assert ctrl.checkpoint == {"path": str(d / rl.POLICY_FILE), "sha256": side["policy_sha256"], "config": side["config"]}
+    model = meta["model"]  # the trained SB3 model, in memory
     env = rl.make_goal_env(rl.RlConfig(**TINY), scale=ctrl.obs_scale)
     raw, _ = env.env.reset(seed=5)  # the unscaled goal-env observation (px, m)
     scaled = env.scale.apply(raw)
@@ -100,6 +102,73 @@ def test_her_variant_trains_loads_without_env_and_relabels_with_compute_reward(t
     a, _ = rl.load_rl_controller(tmp_path).predict(harness_obs(env.env.reset(seed=1)[0]))
     assert a.shape == (6,) and np.all(np.abs(a) <= 1)
     env.close()
+
+
+class _CreatesFile:
+    """Unpickling this creates `path`: stands in for any code a crafted pickle could run."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def _craft_model_zip(zip_path, marker):
+    """Rewrite the zip's `data` entry so that SB3's `load` unpickles a `_CreatesFile(marker)`."""
+    import base64
+    import zipfile
+
+    import cloudpickle
+
+    with zipfile.ZipFile(zip_path) as z:
+        entries = {n: z.read(n) for n in z.namelist()}
+    data = json.loads(entries["data"])
+    data["policy_class"] = {":type:": "<class 'type'>", ":serialized:": base64.b64encode(cloudpickle.dumps(_CreatesFile(marker))).decode()}
+    entries["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(zip_path, "w") as z:
+        for n, b in entries.items():
+            z.writestr(n, b)
+
+
+def test_loading_a_checkpoint_never_unpickles_its_model_zip(trained, tmp_path):
+    import shutil
+
+    from stable_baselines3 import PPO
+
+    d = tmp_path / "ckpt"
+    shutil.copytree(trained["ppo"][0], d)
+    marker = tmp_path / "code_ran"
+    _craft_model_zip(d / rl.MODEL_FILE, marker)
+    for where in (d, d / rl.MODEL_FILE, d / rl.SIDECAR_FILE, d / rl.POLICY_FILE):
+        ctrl = rl.load_rl_controller(where)
+        assert ctrl.predict(harness_obs(rl.make_goal_env(rl.RlConfig(**TINY)).env.reset(seed=2)[0]))[0].shape == (6,)
+    assert not marker.exists()  # the crafted pickle was never loaded ...
+    with pytest.raises(Exception):
+        PPO.load(d / rl.MODEL_FILE)
+    assert marker.exists()  # ... while SB3's own load runs it: the crafted zip is a real exploit
+
+
+def test_altered_or_old_rl_checkpoints_are_refused(trained, tmp_path):
+    import shutil
+
+    from continuum_bench.checkpoint import CheckpointError
+
+    d = tmp_path / "ckpt"
+    shutil.copytree(trained["sac"][0], d)
+    blob = torch.load(d / rl.POLICY_FILE, weights_only=True)
+    key = next(k for k, t in blob["policy"].items() if t.is_floating_point())
+    blob["policy"][key] = blob["policy"][key] + 1e-3  # weights changed after saving
+    torch.save(blob, d / rl.POLICY_FILE)
+    with pytest.raises(CheckpointError, match="sha256"):
+        rl.load_rl_controller(d)
+    side = json.loads((d / rl.SIDECAR_FILE).read_text())
+    (d / rl.SIDECAR_FILE).write_text(json.dumps({**side, "schema_version": 1}))
+    with pytest.raises(CheckpointError, match="retrain"):
+        rl.load_rl_controller(d)
+    (d / rl.SIDECAR_FILE).write_text(json.dumps({**side, "policy_file": "../elsewhere.pt"}))
+    with pytest.raises(CheckpointError, match="policy_file"):
+        rl.load_rl_controller(d)
 
 
 def test_her_needs_sac():

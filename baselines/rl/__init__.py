@@ -3,8 +3,8 @@
 Modules
     config      `RlConfig`, `ALGOS` (name -> SB3 class name), `DEFAULT_TIMESTEPS`, file names.
     wrappers    the training env: `make_goal_env`, `NormalizedGoalObs`, `ObsScale`.
-    training    `train_rl`, `build_model`, `evaluate_policy_goals`, `plot_learning_curve`.
-    controller  `resolve_checkpoint`, `load_model`, `load_rl_controller`, `RlController`.
+    training    `train_rl`, `build_model`, `build_policy`, `evaluate_policy_goals`, `plot_learning_curve`.
+    controller  `resolve_checkpoint`, `load_policy`, `load_rl_controller`, `RlController`.
 
 Training (`train_rl`, `continuum-bench train rl`)
     `TendonRobotGoalEnv` (registered as ContinuumBench/TendonRobotGoal-v0) with
@@ -12,7 +12,8 @@ Training (`train_rl`, `continuum-bench train rl`)
     from the straight pose to a random reachable (shape, tip) goal, observations scaled to order
     one by a fixed affine map (`ObsScale`). The reward is the env's own,
     r = -(mean control-point error / 10 px + tip error / 0.01 m). HER (`HerReplayBuffer`,
-    strategy "future") is a flag for SAC. Writes OUT/model.zip, OUT/model.json (the sidecar) and
+    strategy "future") is a flag for SAC. Writes OUT/model.json (the sidecar), OUT/policy.pt (the
+    policy's tensors), OUT/model.zip (SB3's pickled save, for resuming training only) and
     OUT/learning_curve.png. The budget of the published numbers is `DEFAULT_TIMESTEPS`; docs/rl.md
     reports what it costs and the results.
 
@@ -33,15 +34,18 @@ from continuum_bench.baselines.rl.config import (
     GOAL_ENV_ID,
     INSTALL_HINT,
     MODEL_FILE,
+    POLICY_FILE,
+    POLICY_SCHEMA,
     SCHEMA,
     SCHEMA_VERSION,
     SIDECAR_FILE,
     RlConfig,
     require_sb3,
 )
-from continuum_bench.baselines.rl.controller import RlController, load_model, load_rl_controller, resolve_checkpoint
+from continuum_bench.baselines.rl.controller import RlController, load_policy, load_rl_controller, resolve_checkpoint
 from continuum_bench.baselines.rl.training import (
     build_model,
+    build_policy,
     curve_title,
     default_out_dir,
     evaluate_policy_goals,
@@ -57,6 +61,8 @@ __all__ = [
     "GOAL_ENV_ID",
     "INSTALL_HINT",
     "MODEL_FILE",
+    "POLICY_FILE",
+    "POLICY_SCHEMA",
     "ROBOT_LENGTH_M",
     "SCHEMA",
     "SCHEMA_VERSION",
@@ -66,10 +72,11 @@ __all__ = [
     "RlConfig",
     "RlController",
     "build_model",
+    "build_policy",
     "curve_title",
     "default_out_dir",
     "evaluate_policy_goals",
-    "load_model",
+    "load_policy",
     "load_rl_controller",
     "make_goal_env",
     "plot_learning_curve",

@@ -5,8 +5,9 @@ checks against it, the CLI takes its `--algo` choices from it and training and l
 SB3 class from it. `DEFAULT_TIMESTEPS` is the budget of the published numbers, in env steps
 (docs/rl.md says how it was chosen).
 
-Artefacts of one run (`train_rl`): OUT/`MODEL_FILE` (SB3 `save`), OUT/`SIDECAR_FILE` (JSON of
-schema `SCHEMA` version `SCHEMA_VERSION`) and OUT/`CURVE_FILE`.
+Artefacts of one run (`train_rl`): OUT/`SIDECAR_FILE` (JSON of schema `SCHEMA` version
+`SCHEMA_VERSION`), OUT/`POLICY_FILE` (the policy's tensors, schema `POLICY_SCHEMA`; what inference
+loads), OUT/`MODEL_FILE` (SB3 `save`, pickled: for resuming training only) and OUT/`CURVE_FILE`.
 
 stable-baselines3 is an optional extra (`INSTALL_HINT`); nothing here imports it except
 `require_sb3`.
@@ -17,15 +18,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 SCHEMA = "continuum_bench.rl"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: the policy's tensors in POLICY_FILE (version 1 had only the pickled model.zip)
 ALGOS: dict[str, str] = {"sac": "SAC", "ppo": "PPO"}  # name -> stable_baselines3 class name
 OFF_POLICY_ALGOS: tuple[str, ...] = ("sac",)  # those that take a replay buffer (and so HER)
 GOAL_ENV_ID = "ContinuumBench/TendonRobotGoal-v0"
 DEFAULT_TIMESTEPS: dict[str, int] = {"sac": 25_000, "ppo": 100_000}  # env steps of the published runs
 INSTALL_HINT = "pip install -e .[rl]"
 MODEL_FILE, SIDECAR_FILE, CURVE_FILE = "model.zip", "model.json", "learning_curve.png"
+POLICY_FILE = "policy.pt"  # the policy's state dict (`continuum_bench.checkpoint.save_torch`): what inference loads
+POLICY_SCHEMA = "continuum_bench.rl_policy"
 CHECKPOINT_HINT = (
-    f"an RL checkpoint is a folder with {MODEL_FILE} and {SIDECAR_FILE}; train one with `continuum-bench train rl`"
+    f"an RL checkpoint is a folder with {SIDECAR_FILE} and {POLICY_FILE}; train one with `continuum-bench train rl`"
 )
 
 

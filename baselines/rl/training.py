@@ -3,7 +3,9 @@
 `train_rl(cfg, out)` trains SAC (optionally with HER, strategy "future") or PPO from
 stable-baselines3 on the scaled goal env (`make_goal_env`) and writes
 
-    OUT/model.zip           SB3 `save`
+    OUT/model.zip           SB3 `save`, for resuming training with SB3 (never loaded here: it is pickled)
+    OUT/policy.pt           the policy's tensors (`continuum_bench.checkpoint.save_torch`, with its
+                            policy.json): what `load_rl_controller` loads, with weights_only=True
     OUT/model.json          sidecar (schema `SCHEMA` v`SCHEMA_VERSION`, written atomically):
                             config, observation scale, reward config, versions, machine, wall and
                             training time, evaluation history
@@ -33,6 +35,8 @@ from continuum_bench.baselines.rl.config import (
     GOAL_ENV_ID,
     INSTALL_HINT,
     MODEL_FILE,
+    POLICY_FILE,
+    POLICY_SCHEMA,
     SCHEMA,
     SCHEMA_VERSION,
     SIDECAR_FILE,
@@ -40,7 +44,7 @@ from continuum_bench.baselines.rl.config import (
     require_sb3,
 )
 from continuum_bench.baselines.rl.wrappers import NormalizedGoalObs, make_goal_env
-from continuum_bench.checkpoint import config_from_dict, write_json
+from continuum_bench.checkpoint import config_from_dict, save_torch, tensors_digest, write_json
 
 
 def evaluate_policy_goals(model, env: NormalizedGoalObs, n_episodes: int, seed: int) -> dict:
@@ -191,6 +195,24 @@ def _versions() -> dict:
     }
 
 
+def policy_kwargs(cfg: RlConfig) -> dict:
+    """The SB3 `policy_kwargs` of `cfg.algo`'s "MultiInputPolicy" (training and loading use the same)."""
+    if cfg.algo == "sac":
+        return dict(net_arch=list(cfg.net_arch))
+    return dict(net_arch=list(cfg.net_arch), log_std_init=cfg.log_std_init)
+
+
+def build_policy(cfg: RlConfig, observation_space, action_space):
+    """The untrained SB3 policy of `cfg` (the networks only: no algorithm, env or replay buffer), on CPU.
+
+    Its parameters are those of `build_model(cfg, venv).policy` for a venv with these spaces, so
+    a saved `policy.state_dict()` loads into it.
+    """
+    sb3 = require_sb3()
+    policy_class = getattr(sb3, ALGOS[cfg.algo]).policy_aliases["MultiInputPolicy"]
+    return policy_class(observation_space, action_space, lambda _progress: 0.0, **policy_kwargs(cfg))
+
+
 def build_model(cfg: RlConfig, venv, tensorboard_dir: str | Path | None = None):
     """The untrained SB3 model (`ALGOS[cfg.algo]`, "MultiInputPolicy") on the vectorized env `venv`.
 
@@ -222,7 +244,7 @@ def build_model(cfg: RlConfig, venv, tensorboard_dir: str | Path | None = None):
         from stable_baselines3 import HerReplayBuffer
 
         kw = dict(
-            policy_kwargs=dict(net_arch=list(cfg.net_arch)),
+            policy_kwargs=policy_kwargs(cfg),
             batch_size=cfg.batch_size,
             buffer_size=int(cfg.buffer_size or cfg.total_timesteps),
             learning_starts=min(cfg.learning_starts, max(cfg.total_timesteps // 2, 1)),
@@ -246,7 +268,7 @@ def build_model(cfg: RlConfig, venv, tensorboard_dir: str | Path | None = None):
         gae_lambda=cfg.gae_lambda,
         clip_range=cfg.clip_range,
         ent_coef=cfg.ent_coef,
-        policy_kwargs=dict(net_arch=list(cfg.net_arch), log_std_init=cfg.log_std_init),
+        policy_kwargs=policy_kwargs(cfg),
         **common,
     )
 
@@ -297,12 +319,20 @@ def train_rl(
     )
     wall = time.perf_counter() - t0
     model_path = out / MODEL_FILE
-    model.save(model_path)
+    model.save(model_path)  # for resuming training with SB3; continuum_bench never loads it (it is pickled)
+    policy = {"policy": model.policy.state_dict()}  # what `load_rl_controller` loads (tensors only)
+    save_torch(
+        out / POLICY_FILE,
+        {"schema": POLICY_SCHEMA, "schema_version": SCHEMA_VERSION, "algo": cfg.algo, "config": asdict(cfg)},
+        policy,
+    )
     train_s = wall - ev.eval_s
     meta = {
         "schema": SCHEMA,
         "schema_version": SCHEMA_VERSION,
         "model_file": MODEL_FILE,
+        "policy_file": POLICY_FILE,
+        "policy_sha256": tensors_digest(policy),
         "algo": cfg.algo,
         "config": asdict(cfg),
         "timesteps_done": int(model.num_timesteps),
