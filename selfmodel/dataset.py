@@ -46,6 +46,11 @@ SCHEMA_VERSION = 2
 IMAGE_VIEW = "view1"  # the view whose frames are stored (DVIK is single-view)
 IMAGE_PX = 128  # stored frames are IMAGE_PX × IMAGE_PX grayscale
 IMAGE_ARRAYS = ("view1_t0", "view1_t1")  # optional: present in image-mode datasets only
+MIN_SAMPLES = 8  # `load` refuses smaller files: training holds out part of every episode
+# `load`'s plausibility ranges: values outside are a unit or scaling error, not a robot
+U_LIMIT = 1.0 + 1e-6  # commands are normalized to [-1, 1]
+SHAPE_LIMIT_PX = 1e4  # control points, image px (the cameras are 256 px wide)
+TIP_LIMIT_M = 10.0  # tip positions, m (the robot is ~0.2 m long)
 _LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)  # ITU-R BT.601
 
 
@@ -255,6 +260,15 @@ def save(ds: Dataset, path: str | Path) -> Path:
 
 
 def load(path: str | Path) -> Dataset:
+    """Read and check a dataset written by `save`.
+
+    Raises:
+        DatasetError: missing or unreadable file; meta_json that is not a JSON object of this
+            schema and version, or without a positive `control_dt_s`; missing, mis-shaped or
+            non-finite arrays; fewer than `MIN_SAMPLES` samples; values outside the plausibility
+            ranges (`U_LIMIT`, `SHAPE_LIMIT_PX`, `TIP_LIMIT_M`); image arrays that do not match
+            meta_json's `images`.
+    """
     path = Path(path)
     if not path.exists():
         raise DatasetError(f"{path}: no such dataset; make one with `continuum-bench collect --out {path}`")
@@ -265,7 +279,13 @@ def load(path: str | Path) -> Dataset:
         raise DatasetError(f"{path}: not a readable .npz dataset ({exc})") from exc
     if "meta_json" not in files:
         raise DatasetError(f"{path}: no meta_json entry; this is not a continuum_bench dataset")
-    meta = json.loads(str(files["meta_json"]))
+    again = "collect it again with `continuum-bench collect`"
+    try:
+        meta = json.loads(str(files["meta_json"]))
+    except ValueError as exc:
+        raise DatasetError(f"{path}: meta_json is not valid JSON ({exc}); {again}") from exc
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{path}: meta_json is a JSON {type(meta).__name__}, not an object; {again}")
     if meta.get("schema") != SCHEMA or meta.get("schema_version") != SCHEMA_VERSION:
         raise DatasetError(
             f"{path}: schema {meta.get('schema')!r} version {meta.get('schema_version')!r}, but this "
@@ -286,6 +306,23 @@ def load(path: str | Path) -> Dataset:
             raise DatasetError(f"{path}: array {name!r} contains NaN or inf")
         n = len(a)
         arrays[name] = a
+    dt = meta.get("control_dt_s")
+    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not np.isfinite(dt) or dt <= 0:
+        raise DatasetError(f"{path}: meta_json control_dt_s must be a positive number of seconds, got {dt!r}; {again}")
+    if n < MIN_SAMPLES:
+        raise DatasetError(f"{path}: {n} samples; training needs at least {MIN_SAMPLES} (collect more with --samples)")
+    for names, limit, unit in (
+        (("u",), U_LIMIT, ""),
+        (("shape_t0", "shape_t1"), SHAPE_LIMIT_PX, " px"),
+        (("tip_t0", "tip_t1"), TIP_LIMIT_M, " m"),
+    ):
+        for name in names:
+            worst = float(np.abs(arrays[name]).max())
+            if worst > limit:
+                raise DatasetError(
+                    f"{path}: |{name}| reaches {worst:.6g}{unit}, beyond {limit:g}{unit} (commands are normalized "
+                    f"to [-1, 1], shapes in image px, tips in m): a unit or scaling error; {again}"
+                )
     present = [k for k in IMAGE_ARRAYS if k in files]
     if present and len(present) != len(IMAGE_ARRAYS):
         raise DatasetError(f"{path}: has image array(s) {present} but not all of {list(IMAGE_ARRAYS)}")

@@ -42,7 +42,12 @@ def _synthetic_dataset(n=120, seed=0):
         tip_t1=z(3),
         u=u,
         episode=np.repeat(np.arange(2), n // 2).astype(np.int32),
-        meta={"schema": dataset.SCHEMA, "schema_version": dataset.SCHEMA_VERSION, "images": {"view": "view1"}},
+        meta={
+            "schema": dataset.SCHEMA,
+            "schema_version": dataset.SCHEMA_VERSION,
+            "images": {"view": "view1"},
+            "control_dt_s": 0.05,
+        },
         view1_t0=np.roll(imgs, 1, axis=0),
         view1_t1=imgs,
     )

@@ -59,3 +59,53 @@ def test_reset_options_are_checked(env):
 def test_images_in_the_observation_need_image_mode():
     with pytest.raises(ValueError, match="include_images=True needs obs_mode='image'"):
         TendonRobotEnv(obs_mode="projected", include_images=True)
+
+
+# -- datasets --------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def dataset_file(tmp_path_factory):
+    from continuum_bench.selfmodel import dataset
+
+    ds = dataset.collect(dataset.CollectConfig(n_samples=12, seed=1, obs_mode="projected"), progress=False)
+    return dataset.save(ds, tmp_path_factory.mktemp("data") / "d.npz")
+
+
+def _altered(path, tmp_path, **changes):
+    """A copy of the dataset at `path` with arrays (or meta_json, as text) replaced."""
+    z = dict(np.load(path))
+    for k, v in changes.items():
+        z[k] = np.array(v) if k == "meta_json" else v(z[k])
+    out = tmp_path / "altered.npz"
+    np.savez(out, **z)
+    return out
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"u": lambda u: u + 1.5}, r"\|u\| reaches .*beyond 1 .*unit or scaling error"),
+        ({"shape_t0": lambda s: s * 1e6}, r"\|shape_t0\| reaches .* px"),
+        ({"tip_t1": lambda t: t * 1e3}, r"\|tip_t1\| reaches .* m"),
+        ({k: (lambda a: a[:3]) for k in ("shape_t0", "shape_t1", "tip_t0", "tip_t1", "u", "episode")}, "3 samples"),
+        ({"meta_json": "[1, 2]"}, "not an object"),
+        ({"meta_json": "{not json"}, "not valid JSON"),
+    ],
+    ids=["u-range", "shape-scale", "tip-scale", "too-few", "meta-list", "meta-garbage"],
+)
+def test_implausible_or_malformed_datasets_are_refused(dataset_file, tmp_path, changes, message):
+    from continuum_bench.selfmodel import dataset
+
+    with pytest.raises(dataset.DatasetError, match=message):
+        dataset.load(_altered(dataset_file, tmp_path, **changes))
+
+
+@pytest.mark.parametrize("dt", [-0.05, 0, "fast", None, float("inf")])
+def test_dataset_control_period_must_be_positive(dataset_file, tmp_path, dt):
+    import json
+
+    from continuum_bench.selfmodel import dataset
+
+    meta = json.loads(str(np.load(dataset_file)["meta_json"]))
+    meta["control_dt_s"] = dt
+    with pytest.raises(dataset.DatasetError, match="control_dt_s must be a positive number"):
+        dataset.load(_altered(dataset_file, tmp_path, meta_json=json.dumps(meta)))

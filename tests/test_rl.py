@@ -73,7 +73,11 @@ def test_train_save_load_predict(trained, algo):
     assert [h["timesteps"] for h in side["eval_history"]][0] == 0 and len(side["eval_history"]) == 2
     assert side["policy_file"] == rl.POLICY_FILE and (d / rl.POLICY_FILE).is_file()
     ctrl = rl.load_rl_controller(d)
-    assert ctrl.checkpoint == {"path": str(d / rl.POLICY_FILE), "sha256": side["policy_sha256"], "config": side["config"]}
+    assert ctrl.checkpoint == {
+        "path": str(d / rl.POLICY_FILE),
+        "sha256": side["policy_sha256"],
+        "config": side["config"],
+    }
     model = meta["model"]  # the trained SB3 model, in memory
     env = rl.make_goal_env(rl.RlConfig(**TINY), scale=ctrl.obs_scale)
     raw, _ = env.env.reset(seed=5)  # the unscaled goal-env observation (px, m)
@@ -124,7 +128,10 @@ def _craft_model_zip(zip_path, marker):
     with zipfile.ZipFile(zip_path) as z:
         entries = {n: z.read(n) for n in z.namelist()}
     data = json.loads(entries["data"])
-    data["policy_class"] = {":type:": "<class 'type'>", ":serialized:": base64.b64encode(cloudpickle.dumps(_CreatesFile(marker))).decode()}
+    data["policy_class"] = {
+        ":type:": "<class 'type'>",
+        ":serialized:": base64.b64encode(cloudpickle.dumps(_CreatesFile(marker))).decode(),
+    }
     entries["data"] = json.dumps(data).encode()
     with zipfile.ZipFile(zip_path, "w") as z:
         for n, b in entries.items():
@@ -144,7 +151,7 @@ def test_loading_a_checkpoint_never_unpickles_its_model_zip(trained, tmp_path):
         ctrl = rl.load_rl_controller(where)
         assert ctrl.predict(harness_obs(rl.make_goal_env(rl.RlConfig(**TINY)).env.reset(seed=2)[0]))[0].shape == (6,)
     assert not marker.exists()  # the crafted pickle was never loaded ...
-    with pytest.raises(Exception):
+    with pytest.raises(TypeError, match="not callable"):  # SB3 fails only after unpickling the object
         PPO.load(d / rl.MODEL_FILE)
     assert marker.exists()  # ... while SB3's own load runs it: the crafted zip is a real exploit
 

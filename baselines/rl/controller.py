@@ -161,11 +161,16 @@ def load_policy(path: str | Path, device: str = "cpu"):
     cfg = config_from_dict(RlConfig, meta.get("config"), where=f"{policy_path.parent / SIDECAR_FILE}: config")
     scale = config_from_dict(ObsScale, meta.get("obs_scale"), where=f"{policy_path.parent / SIDECAR_FILE}: obs_scale")
     pmeta, states = load_torch(
-        policy_path, schema=POLICY_SCHEMA, version=SCHEMA_VERSION, parts=("policy",), hint=CHECKPOINT_HINT, label="RL policy"
+        policy_path,
+        schema=POLICY_SCHEMA,
+        version=SCHEMA_VERSION,
+        parts=("policy",),
+        hint=CHECKPOINT_HINT,
+        label="RL policy",
     )
     if pmeta["sha256"] != meta.get("policy_sha256"):
         raise CheckpointError(
-            f"{policy_path}: these weights are not the ones its sidecar {SIDECAR_FILE} was written with; {CHECKPOINT_HINT}"
+            f"{policy_path}: these weights are not those its sidecar {SIDECAR_FILE} was written with; {CHECKPOINT_HINT}"
         )
     env = make_goal_env(cfg, scale)
     try:
@@ -175,7 +180,9 @@ def load_policy(path: str | Path, device: str = "cpu"):
     try:
         policy.load_state_dict(states["policy"], strict=True)
     except RuntimeError as exc:
-        raise CheckpointError(f"{policy_path}: the tensors do not fit the policy of its config ({exc}); {CHECKPOINT_HINT}") from exc
+        raise CheckpointError(
+            f"{policy_path}: the tensors do not fit the policy of its config ({exc}); {CHECKPOINT_HINT}"
+        ) from exc
     policy.set_training_mode(False)
     return policy.to(torch.device(device)), meta
 
