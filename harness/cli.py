@@ -95,7 +95,13 @@ def _add_collect(sub) -> None:
         default="image",
         help="image: render and encode (what the controller sees, default); projected: no rendering",
     )
-    p.add_argument("--out", default="results/cache/dataset.npz", help="output file (default results/cache/dataset.npz)")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="output file (default: image mode, the eval cache's results/cache/dataset_v2_nN_seedS.npz, so "
+        "`eval --samples N --seed S` uses it; projected mode, results/cache/dataset_projected_nN_seedS.npz)",
+    )
+    p.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     p.set_defaults(func=commands.cmd_collect)
 
 
@@ -111,7 +117,11 @@ def _add_train(sub) -> None:
         "period, command held) on a dataset; print held-out one-step errors (px, mm) and a "
         "20-step open-loop rollout error; save a checkpoint (state_dict + JSON metadata).",
     )
-    t.add_argument("--data", default="results/cache/dataset.npz", help="dataset from `continuum-bench collect`")
+    t.add_argument(
+        "--data",
+        default=None,
+        help="dataset from `continuum-bench collect` (default: the main job's, results/cache/dataset_v2_n1000_seed0.npz)",
+    )
     t.add_argument(
         "--out", default="results/cache/selfmodel.pt", help="checkpoint path (a .json sidecar is written too)"
     )
@@ -140,8 +150,9 @@ def _add_train(sub) -> None:
     )
     t.add_argument(
         "--data",
-        default="results/cache/dataset.npz",
-        help="image-mode dataset from `continuum-bench collect` (schema v2, with view-1 frames)",
+        default=None,
+        help="image-mode dataset from `continuum-bench collect` (schema v2, with view-1 frames; default: the "
+        "main job's, results/cache/dataset_v2_n1000_seed0.npz)",
     )
     t.add_argument("--out", default="results/cache/dvik.pt", help="checkpoint path (a .json sidecar is written too)")
     t.add_argument("--epochs", type=COUNT, default=None, help="training epochs (default: DvikConfig's)")

@@ -46,11 +46,45 @@ def cmd_bench_env(args: argparse.Namespace) -> int:
     return 0
 
 
+CACHE_DIR = "results/cache"  # EvalConfig's default cache_dir
+
+
+def cached_dataset_path(n_samples: int = 1000, seed: int = 0) -> Path:
+    """The file `eval --samples n_samples --seed seed` collects into and reads (harness/cache.py)."""
+    from types import SimpleNamespace
+
+    from continuum_bench.harness.cache import dataset_path
+
+    return dataset_path(SimpleNamespace(cache_dir=CACHE_DIR, n_samples=n_samples, seed=seed))
+
+
+def _dataset_arg(args: argparse.Namespace) -> Path:
+    """--data, or the main job's cached dataset; a missing file is a one-line error saying how to make it."""
+    path = Path(args.data) if args.data is not None else cached_dataset_path()
+    if not path.exists():
+        raise FileNotFoundError(
+            f"{path}: no such dataset; make it with `continuum-bench collect`"
+            + ("" if args.data is not None else " (or `bash scripts/run_eval.sh`, which caches it)")
+            + ", or name one with --data"
+        )
+    return path
+
+
 def cmd_collect(args: argparse.Namespace) -> int:
+    from continuum_bench.harness.cache import cache_lock
     from continuum_bench.selfmodel import dataset
 
+    if args.out is not None:
+        out = Path(args.out)
+    elif args.obs_mode == "image":
+        out = cached_dataset_path(args.samples, args.seed)  # what eval with these settings would collect
+    else:
+        out = Path(CACHE_DIR) / f"dataset_projected_n{args.samples}_seed{args.seed}.npz"
+    if out.exists() and not args.force:
+        raise FileExistsError(f"{out} exists; pass --force to overwrite it, or --out another file")
     ds = dataset.collect(dataset.CollectConfig(n_samples=args.samples, seed=args.seed, obs_mode=args.obs_mode))
-    path = dataset.save(ds, args.out)
+    with cache_lock(out):  # an eval reading the same cache entry waits
+        path = dataset.save(ds, out)
     print(
         f"wrote {path}: {len(ds)} samples (schema {dataset.SCHEMA} v{dataset.SCHEMA_VERSION}, seed {args.seed}, "
         f"{args.obs_mode} observations, control period {ds.control_dt_s} s)"
@@ -62,7 +96,7 @@ def cmd_train_selfmodel(args: argparse.Namespace) -> int:
     from continuum_bench.harness.cache import format_training_report
     from continuum_bench.selfmodel import dataset, node, training
 
-    ds = dataset.load(args.data)
+    ds = dataset.load(_dataset_arg(args))
     kw = {"seed": args.seed}
     if args.epochs is not None:
         kw["epochs"] = args.epochs
@@ -88,7 +122,8 @@ def cmd_train_dvik(args: argparse.Namespace) -> int:
     from continuum_bench.baselines import dvik
     from continuum_bench.selfmodel import dataset
 
-    ds = dataset.load(args.data)
+    data = _dataset_arg(args)
+    ds = dataset.load(data)
     kw = {"seed": args.seed}
     if args.epochs is not None:
         kw["epochs"] = args.epochs
@@ -97,7 +132,7 @@ def cmd_train_dvik(args: argparse.Namespace) -> int:
     try:
         net, meta = dvik.train_dvik(ds, dvik.DvikConfig(**kw))
     except dvik.DvikError as exc:
-        print(f"{args.data}: {exc}", file=sys.stderr)
+        print(f"{data}: {exc}", file=sys.stderr)
         return 2
     path = dvik.save_dvik(net, args.out, meta)
     print(dvik.format_report(meta["report"]))
