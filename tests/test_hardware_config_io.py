@@ -40,6 +40,15 @@ def test_template_roundtrip_and_mapping(tmp_path):
         (lambda d: d.update(max_step_deg_per_period=0), "max_step_deg_per_period"),
         (lambda d: d["tip_tracker"].update(kind="laser"), "tip_tracker.kind"),
         (lambda d: d.pop("servos"), "missing field 'servos'"),
+        (lambda d: d["cameras"][0].update(base_point_px=5), r"base_point_px must be two finite numbers"),
+        (lambda d: d["cameras"][1].update(base_point_px=[1, "x"]), r"base_point_px must be two finite numbers"),
+        (lambda d: d["servos"][0].update(channel=True), "channel must be an integer"),
+        (lambda d: d["servos"][4].update(direction=True), "direction must be"),
+        (lambda d: d["cameras"][0].update(fps=float("inf")), r"fps must be a finite number"),
+        (lambda d: d["tip_tracker"].update(stale_after_s=float("inf")), "stale_after_s must be a finite number"),
+        (lambda d: d["cameras"][1].update(device=None), "device must be an OpenCV device index"),
+        (lambda d: d.update(control_dt_s="fast"), "control_dt_s must be a finite number"),
+        (lambda d: d.update(baud_rate=True), "baud_rate must be a positive integer"),
     ],
 )
 def test_calibration_errors_are_clear(edit, match):

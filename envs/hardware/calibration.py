@@ -149,6 +149,20 @@ def _check(cond: bool, msg: str) -> None:
         raise CalibrationError(msg)
 
 
+def _is_int(v) -> bool:
+    """An integer that is not a bool (JSON true/false must not pass as 1/0)."""
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _is_number(v) -> bool:
+    """A finite real number that is not a bool (JSON Infinity and NaN are refused)."""
+    return (
+        isinstance(v, (int, float, np.integer, np.floating))
+        and not isinstance(v, (bool, np.bool_))
+        and bool(np.isfinite(v))
+    )
+
+
 def validate(c: Calibration) -> None:
     _check(c.schema == SCHEMA, f"schema must be {SCHEMA!r}, got {c.schema!r}")
     _check(
@@ -160,6 +174,8 @@ def validate(c: Calibration) -> None:
     )
     names = [s.input_name for s in c.servos]
     _check(tuple(names) == INPUT_NAMES, f"servos: input_name must be {list(INPUT_NAMES)} in this order, got {names}")
+    bad = [s.channel for s in c.servos if not _is_int(s.channel)]
+    _check(not bad, f"servos: channel must be an integer 0..5, got {bad}")
     chans = sorted(s.channel for s in c.servos)
     _check(
         chans == list(range(N_INPUTS)),
@@ -169,8 +185,14 @@ def validate(c: Calibration) -> None:
         where = f"servos[{s.input_name}]"
         for name in ("zero_offset_deg", "cable_mm_per_deg", "min_deg", "max_deg"):
             v = getattr(s, name)
-            _check(isinstance(v, (int, float)) and np.isfinite(v), f"{where}.{name} must be a finite number, got {v!r}")
-        _check(s.direction in (1, -1), f"{where}.direction must be +1 or -1, got {s.direction!r}")
+            _check(_is_number(v), f"{where}.{name} must be a finite number, got {v!r}")
+        _check(
+            s.safe_deg is None or _is_number(s.safe_deg),
+            f"{where}.safe_deg must be null or a number, got {s.safe_deg!r}",
+        )
+        _check(
+            _is_int(s.direction) and s.direction in (1, -1), f"{where}.direction must be +1 or -1, got {s.direction!r}"
+        )
         _check(s.cable_mm_per_deg > 0, f"{where}.cable_mm_per_deg must be > 0, got {s.cable_mm_per_deg}")
         _check(
             0.0 <= s.min_deg < s.max_deg <= 180.0,
@@ -184,8 +206,10 @@ def validate(c: Calibration) -> None:
             s.min_deg <= s.safe_angle_deg <= s.max_deg,
             f"{where}.safe_deg {s.safe_angle_deg} lies outside [min_deg, max_deg]",
         )
+    for name in ("max_cable_displacement_mm", "max_step_deg_per_period", "control_dt_s", "reset_settle_s"):
+        _check(_is_number(getattr(c, name)), f"{name} must be a finite number, got {getattr(c, name)!r}")
     _check(
-        np.isfinite(c.max_cable_displacement_mm) and c.max_cable_displacement_mm > 0,
+        c.max_cable_displacement_mm > 0,
         f"max_cable_displacement_mm must be > 0, got {c.max_cable_displacement_mm}",
     )
     _check(
@@ -194,28 +218,43 @@ def validate(c: Calibration) -> None:
     )
     _check(0 < c.control_dt_s <= 1.0, f"control_dt_s must be in (0, 1] s, got {c.control_dt_s}")
     _check(c.reset_settle_s >= 0, f"reset_settle_s must be >= 0, got {c.reset_settle_s}")
+    _check(_is_int(c.baud_rate) and c.baud_rate > 0, f"baud_rate must be a positive integer, got {c.baud_rate!r}")
     _check(
-        isinstance(c.baud_rate, int) and c.baud_rate > 0, f"baud_rate must be a positive integer, got {c.baud_rate!r}"
+        isinstance(c.serial_port, str) and c.serial_port != "",
+        f"serial_port must be a device path such as /dev/ttyACM0, got {c.serial_port!r}",
     )
     views = [cam.view for cam in c.cameras]
     _check(sorted(views) == sorted(VIEWS), f"cameras: need one entry per view {list(VIEWS)}, got {views}")
     for cam in c.cameras:
         where = f"cameras[{cam.view}]"
         _check(
-            len(cam.base_point_px) == 2 and all(np.isfinite(v) for v in cam.base_point_px),
+            (_is_int(cam.device) and cam.device >= 0) or (isinstance(cam.device, str) and cam.device != ""),
+            f"{where}.device must be an OpenCV device index >= 0 or a path/URL, got {cam.device!r}",
+        )
+        _check(
+            isinstance(cam.base_point_px, (tuple, list))
+            and len(cam.base_point_px) == 2
+            and all(_is_number(v) for v in cam.base_point_px),
             f"{where}.base_point_px must be two finite numbers (u, v), got {cam.base_point_px!r}",
         )
         _check(
-            isinstance(cam.threshold, int) and 1 <= cam.threshold <= 254,
+            _is_int(cam.threshold) and 1 <= cam.threshold <= 254,
             f"{where}.threshold must be an integer 1..254, got {cam.threshold!r}",
         )
-        _check(cam.width_px > 0 and cam.height_px > 0, f"{where}: width_px and height_px must be > 0")
-        _check(cam.fps > 0, f"{where}.fps must be > 0, got {cam.fps}")
+        _check(
+            _is_int(cam.width_px) and _is_int(cam.height_px) and cam.width_px > 0 and cam.height_px > 0,
+            f"{where}: width_px and height_px must be positive integers, got {cam.width_px!r} x {cam.height_px!r}",
+        )
+        _check(_is_number(cam.fps) and cam.fps > 0, f"{where}.fps must be a finite number > 0, got {cam.fps!r}")
     t = c.tip_tracker
     _check(t.kind in ("none", "udp"), f"tip_tracker.kind must be 'none' or 'udp', got {t.kind!r}")
     _check(t.units in ("m", "mm"), f"tip_tracker.units must be 'm' or 'mm', got {t.units!r}")
-    _check(0 < t.port < 65536, f"tip_tracker.port must be 1..65535, got {t.port}")
-    _check(t.stale_after_s > 0, f"tip_tracker.stale_after_s must be > 0, got {t.stale_after_s}")
+    _check(_is_int(t.port) and 0 < t.port < 65536, f"tip_tracker.port must be an integer 1..65535, got {t.port!r}")
+    _check(isinstance(t.host, str), f"tip_tracker.host must be an address string, got {t.host!r}")
+    _check(
+        _is_number(t.stale_after_s) and t.stale_after_s > 0,
+        f"tip_tracker.stale_after_s must be a finite number > 0, got {t.stale_after_s!r}",
+    )
 
 
 def _build(cls, d: dict, where: str):
@@ -244,8 +283,8 @@ def from_dict(d: dict) -> Calibration:
     cams = []
     for i, cam in enumerate(d["cameras"]):
         cam = dict(cam) if isinstance(cam, dict) else cam
-        if isinstance(cam, dict) and "base_point_px" in cam:
-            cam["base_point_px"] = tuple(float(v) for v in cam["base_point_px"])
+        if isinstance(cam, dict) and isinstance(cam.get("base_point_px"), list):
+            cam["base_point_px"] = tuple(cam["base_point_px"])  # validated (two finite numbers) by `validate`
         cams.append(_build(CameraCalibration, cam, f"cameras[{i}]"))
     d["cameras"] = tuple(cams)
     if "tip_tracker" in d:
