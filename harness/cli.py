@@ -120,7 +120,8 @@ def _add_train(sub) -> None:
     t.add_argument(
         "--data",
         default=None,
-        help="dataset from `continuum-bench collect` (default: the main job's, results/cache/dataset_v2_n1000_seed0.npz)",
+        help="dataset from `continuum-bench collect` "
+        "(default: the main job's, results/cache/dataset_v2_n1000_seed0.npz)",
     )
     t.add_argument(
         "--out", default="results/cache/selfmodel.pt", help="checkpoint path (a .json sidecar is written too)"
