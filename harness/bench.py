@@ -52,12 +52,15 @@ def bench_env(n_steps: int = 200, seed: int = 0, repeats: int = 5, warmup_s: flo
     return results
 
 
-def bench_control(checkpoint: str | None = None, steps: int = 300, seed: int = 0, warmup_steps: int = 30) -> dict:
+def bench_control(
+    checkpoint: str | None = None, steps: int = 300, seed: int = 0, warmup_steps: int = 30, torch_threads: int = 1
+) -> dict:
     """Median and 95th-percentile wall time of one node-controller step per Jacobian mode.
 
     One step = both self-model Jacobians, the damped pseudo-inverses, the obstacle terms of both
     views and the integration to the next command. States are drawn from a short random episode
-    of the projected-mode env (render-free), with an obstacle in view.
+    of the projected-mode env (render-free), with an obstacle in view. `torch_threads`: torch's
+    intra-op threads (`torch.set_num_threads`; 1 is what eval uses by default).
     """
     import torch
 
@@ -68,7 +71,7 @@ def bench_control(checkpoint: str | None = None, steps: int = 300, seed: int = 0
     from continuum_bench.envs import bezier
     from continuum_bench.selfmodel import node
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(torch_threads)
     if checkpoint:
         models = node.load_selfmodels(checkpoint)
     else:
@@ -87,7 +90,7 @@ def bench_control(checkpoint: str | None = None, steps: int = 300, seed: int = 0
     base_px = np.stack([base[v] for v in env.views])
     env.close()
     ref = states[0]
-    out = {"modes": {}, "steps": steps, "checkpoint": checkpoint, "torch_threads": 1}
+    out = {"modes": {}, "steps": steps, "checkpoint": checkpoint, "torch_threads": torch_threads}
     for mode in JACOBIAN_MODES:
         ctl = ObstacleAwareController(models, base_px, HybridConfig(jacobian=mode))
         times = []

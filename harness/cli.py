@@ -246,6 +246,7 @@ def _add_eval(sub) -> None:
         "tip tasks, lambda 8/s) or paper (the paper's sum of the two terms, lambda 4/s); control/hybrid.py",
     )
     p.add_argument("--out", default="results/eval", help="results folder (default results/eval)")
+    _add_torch_threads(p)
     p.add_argument("--cache", default="results/cache", help="where datasets and checkpoints are cached")
     p.add_argument("--no-video", action="store_true", help="skip the per-episode videos")
     p.set_defaults(func=commands.cmd_eval)
@@ -294,6 +295,7 @@ def _add_compare(sub) -> None:
         "--samples", type=COUNT, default=1000, help="exploration samples if no dataset is cached (default 1000)"
     )
     p.add_argument("--out", default="results/compare", help="results folder (default results/compare)")
+    _add_torch_threads(p)
     p.add_argument("--cache", default="results/cache", help="where datasets and checkpoints are cached")
     p.set_defaults(func=commands.cmd_compare)
 
@@ -325,8 +327,19 @@ def _add_bench(sub) -> None:
     )
     b.add_argument("--steps", type=COUNT, default=300, help="timed steps per mode (default 300)")
     b.add_argument("--seed", type=NON_NEGATIVE, default=0)
+    _add_torch_threads(b)
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=commands.cmd_bench_control)
+
+
+def _add_torch_threads(p) -> None:
+    p.add_argument(
+        "--torch-threads",
+        type=COUNT,
+        default=1,
+        help="torch intra-op threads for the small networks (default 1: more threads oversubscribe the cores "
+        "as soon as a second job runs; docs/decisions.md §19 has the measurements)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:

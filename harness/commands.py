@@ -208,6 +208,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         law=args.law,
         video=not args.no_video,
         checkpoints={args.controller: args.checkpoint} if args.checkpoint else {},
+        torch_threads=args.torch_threads,
     )
     res = run_eval(cfg)
     s = res["summary"]
@@ -251,6 +252,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         cache_dir=args.cache,
         n_samples=args.samples,
         checkpoints=_parse_checkpoints(args.checkpoint),
+        torch_threads=args.torch_threads,
     )
     res = run_compare(cfg)
     for name, d in res["summary"].items():
@@ -274,7 +276,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 def cmd_bench_control(args: argparse.Namespace) -> int:
     from continuum_bench.harness.bench import bench_control
 
-    res = bench_control(checkpoint=args.checkpoint, steps=args.steps, seed=args.seed)
+    res = bench_control(checkpoint=args.checkpoint, steps=args.steps, seed=args.seed, torch_threads=args.torch_threads)
     if args.json:
         print(json.dumps(res, indent=2))
         return 0

@@ -42,6 +42,7 @@ from continuum_bench.harness.evaluate import (
     EvalConfig,
     _jsonable,
     check_checkpoints,
+    check_torch_threads,
     instance_metrics,
     summarize_witnesses,
 )
@@ -70,6 +71,7 @@ class CompareConfig:
     cache_dir: str = "results/cache"
     n_samples: int = 1000
     checkpoints: dict = field(default_factory=dict)  # controller -> checkpoint path
+    torch_threads: int = 1  # torch.set_num_threads for the run (as EvalConfig.torch_threads)
     save_episodes: bool = True
     task_config: TaskConfig = TaskConfig()
 
@@ -78,6 +80,7 @@ class CompareConfig:
         if unknown or not self.controllers:
             raise ValueError(f"unknown controllers {unknown}; choose from {', '.join(CONTROLLER_NAMES)}")
         check_checkpoints(self.checkpoints)
+        check_torch_threads(self.torch_threads)
         if self.n_references < 1 or self.n_obstacle < 0 or self.n_self_motion < 0:
             raise ValueError("need n_references >= 1, n_obstacle >= 0 and n_self_motion >= 0")
 
@@ -220,13 +223,21 @@ def paper_claims(summary: dict) -> list[dict]:
 
 
 def run_compare(cfg: CompareConfig, log=print) -> dict:
+    import torch
+
     from continuum_bench.envs.env import TendonRobotEnv
 
     t_start = time.perf_counter()
+    torch.set_num_threads(cfg.torch_threads)
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ecfg = EvalConfig(
-        seed=cfg.seed, cache_dir=cfg.cache_dir, n_samples=cfg.n_samples, checkpoints=dict(cfg.checkpoints), video=False
+        seed=cfg.seed,
+        cache_dir=cfg.cache_dir,
+        n_samples=cfg.n_samples,
+        checkpoints=dict(cfg.checkpoints),
+        video=False,
+        torch_threads=cfg.torch_threads,
     )
     env = TendonRobotEnv(obs_mode="image")
     planner = TendonRobotEnv(obs_mode="projected")

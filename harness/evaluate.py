@@ -36,6 +36,7 @@ class EvalConfig:
     video: bool = True
     task_config: TaskConfig = TaskConfig()
     checkpoints: dict = field(default_factory=dict)  # controller name -> checkpoint path (overrides the cache)
+    torch_threads: int = 1  # torch.set_num_threads for the run (training included): docs/decisions.md §19
 
     def __post_init__(self):
         """Raises ValueError naming the field and the choices, before anything runs."""
@@ -59,6 +60,13 @@ class EvalConfig:
         if bad:
             raise ValueError(f"episodes must map task names to counts >= 0, got {bad}")
         check_checkpoints(self.checkpoints)
+        check_torch_threads(self.torch_threads)
+
+
+def check_torch_threads(n) -> None:
+    """Raises ValueError unless n is an integer >= 1."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"torch_threads must be an integer >= 1, got {n!r}")
 
 
 def check_checkpoints(checkpoints: dict) -> None:
@@ -208,10 +216,13 @@ def finish_run(out: Path, status: str) -> None:
 
 
 def run_eval(cfg: EvalConfig, log=print) -> dict:
+    import torch
+
     from continuum_bench.envs.env import TendonRobotEnv
     from continuum_bench.harness.report import write_report
 
     t_start = time.perf_counter()
+    torch.set_num_threads(cfg.torch_threads)
     out = Path(cfg.out_dir)
     check_out_dir(out)
     models, ckpt = (

@@ -44,6 +44,16 @@ def test_demo_writes_video_and_png(tmp_path):
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 10
 
 
+def test_torch_threads_must_be_positive(capsys):
+    from continuum_bench.harness.evaluate import EvalConfig
+
+    with pytest.raises(SystemExit) as exc:
+        main(["eval", "--torch-threads", "0"])
+    assert exc.value.code == 2 and "--torch-threads: must be an integer >= 1" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="torch_threads must be an integer >= 1"):
+        EvalConfig(torch_threads=True)
+
+
 def test_eval_rejects_unknown_task(capsys):
     assert main(["eval", "--tasks", "regulation,juggling"]) == 2
     assert "juggling" in capsys.readouterr().err
