@@ -42,6 +42,12 @@ def test_demo_writes_video_and_png(tmp_path):
 
     cap = cv2.VideoCapture(str(tmp_path / "demo.mp4"))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 10
+    import imageio_ffmpeg
+
+    frames = imageio_ffmpeg.read_frames(str(tmp_path / "demo.mp4"))
+    meta = next(frames)
+    assert meta["codec"] == "h264" and meta["pix_fmt"].startswith("yuv420p")  # what browsers play
+    assert sum(1 for _ in frames) == 10
 
 
 def test_torch_threads_must_be_positive(capsys):
@@ -149,3 +155,17 @@ def test_a_user_error_is_one_line_and_debug_shows_the_traceback(tmp_path, capsys
     assert "missing.pt" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     with pytest.raises((ValueError, OSError)):
         main(["--debug", *argv])
+
+
+def test_video_writer_refuses_bad_frames_and_sizes(tmp_path):
+    import numpy as np
+
+    from continuum_bench.harness.video import VideoWriter
+
+    with pytest.raises(ValueError, match="even frame size"):
+        VideoWriter(tmp_path / "odd.mp4", 20.0, (255, 256))
+    with VideoWriter(tmp_path / "v.mp4", 20.0, (64, 32)) as video:
+        with pytest.raises(ValueError, match=r"expected a \(32, 64, 3\) uint8 frame"):
+            video.write(np.zeros((64, 32, 3), np.uint8))
+        video.write(np.zeros((32, 64, 3), np.uint8))
+    assert video.n_frames == 1 and (tmp_path / "v.mp4").stat().st_size > 0
