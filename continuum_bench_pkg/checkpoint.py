@@ -22,6 +22,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import pickle
 import tempfile
 import typing
 from collections.abc import Callable, Mapping
@@ -122,10 +123,19 @@ def load_torch(
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint; {hint}")
+    with open(path, "rb") as f:
+        if f.read(4) != b"PK\x03\x04":  # torch.save writes a zip archive
+            raise CheckpointError(f"{path}: not a readable checkpoint (not a torch file: no zip header); {hint}")
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise CheckpointError(
+            f"{path}: not a readable checkpoint (it holds pickled objects, which are refused because loading "
+            f"them can run code); {hint}"
+        ) from exc
     except Exception as exc:  # noqa: BLE001  (torch raises many types for a bad file)
-        raise CheckpointError(f"{path}: not a readable checkpoint ({exc}); {hint}") from exc
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(f"{path}: not a readable checkpoint ({first}); {hint}") from exc
     if not isinstance(blob, dict) or not isinstance(blob.get("meta_json"), str):
         raise CheckpointError(f"{path}: not a continuum_bench {label + ' ' if label else ''}checkpoint; {hint}")
     try:

@@ -153,10 +153,10 @@ def test_bad_metadata_gives_a_checkpoint_error(tmp_path, meta_json, message):
 
 def test_pickled_objects_and_foreign_files_are_refused(tmp_path):
     torch.save({"meta_json": json.dumps(META), "net": {"w": torch.zeros(1)}, "code": _Pickled()}, tmp_path / "p.pt")
-    with pytest.raises(checkpoint.CheckpointError, match="not a readable checkpoint"):
+    with pytest.raises(checkpoint.CheckpointError, match="holds pickled objects, which are refused"):
         _load(tmp_path / "p.pt")
     (tmp_path / "junk.pt").write_bytes(b"junk")
-    with pytest.raises(checkpoint.CheckpointError, match="not a readable checkpoint"):
+    with pytest.raises(checkpoint.CheckpointError, match="not a torch file"):
         _load(tmp_path / "junk.pt")
     with pytest.raises(checkpoint.CheckpointError, match="no such checkpoint"):
         _load(tmp_path / "missing.pt")

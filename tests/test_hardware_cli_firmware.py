@@ -45,7 +45,7 @@ def test_check_fake_jogs_and_writes_views(tmp_path, capsys):
 
 
 def test_check_without_calibration_is_a_clear_error(tmp_path, capsys):
-    assert main(["hardware", "check", "--out", str(tmp_path)]) == 1
+    assert main(["hardware", "check", "--out", str(tmp_path)]) == 2
     assert "needs --calibration" in capsys.readouterr().err
 
 

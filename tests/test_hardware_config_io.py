@@ -49,6 +49,7 @@ def test_template_roundtrip_and_mapping(tmp_path):
         (lambda d: d["cameras"][1].update(device=None), "device must be an OpenCV device index"),
         (lambda d: d.update(control_dt_s="fast"), "control_dt_s must be a finite number"),
         (lambda d: d.update(baud_rate=True), "baud_rate must be a positive integer"),
+        (lambda d: d["cameras"][0].pop("threshold"), r"cameras\[0\]: missing field\(s\) \['threshold'\]"),
     ],
 )
 def test_calibration_errors_are_clear(edit, match):

@@ -109,3 +109,11 @@ def test_dataset_control_period_must_be_positive(dataset_file, tmp_path, dt):
     meta["control_dt_s"] = dt
     with pytest.raises(dataset.DatasetError, match="control_dt_s must be a positive number"):
         dataset.load(_altered(dataset_file, tmp_path, meta_json=json.dumps(meta)))
+
+
+def test_a_file_that_is_not_an_npz_is_named_as_such(tmp_path):
+    from continuum_bench.selfmodel import dataset
+
+    (tmp_path / "notes.npz").write_text("x\n")
+    with pytest.raises(dataset.DatasetError, match="not an .npz file"):
+        dataset.load(tmp_path / "notes.npz")

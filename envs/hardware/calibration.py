@@ -14,7 +14,7 @@ and so is anything out of range: every message names the field.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -264,6 +264,10 @@ def _build(cls, d: dict, where: str):
     unknown = sorted(set(d) - known - {"_comment"})
     if unknown:
         raise CalibrationError(f"{where}: unknown field(s) {unknown}; known: {sorted(known)}")
+    required = {f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING}
+    missing = sorted(required - set(d))
+    if missing:
+        raise CalibrationError(f"{where}: missing field(s) {missing}")
     try:
         return cls(**{k: v for k, v in d.items() if k != "_comment"})
     except TypeError as exc:

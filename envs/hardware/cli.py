@@ -215,11 +215,13 @@ def run_check(
 
 
 def cmd_check(args: argparse.Namespace) -> int:
+    """Exit status 0: every view encoded; 1: the check ran and a view failed; 2: it could not run
+    (bad or missing calibration, no link, no camera), with the reason on one line."""
     try:
         res = run_check(args.calibration, args.port, args.fake, Path(args.out), args.jog_u)
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"hardware check failed: {exc}", file=sys.stderr)
-        return 1
+        return 2
     return 0 if all(e["ok"] for e in res["encoded"].values()) else 1
 
 
