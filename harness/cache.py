@@ -2,13 +2,16 @@
 
 Files under `cache_dir` (default results/cache):
     dataset_v{schema}_n{samples}_seed{seed}.npz   exploration data (selfmodel/dataset.py)
-    selfmodel_n{samples}_seed{seed}_{key}.pt (+ .json)   shape and tip self-models; key = the first
-                                                   10 hex digits of the SHA-256 of every training
-                                                   setting (NodeConfig) and the dataset file name
-    dvik_n{samples}_seed{seed}.pt (+ .json)        DVIK
-    rl_{algo}_seed{seed}/                          model.json + policy.pt (+ SB3's model.zip)
-A cached file that cannot be used (`CheckpointError`, `DatasetError`: older schema, corrupt) is
-replaced by a fresh one; a checkpoint the user named (`checkpoints`) is never replaced: its
+    selfmodel_n{samples}_seed{seed}_{key}.pt (+ .json)   shape and tip self-models
+    dvik_n{samples}_seed{seed}_{key}.pt (+ .json)        DVIK
+    rl_{algo}_seed{seed}_{key}/                           model.json + policy.pt (+ SB3's model.zip)
+{key} (`entry_key`) is 10 hex digits of the SHA-256 of every input that changes the entry: all
+training settings (NodeConfig, DvikConfig, RlConfig), the checkpoint schema version and, for
+models trained on the exploration data, the dataset's file name and CollectConfig. Models also
+record the SHA-256 of the dataset file they were trained on (`dataset_sha256` in their metadata):
+a cached model whose dataset file has since changed is trained again. Every hit is logged with
+its key. A cached file that cannot be used (`CheckpointError`, `DatasetError`: older schema,
+corrupt) is replaced by a fresh one; a checkpoint the user named (`checkpoints`) is never replaced: its
 errors are raised. Every cache entry is checked and built under its own file lock
 (`<entry>.lock`, `cache_lock`), so concurrent runs on one cache build it once.
 """
@@ -105,7 +108,7 @@ def ensure_selfmodels(cfg: CacheSettings, log=print, checkpoint: str | None = No
         if cfg.node_epochs is None
         else node.NodeConfig(seed=cfg.seed, epochs=cfg.node_epochs)
     )
-    key = selfmodel_key(node_cfg, dataset_path(cfg))
+    key = entry_key(node_cfg, node.CHECKPOINT_VERSION, cfg)
     ckpt_path = Path(cfg.cache_dir) / f"selfmodel_n{cfg.n_samples}_seed{cfg.seed}_{key}.pt"
     with cache_lock(ckpt_path, log):
         return _selfmodels(cfg, node_cfg, key, ckpt_path, log)
@@ -117,22 +120,51 @@ def _selfmodels(cfg: CacheSettings, node_cfg, key: str, ckpt_path: Path, log):
     if ckpt_path.exists():
         try:
             models = node.load_selfmodels(ckpt_path)
-            log(f"self-models: loaded {ckpt_path} (cache key {key}: {node_cfg}, {dataset_path(cfg).name})")
+            check_trained_on(models.meta, cfg, ckpt_path)
+            log(f"self-models: cache hit {ckpt_path.name} (key {key}: {node_cfg}, {dataset_path(cfg).name})")
             return models, ckpt_path
         except CheckpointError as exc:
             log(f"self-models: {exc}; training again")
     ds = ensure_dataset(cfg, log)
     models, report = training.train_selfmodels(ds, node_cfg)
+    models.meta["dataset_sha256"] = file_sha256(dataset_path(cfg))
     node.save_selfmodels(models, ckpt_path)
     log(f"self-models: trained in {report['train_s_total']:.0f} s -> {ckpt_path}")
     log(format_training_report(report))
     return models, ckpt_path
 
 
-def selfmodel_key(node_cfg, dataset_file: Path) -> str:
-    """10 hex digits of the SHA-256 of every training setting and the dataset's cache file name."""
-    blob = json.dumps({"node_config": asdict(node_cfg), "dataset": dataset_file.name}, sort_keys=True)
+def entry_key(config, schema_version: int, data: CacheSettings | None = None) -> str:
+    """10 hex digits of the SHA-256 of a cache entry's inputs: its training config (a dataclass),
+    its checkpoint schema version and, when it is trained on the exploration data (`data`), the
+    dataset's cache file name and the CollectConfig that makes it."""
+    inputs: dict = {"kind": type(config).__name__, "config": asdict(config), "schema_version": schema_version}
+    if data is not None:
+        from continuum_bench.selfmodel.dataset import CollectConfig
+
+        inputs["dataset"] = {
+            "file": dataset_path(data).name,
+            "collect_config": asdict(CollectConfig(n_samples=data.n_samples, seed=data.seed)),
+        }
+    blob = json.dumps(inputs, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:10]
+
+
+def file_sha256(path: Path) -> str:
+    """SHA-256 hex digest of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def check_trained_on(meta: dict, cfg: CacheSettings, entry: Path) -> None:
+    """Raises CheckpointError when the cached dataset file is not the one the model was trained on
+    (a model without the record, or with no dataset file left to compare, passes)."""
+    recorded, data = meta.get("dataset_sha256"), dataset_path(cfg)
+    if recorded is not None and data.exists() and file_sha256(data) != recorded:
+        raise CheckpointError(f"{entry}: trained on another version of {data.name} than the one in the cache")
 
 
 def format_training_report(rep: dict) -> str:
@@ -148,20 +180,27 @@ def format_training_report(rep: dict) -> str:
 
 def ensure_dvik(cfg: CacheSettings, log=print) -> Path:
     """The DVIK checkpoint for this seed (cached), trained on the same exploration data when missing."""
+    from continuum_bench.baselines import dvik
+
     if "dvik" in cfg.checkpoints:  # named by the user: loaded or refused, never built (no lock)
         return _dvik(cfg, Path(cfg.checkpoints["dvik"]), log)
-    path = Path(cfg.cache_dir) / f"dvik_n{cfg.n_samples}_seed{cfg.seed}.pt"
+    key = entry_key(dvik.DvikConfig(seed=cfg.seed), dvik.CHECKPOINT_VERSION, cfg)
+    path = Path(cfg.cache_dir) / f"dvik_n{cfg.n_samples}_seed{cfg.seed}_{key}.pt"
     with cache_lock(path, log):
-        return _dvik(cfg, path, log)
+        return _dvik(cfg, path, log, key)
 
 
-def _dvik(cfg: CacheSettings, path: Path, log) -> Path:
+def _dvik(cfg: CacheSettings, path: Path, log, key: str | None = None) -> Path:
     from continuum_bench.baselines import dvik
 
     if path.exists():
         try:
-            dvik.load_dvik_net(path)
-            log(f"dvik: loaded {path}")
+            net = dvik.load_dvik_net(path)
+            if key is None:
+                log(f"dvik: loaded {path} (named, not the cache)")
+            else:
+                check_trained_on(net.meta, cfg, path)
+                log(f"dvik: cache hit {path.name} (key {key}: {net.config}, {dataset_path(cfg).name})")
             return path
         except CheckpointError as exc:
             if "dvik" in cfg.checkpoints:
@@ -171,7 +210,7 @@ def _dvik(cfg: CacheSettings, path: Path, log) -> Path:
         raise CheckpointError(f"{path}: no such DVIK checkpoint; train one with `continuum-bench train dvik`")
     ds = ensure_dataset(cfg, log)
     net, meta = dvik.train_dvik(ds, dvik.DvikConfig(seed=cfg.seed))
-    dvik.save_dvik(net, path, meta)
+    dvik.save_dvik(net, path, {**meta, "dataset_sha256": file_sha256(dataset_path(cfg))})
     log(f"dvik: trained -> {path}; {dvik.format_report(meta['report'])}")
     return path
 
@@ -183,17 +222,22 @@ def ensure_rl(cfg: CacheSettings, algo: str, log=print) -> Path:
     rl_cfg = rl.RlConfig(algo=algo, seed=cfg.seed)
     if algo in cfg.checkpoints:  # named by the user: loaded or refused, never built (no lock)
         return _rl(cfg, algo, rl_cfg, Path(cfg.checkpoints[algo]), log)
-    out = Path(cfg.cache_dir) / f"rl_{algo}_seed{cfg.seed}"
+    key = entry_key(rl_cfg, rl.SCHEMA_VERSION)
+    out = Path(cfg.cache_dir) / f"rl_{algo}_seed{cfg.seed}_{key}"
     with cache_lock(out, log):
-        return _rl(cfg, algo, rl_cfg, out, log)
+        return _rl(cfg, algo, rl_cfg, out, log, key)
 
 
-def _rl(cfg: CacheSettings, algo: str, rl_cfg, out: Path, log) -> Path:
+def _rl(cfg: CacheSettings, algo: str, rl_cfg, out: Path, log, key: str | None = None) -> Path:
     from continuum_bench.baselines import rl
 
     try:
         rl.load_policy(out)  # what load_rl_controller reads, fully checked: a corrupt entry is retrained
-        log(f"{algo}: loaded {out}")
+        log(
+            f"{algo}: loaded {out} (named, not the cache)"
+            if key is None
+            else f"{algo}: cache hit {out.name} (key {key})"
+        )
         return out
     except CheckpointError:
         if algo in cfg.checkpoints:

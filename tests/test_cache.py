@@ -31,7 +31,7 @@ def test_two_runs_on_one_empty_cache_both_succeed_and_train_once(tmp_path):
     outs = [r.communicate(timeout=300)[0] for r in runs]
     assert [r.returncode for r in runs] == [0, 0], outs
     logs = "\n".join(outs)
-    assert logs.count("self-models: trained") == 1 and logs.count("self-models: loaded") == 1, logs
+    assert logs.count("self-models: trained") == 1 and logs.count("self-models: cache hit") == 1, logs
     assert logs.count("dataset: collected") == 1, logs
     paths = {line.split(" ", 1)[1] for line in logs.splitlines() if line.startswith("PATH ")}
     assert len(paths) == 1  # both use the one cache entry

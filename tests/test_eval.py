@@ -47,7 +47,7 @@ def test_eval_smoke_all_tasks(tmp_path, tiny_tasks):
     (out / "episodes" / "stale_from_an_older_run.npz").write_bytes(b"x")
     logs = []
     run_eval(cfg, log=logs.append)
-    assert any("loaded" in line for line in logs)
+    assert any("cache hit" in line and "key" in line for line in logs)
     # the folder holds this run only, and says so
     assert not (out / "episodes" / "stale_from_an_older_run.npz").exists()
     manifest = json.loads((out / "manifest.json").read_text())
@@ -65,6 +65,16 @@ def test_eval_smoke_all_tasks(tmp_path, tiny_tasks):
     _, path = ensure_selfmodels(replace(cfg, node_epochs=21), logs.append)
     assert any("trained" in line for line in logs) and str(path) != metrics["selfmodel"]["checkpoint"]
     assert res["summary"]["regulation"]["episodes"] == 1
+    # a model trained on another version of the cached dataset file is trained again
+    from continuum_bench.harness.cache import dataset_path
+    from continuum_bench.selfmodel import dataset
+
+    data = dataset.load(dataset_path(cfg))
+    dataset.save(replace(data, shape_t0=data.shape_t0 + 0.5), dataset_path(cfg))
+    logs = []
+    _, again = ensure_selfmodels(cfg, logs.append)
+    assert str(again) == metrics["selfmodel"]["checkpoint"]  # same key (same inputs by name) ...
+    assert any("another version of" in line for line in logs) and any("trained" in line for line in logs)
 
 
 def test_eval_smoke_node_mpc_reports_rates(tmp_path, tiny_tasks):
