@@ -276,7 +276,13 @@ def run_eval(cfg: EvalConfig, log=print) -> dict:
         "config": _jsonable(asdict(cfg)),
         "selfmodel": None
         if models is None
-        else {"checkpoint": str(ckpt), "sha256": models.meta.get("sha256"), **models.meta.get("report", {})},
+        else {
+            "checkpoint": str(ckpt),
+            "sha256": models.meta.get("sha256"),
+            "node_config": models.meta.get("node_config"),
+            "dataset_sha256": models.meta.get("dataset_sha256"),
+            **models.meta.get("report", {}),
+        },
         "checkpoint": getattr(controller, "checkpoint", None),  # a contender's own weights (DVIK, RL): as loaded
         "bars": BARS,
         "episodes": metrics,

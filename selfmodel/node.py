@@ -42,7 +42,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from continuum_bench.checkpoint import CheckpointError, config_from_dict, load_torch, save_torch
+from continuum_bench.checkpoint import CheckpointError, config_from_dict, load_torch, save_torch, tensors_digest
 from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM
 from continuum_bench.selfmodel.ode import SOLVERS, VectorField, integrate
 
@@ -342,8 +342,14 @@ class SelfModels:
 
 
 def save_selfmodels(sm: SelfModels, path: str | Path) -> Path:
-    """Write both models and their metadata to `path` (+ a .json sidecar), atomically. Returns the path."""
-    return save_torch(path, sm.meta, {"shape": sm.shape.state_dict(), "tip": sm.tip.state_dict()})
+    """Write both models and their metadata to `path` (+ a .json sidecar), atomically. Returns the path.
+
+    `sm.meta` gets the weights' `sha256`, as a loaded checkpoint's metadata has it.
+    """
+    parts = {"shape": sm.shape.state_dict(), "tip": sm.tip.state_dict()}
+    path = save_torch(path, sm.meta, parts)
+    sm.meta["sha256"] = tensors_digest(parts)
+    return path
 
 
 def load_selfmodels(path: str | Path) -> SelfModels:

@@ -22,6 +22,11 @@ def test_eval_smoke_all_tasks(tmp_path, tiny_tasks):
     res = run_eval(cfg, log=lambda *_: None)
     out = tmp_path / "out"
     metrics = json.loads((out / "metrics.json").read_text())
+    loaded = metrics["selfmodel"]  # what was loaded, with its own training config and data
+    assert (
+        loaded["node_config"]["epochs"] == cfg.node_epochs
+        and len(loaded["sha256"]) == len(loaded["dataset_sha256"]) == 64
+    )
     assert metrics["schema_version"] == 2 and metrics["controller"] == "node" and metrics["seed"] == 0
     tasks = [e["task"] for e in metrics["episodes"]]
     assert sorted(set(tasks)) == sorted(TASKS) and tasks.count("tracking") == 2
