@@ -332,6 +332,32 @@ def _add_bench(sub) -> None:
     b.set_defaults(func=commands.cmd_bench_control)
 
 
+def _add_validate(sub) -> None:
+    p = sub.add_parser(
+        "validate", help="scientific checks against ground truth", description="Checks against ground truth."
+    )
+    vsub = p.add_subparsers(dest="target", required=True, metavar="TARGET")
+    v = vsub.add_parser(
+        "shape",
+        help="two-view 3D reconstruction of the backbone vs the simulator's 3D truth",
+        description="Does the 24-number shape vector (both views' Bezier control points) determine the 3D "
+        "backbone? Triangulates it (epipolar matching, selfmodel/reconstruction.py) over random, planar "
+        "(edge-on in one view) and S-shaped poses and compares it with the simulator's backbone: error per "
+        "backbone point (mm: mean, percentiles, max), the worst poses, a histogram and the worst pose.",
+    )
+    v.add_argument("--poses", type=COUNT, default=200, help="poses, drawn in turn from the 4 families (default 200)")
+    v.add_argument("--seed", type=NON_NEGATIVE, default=0)
+    v.add_argument(
+        "--obs-mode",
+        choices=OBS_MODES,
+        default="image",
+        help="image: the encoder's control points (default); projected: fitted to the projected true backbone",
+    )
+    v.add_argument("--out", default="results/validate/shape", help="results folder (default results/validate/shape)")
+    v.add_argument("--json", action="store_true", help="print the results as JSON instead of the table")
+    v.set_defaults(func=commands.cmd_validate_shape)
+
+
 def _add_torch_threads(p) -> None:
     p.add_argument(
         "--torch-threads",
@@ -353,7 +379,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--debug", action="store_true", help="show the full traceback of an error")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (_add_demo, _add_collect, _add_train, _add_eval, _add_compare, _add_bench):
+    for add in (_add_demo, _add_collect, _add_train, _add_eval, _add_compare, _add_bench, _add_validate):
         add(sub)
     add_hardware_parser(sub)
     return parser

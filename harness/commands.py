@@ -288,3 +288,14 @@ def cmd_bench_control(args: argparse.Namespace) -> int:
             f"{r['p95_ms']:6.2f} ms (95th pct){extra}"
         )
     return 0
+
+
+def cmd_validate_shape(args: argparse.Namespace) -> int:
+    from continuum_bench.harness.validate import dumps, format_shape_validation, validate_shape, write_shape_validation
+
+    res = validate_shape(n_poses=args.poses, seed=args.seed, obs_mode=args.obs_mode)
+    out = write_shape_validation(res, args.out)
+    print(dumps(res) if args.json else format_shape_validation(res))
+    if not args.json:
+        print(f"wrote {out / 'results.json'} and {out / 'shape_reconstruction.png'}")
+    return 0

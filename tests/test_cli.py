@@ -14,6 +14,7 @@ from continuum_bench.harness.cli import main
         ["bench", "--help"],
         ["bench", "env", "--help"],
         ["bench", "control", "--help"],
+        ["validate", "shape", "--help"],
         ["eval", "--help"],
         ["collect", "--help"],
         ["train", "--help"],
