@@ -23,6 +23,22 @@ ensemble member integrating its own trajectory, and scored:
   predicted closer than `hard_margin_px` (which covers the prediction error) is refused (a cost of
   10⁶ per period, larger for deeper predicted overlap): a constraint, not a trade.
 - Moving obstacle: its image centre is extrapolated with the velocity of its last two observations.
+  Once it has moved (its image centre `MOVED_PX` from where it was first seen; latched for the
+  episode) and the cameras are calibrated (`camera_matrices` in the input, the simulator's),
+  two things change (`clearance_space="3d"`, `body_step_cap`):
+  * the clearance is measured in 3D instead of the images: the predicted curves of both views are
+    matched point to point with the correspondence of the measured shape (epipolar matching,
+    selfmodel/reconstruction.py) and triangulated; the obstacle's centre is triangulated from its
+    two image centres (and extrapolated with its 3D velocity), its radius is its image radius
+    over the image scale there; s_k (mm) = pessimistic min distance − obstacle radius − the
+    robot's `robot_radius_m`, with the barrier from `clearance_margin_mm` and plans refused below
+    `hard_margin_mm`. Two overlapping views do not mean contact (measured: the witnesses pass at
+    ≥ 5 mm in 3D where the image measure says −0.7 to +1.3 px), and a 20 mm margin starts the
+    body moving early and slowly;
+  * the command sent is the tip law's (position controller's) step plus the best plan's first step
+    projected onto the tip Jacobian's null space and capped at `body_step_cap` per period: the
+    body gives way at most this fast, and the tip is held by feedback every period, as the
+    paper's self-motion task intends.
 
 Candidates, all feasible by construction (|Δu| ≤ `max_du_per_step` per axis, the servo rate limit
 the hybrid law also respects, and u ∈ [−1, 1]):
@@ -63,8 +79,10 @@ from continuum_bench.control.jacobians import damped_pinv
 from continuum_bench.control.obstacle import curve_weights
 from continuum_bench.envs import bezier
 from continuum_bench.selfmodel.node import SelfModels
+from continuum_bench.selfmodel.reconstruction import TwoViewGeometry, reconstruct, triangulate, triangulate_batch
 
 PREDICTIONS = ("delta", "absolute")  # MpcConfig.prediction: see the module docstring
+CLEARANCE_SPACES = ("image", "3d")  # MpcConfig.clearance_space: see the module docstring
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -95,6 +113,13 @@ class MpcConfig:
     staged_candidates: bool = True  # the hybrid law on one or two segments only (`_staged`)
     null_space_fraction: float = 0.9  # perturbations that move the body but not (to first order) the tip
     prediction: str = "delta"  # "delta": measured state + the plan's predicted change against holding u
+    # a moving obstacle (module docstring, "Moving obstacle")
+    clearance_space: str = "3d"  # "3d": triangulated clearance where the cameras are calibrated; "image": never
+    clearance_margin_mm: float = 20.0  # m of the barrier in 3D, mm between the surfaces
+    hard_margin_mm: float = 5.0  # plans predicted closer in 3D are refused (covers the reconstruction error)
+    robot_radius_m: float = 0.009  # the spacer disks' radius (assets/robot.xml)
+    reconstruction_points: int = 6  # view-1 samples per Bézier segment of the triangulated curves
+    body_step_cap: float | None = 0.05  # the plan's tip-null-space step, capped per period; None: the plan's step
     seed: int = 0
 
     def __post_init__(self):
@@ -103,6 +128,8 @@ class MpcConfig:
             raise ValueError(f"horizon, samples, iterations and curve_points must be integers >= 1, got {ints}")
         if self.prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
+        if self.clearance_space not in CLEARANCE_SPACES:
+            raise ValueError(f"clearance_space must be one of {CLEARANCE_SPACES}, got {self.clearance_space!r}")
         fixed = 3 + (2 * N_INPUTS if self.detour_candidates else 0)
         fixed += len(SEGMENT_SUBSETS) if self.staged_candidates else 0
         if self.samples <= fixed:
@@ -131,7 +158,25 @@ class MpcConfig:
 HYBRID, HOLD, WARM = 0, 1, 2  # rows of the fixed candidates in every batch of plans
 # The staged candidates move these segments only (0 = base segment): every non-empty proper subset.
 SEGMENT_SUBSETS = tuple(c for n in range(1, N_SEGMENTS) for c in combinations(range(N_SEGMENTS), n))
+MOVED_PX = 2.0  # the obstacle counts as moving once its image centre is this far from where it was first seen
 CONTACT_COST = 1e6  # per period of predicted contact (plus 1e6 per px of overlap): a constraint, not a trade
+
+
+def _global_weights(t: np.ndarray) -> np.ndarray:
+    """(len(t), 7) Bernstein weights of the curve points at global parameters t in [0, 1]
+    (segment floor(3t), local s = 3t − segment), so that points = weights @ control points."""
+    out = []
+    for ti in np.clip(np.asarray(t, dtype=np.float64), 0.0, 1.0):
+        seg = min(int(ti * N_SEGMENTS), N_SEGMENTS - 1)
+        out.append(bezier.bernstein_weights(N_SEGMENTS, seg, ti * N_SEGMENTS - seg))
+    return np.array(out)
+
+
+def _px_per_m(p: np.ndarray, x: np.ndarray) -> float:
+    """Image scale (px per m) of camera p at the 3D point x, across the viewing ray."""
+    h = p @ np.append(x, 1.0)
+    jac = (p[:2, :3] * h[2] - np.outer(h[:2], p[2, :3])) / h[2] ** 2  # (2, 3) ∂(u, v)/∂x
+    return float(np.linalg.norm(jac) / np.sqrt(2.0))
 
 
 def _pseudo_huber(x: np.ndarray) -> np.ndarray:
@@ -169,6 +214,9 @@ class PredictiveController(HybridController):
         self._last_obstacle = np.full((N_VIEWS, 2), np.nan)
         self._prev_obstacle = np.full((N_VIEWS, 2), np.nan)
         self._radius_px = np.full(N_VIEWS, np.nan)
+        self._prev_centre_m: np.ndarray | None = None
+        self._obstacle_moved = False  # latched: the obstacle's image centre has moved this episode
+        self._first_obstacle = np.full((N_VIEWS, 2), np.nan)
 
     # -- observation -----------------------------------------------------------------------
     def _obstacle(self, obs: ControllerInput) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -182,6 +230,10 @@ class PredictiveController(HybridController):
             self._last_obstacle[ok] = seen[ok]
             moving = ok & np.isfinite(self._prev_obstacle).all(axis=1)
             velocity[moving] = self._last_obstacle[moving] - self._prev_obstacle[moving]
+            first = np.isnan(self._first_obstacle).any(axis=1) & ok
+            self._first_obstacle[first] = seen[first]
+            shift = np.abs(self._last_obstacle - self._first_obstacle)
+            self._obstacle_moved = self._obstacle_moved or bool(np.nan_to_num(shift).max() > MOVED_PX)
         radius = obs.get("obstacle_radius_px")
         if radius is not None:
             r = np.asarray(radius, dtype=np.float64).reshape(N_VIEWS)
@@ -281,12 +333,71 @@ class PredictiveController(HybridController):
             per_view[..., v] = d.mean(0) - c.risk_std * (d.std(0) if e > 1 else 0.0)
         return per_view.max(-1)
 
-    def _barrier(self, s: np.ndarray) -> np.ndarray:
+    def _clearance_3d(self, shapes: np.ndarray, scene: dict) -> np.ndarray:
+        """Safety measure s (K, H) mm: pessimistic 3D distance between the triangulated predicted
+        backbone and the obstacle sphere (module docstring)."""
+        c = self.mpc
+        e, k, h, _ = shapes.shape
+        cps = bezier.split_shape_vector(shapes)  # (E, K, H, 2, 6, 2)
+        full = [
+            np.concatenate([np.broadcast_to(self.base_px[v], (e, k, h, 1, 2)), cps[..., v, :, :]], axis=-2)
+            for v in range(N_VIEWS)
+        ]
+        x1 = np.matmul(scene["w1"], full[0])  # (E, K, H, P, 2)
+        x2 = np.matmul(scene["w2"], full[1])
+        pts = triangulate_batch(x1, x2, scene["cameras"])  # (E, K, H, P, 3)
+        steps = np.arange(1, h + 1)[:, None]
+        centre = scene["centre_m"] + steps * scene["velocity_m"]  # (H, 3)
+        dist = np.linalg.norm(pts - centre[None, None, :, None, :], axis=-1).min(-1)  # (E, K, H)
+        d = (dist - scene["radius_m"] - c.robot_radius_m) * 1e3
+        return d.mean(0) - c.risk_std * (d.std(0) if e > 1 else 0.0)
+
+    def _scene_3d(self, obs: ControllerInput, obstacle) -> dict | None:
+        """What the 3D clearance needs this period, or None (image clearance) without calibrated
+        cameras or with the obstacle unseen in a view: the correspondence of the measured shape's
+        two views (epipolar matching), the triangulated obstacle centre, velocity and radius."""
+        cams = obs.get("camera_matrices")
+        centre_px, _, radius_px = obstacle
+        if self.mpc.clearance_space != "3d" or cams is None or not self._obstacle_moved:
+            return None
+        if not (np.isfinite(centre_px).all() and np.isfinite(radius_px).all()):
+            return None
+        geometry = TwoViewGeometry(np.asarray(cams, dtype=np.float64), self.base_px)
+        shape, _, _ = self._state(obs)
+        spp = self.mpc.reconstruction_points
+        rec = reconstruct(shape, geometry, samples_per_segment=spp)
+        n1 = len(rec.points_m)
+        t1 = np.linspace(0.0, 1.0, n1)
+        centre = triangulate(centre_px[:1], centre_px[1:], geometry.cameras)[0]
+        prev = self._prev_centre_m
+        self._prev_centre_m = centre
+        velocity = np.zeros(3) if prev is None else centre - prev
+        radius = float(np.mean([radius_px[v] / _px_per_m(geometry.cameras[v], centre) for v in range(N_VIEWS)]))
+        return {
+            "cameras": geometry.cameras,
+            "w1": _global_weights(t1),
+            "w2": _global_weights(rec.t_view2),
+            "centre_m": centre,
+            "velocity_m": velocity,
+            "radius_m": radius,
+        }
+
+    def _safety(self, shapes: np.ndarray, obstacle, scene: dict | None) -> np.ndarray:
+        """s (K, H): the 3D clearance (mm) where `scene` is known, else the image clearance (px)."""
+        return self._clearance(shapes, *obstacle) if scene is None else self._clearance_3d(shapes, scene)
+
+    def _margins(self, scene: dict | None) -> tuple[float, float]:
+        """(barrier margin, hard margin) in the units of `_safety`."""
+        c = self.mpc
+        return (c.clearance_margin_px, c.hard_margin_px) if scene is None else (c.clearance_margin_mm, c.hard_margin_mm)
+
+    def _barrier(self, s: np.ndarray, scene: dict | None = None) -> np.ndarray:
         """B(s) per step: quadratic inside the margin; a predicted contact (s < 0) outweighs any tracking gain."""
         c = self.mpc
-        b = c.barrier_weight * np.clip(1.0 - s / c.clearance_margin_px, 0.0, None) ** 2
-        inside = s < c.hard_margin_px
-        return np.where(inside, CONTACT_COST * (1.0 + c.hard_margin_px - s) + b, b)
+        margin, hard = self._margins(scene)
+        b = c.barrier_weight * np.clip(1.0 - s / margin, 0.0, None) ** 2
+        inside = s < hard
+        return np.where(inside, CONTACT_COST * (1.0 + hard - s) + b, b)
 
     def _predict_plans(self, obs: ControllerInput, plans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The model's raw predictions (E, K, H, 24) px and (E, K, H, 3) m; subclasses bring other models."""
@@ -366,10 +477,11 @@ class PredictiveController(HybridController):
         shift = (lambda p: np.concatenate([p[1:], p[-1:]])) if c.horizon > 1 else (lambda p: p)
         mean = hybrid_plan if self._plan is None else shift(self._plan)
         warm = hybrid_plan if self._best is None else shift(self._best)
+        scene = self._scene_3d(obs, obstacle)
         if c.hybrid_when_clear:  # the hybrid law's plan alone first: far from the obstacle nothing else is needed
             ys, _ = self._rollout(obs, np.stack([hybrid_plan, hold]))
-            s = self._clearance(ys, *obstacle)
-            if s[HYBRID].min() >= c.clearance_margin_px:
+            s = self._safety(ys, obstacle, scene)
+            if s[HYBRID].min() >= self._margins(scene)[0]:
                 self._plan = self._best = hybrid_plan
                 self.last_terms = {
                     **self.last_terms,
@@ -384,9 +496,9 @@ class PredictiveController(HybridController):
             fixed = [hybrid_plan, hold, warm, *self._detours(u, u_hybrid), *staged]
             plans = self._samples(u, mean, fixed, c.samples - len(fixed), c.noise_std / (1 + it), tip_null, tip_plan)
             ys, yp = self._rollout(obs, plans)
-            s = self._clearance(ys, *obstacle)
+            s = self._safety(ys, obstacle, scene)
             shape_term, other = self._tracking_costs(obs, plans, ys, yp)
-            cost = c.shape_weight_near_obstacle * shape_term + other + self._barrier(s).sum(-1)
+            cost = c.shape_weight_near_obstacle * shape_term + other + self._barrier(s, scene).sum(-1)
             i = int(np.argmin(cost))
             if cost[i] < best_cost:
                 best_cost, best_plan, best_pred, s_best = float(cost[i]), plans[i], ys[:, i].mean(0), s[i]
@@ -408,4 +520,10 @@ class PredictiveController(HybridController):
             "clearance_px": float(s_best.min()),
             "plan_shape_px": best_pred,  # (H, 24) the sent plan's predicted shapes (figures draw them)
         }
-        return best_plan[0]
+        if c.body_step_cap is None or scene is None:
+            return best_plan[0]
+        body = tip_null @ (best_plan[0] - u)
+        n = float(np.abs(body).max())
+        if n > c.body_step_cap:
+            body *= c.body_step_cap / n
+        return np.clip(u_tip + body, -1.0, 1.0)

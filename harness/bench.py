@@ -88,6 +88,8 @@ def bench_control(
         states.append(obs)
     base = env.backend.base_pixels()
     base_px = np.stack([base[v] for v in env.views])
+    cams = env.backend.camera_matrices()
+    cameras_3x4 = np.stack([cams[v] for v in env.views])
     env.close()
     ref = states[0]
     out = {"modes": {}, "steps": steps, "checkpoint": checkpoint, "torch_threads": torch_threads}
@@ -105,23 +107,31 @@ def bench_control(
     # node_mpc with the obstacle on the body in both views, so that every step plans (its slow path)
     from continuum_bench.control.mpc import PredictiveController
 
-    ctl = PredictiveController(models, base_px, HybridConfig(jacobian="fd"))
-    times, planned = [], 0
-    for k in range(warmup_steps + steps):
-        st = states[k % len(states)]
-        cps = bezier.split_shape_vector(np.asarray(st["shape"], np.float64))  # (2, 6, 2); [:, 1] = p2, on the curve
-        o = dict(
-            st, shape_ref=ref["shape"], tip_ref=ref["tip"], obstacle_px=cps[:, 1], obstacle_radius_px=np.full(2, 5.0)
-        )
-        t0 = time.perf_counter()
-        ctl.predict(o)
-        if k >= warmup_steps:
-            times.append(time.perf_counter() - t0)
-            planned += bool(ctl.last_terms.get("avoid"))
-    ms = np.array(times) * 1e3
-    out["modes"]["node_mpc"] = {
-        "median_ms": float(np.median(ms)),
-        "p95_ms": float(np.percentile(ms, 95)),
-        "planning_fraction": planned / len(times),
-    }
+    # and with calibrated cameras: the obstacle moves from state to state, so the 3D clearance is used
+    for label, cameras in (("node_mpc", None), ("node_mpc_3d", cameras_3x4)):
+        ctl = PredictiveController(models, base_px, HybridConfig(jacobian="fd"))
+        times, planned = [], 0
+        for k in range(warmup_steps + steps):
+            st = states[k % len(states)]
+            cps = bezier.split_shape_vector(np.asarray(st["shape"], np.float64))  # (2, 6, 2); [:, 1] = p2, on the curve
+            o = dict(
+                st,
+                shape_ref=ref["shape"],
+                tip_ref=ref["tip"],
+                obstacle_px=cps[:, 1],
+                obstacle_radius_px=np.full(2, 5.0),
+            )
+            if cameras is not None:
+                o["camera_matrices"] = cameras
+            t0 = time.perf_counter()
+            ctl.predict(o)
+            if k >= warmup_steps:
+                times.append(time.perf_counter() - t0)
+                planned += bool(ctl.last_terms.get("avoid"))
+        ms = np.array(times) * 1e3
+        out["modes"][label] = {
+            "median_ms": float(np.median(ms)),
+            "p95_ms": float(np.percentile(ms, 95)),
+            "planning_fraction": planned / len(times),
+        }
     return out

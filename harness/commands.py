@@ -281,7 +281,7 @@ def cmd_bench_control(args: argparse.Namespace) -> int:
         print(json.dumps(res, indent=2))
         return 0
     for mode, r in res["modes"].items():
-        label = "node_mpc" if mode == "node_mpc" else f"jacobian={mode}"
+        label = mode if mode.startswith("node_mpc") else f"jacobian={mode}"
         extra = f", planning in {100 * r['planning_fraction']:.0f} % of the steps" if "planning_fraction" in r else ""
         print(
             f"{label:14s}: {r['median_ms']:6.2f} ms per controller step (median), "

@@ -84,6 +84,25 @@ def triangulate(x1: np.ndarray, x2: np.ndarray, cameras: np.ndarray) -> np.ndarr
     return x[:, :3] / x[:, 3:]
 
 
+def triangulate_batch(x1: np.ndarray, x2: np.ndarray, cameras: np.ndarray) -> np.ndarray:
+    """Midpoint triangulation of matched pixel pairs of any batch shape (..., 2) -> (..., 3) m: the
+    point half-way between the two viewing rays where they pass closest (closed form, no solve, so
+    it suits large batches; equal to `triangulate` for exact correspondences)."""
+    centres, rays = [], []
+    for x, p in ((x1, cameras[0]), (x2, cameras[1])):
+        m_inv = np.linalg.inv(p[:, :3])
+        centres.append(-m_inv @ p[:, 3])
+        rays.append(x @ m_inv[:, :2].T + m_inv[:, 2])
+    (c1, c2), (d1, d2) = centres, rays
+    w0 = c1 - c2
+    a, b, c = (d1 * d1).sum(-1), (d1 * d2).sum(-1), (d2 * d2).sum(-1)
+    d, e = (d1 * w0).sum(-1), (d2 * w0).sum(-1)
+    denom = np.maximum(a * c - b * b, 1e-18)
+    s = ((b * e - c * d) / denom)[..., None]
+    t = ((a * e - b * d) / denom)[..., None]
+    return 0.5 * (c1 + s * d1 + c2 + t * d2)
+
+
 @dataclass(frozen=True)
 class Reconstruction:
     """A reconstructed backbone: points (N, 3) m base to tip, and per point the sine of the angle
@@ -92,6 +111,7 @@ class Reconstruction:
 
     points_m: np.ndarray
     sin_angle: np.ndarray
+    t_view2: np.ndarray  # (N,) the view-2 curve parameter in [0, 1] matched to each view-1 point (uniform in [0, 1])
 
 
 def reconstruct(
@@ -120,7 +140,7 @@ def reconstruct(
     j = np.clip(np.floor(pos).astype(int), 0, n2 - 2)
     a = (pos - j)[:, None]
     x2 = c2[j] + a * (c2[j + 1] - c2[j])
-    return Reconstruction(points_m=triangulate(c1, x2, geometry.cameras), sin_angle=sin)
+    return Reconstruction(points_m=triangulate(c1, x2, geometry.cameras), sin_angle=sin, t_view2=t2)
 
 
 def _match(c1: np.ndarray, c2: np.ndarray, geometry: TwoViewGeometry) -> tuple[np.ndarray, np.ndarray]:
@@ -133,21 +153,21 @@ def _match(c1: np.ndarray, c2: np.ndarray, geometry: TwoViewGeometry) -> tuple[n
     signed = lines @ h2.T  # (n1, n2) px from each epipolar line
     tangents = np.diff(c2, axis=0)
     tangents /= np.maximum(np.linalg.norm(tangents, axis=1, keepdims=True), 1e-12)
+    # every sign change of every row: the crossings (row i, segment k, fraction along it)
+    rows, k = np.nonzero(np.sign(signed[:, :-1]) != np.sign(signed[:, 1:]))
+    keep = (rows > 0) & (rows < n1 - 1)  # base and tip correspond by construction
+    rows = np.concatenate([[0], rows[keep], [n1 - 1]])
+    k = np.concatenate([[0], k[keep], [n2 - 2]])
+    s0, s1 = signed[rows, k], signed[rows, k + 1]
+    frac = np.where(s0 != s1, s0 / np.where(s0 != s1, s0 - s1, 1.0), 0.0)
+    frac[0], frac[-1] = 0.0, 1.0
+    pts = triangulate_batch(c1[rows], c2[k] + frac[:, None] * (c2[k + 1] - c2[k]), geometry.cameras)
+    t_all = (k + frac) / (n2 - 1)
+    sin_all = np.abs((tangents[k] * lines[rows, :2]).sum(-1))
     cands: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (t, 3D point, sin) per view-1 point
     for i in range(n1):
-        if i in (0, n1 - 1):  # base and tip correspond by construction
-            t = np.array([0.0 if i == 0 else 1.0])
-            k = np.array([0 if i == 0 else n2 - 2])
-            frac = np.array([0.0 if i == 0 else 1.0])
-        else:
-            s = signed[i]
-            k = np.flatnonzero(np.sign(s[:-1]) != np.sign(s[1:]))
-            frac = s[k] / (s[k] - s[k + 1]) if len(k) else np.zeros(0)
-            t = (k + frac) / (n2 - 1)
-        x2 = c2[k] + frac[:, None] * (c2[np.minimum(k + 1, n2 - 1)] - c2[k])
-        pts = triangulate(np.repeat(c1[i][None], len(k), 0), x2, geometry.cameras) if len(k) else np.zeros((0, 3))
-        sin = np.abs(tangents[k] @ lines[i, :2]) if len(k) else np.zeros(0)
-        cands.append((t, pts, sin))
+        m = rows == i
+        cands.append((t_all[m], pts[m], sin_all[m]))
     have = [i for i in range(n1) if len(cands[i][0])]
     cost = {have[0]: np.zeros(1)}
     back: dict[int, np.ndarray] = {}

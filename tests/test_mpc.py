@@ -181,3 +181,35 @@ def test_oracle_mpc_is_a_controller_with_its_own_name():
         assert isinstance(ctl, Controller) and ctl.name == "oracle_mpc" and ctl.mpc.prediction == "absolute"
     finally:
         env.close()
+
+
+def test_three_d_clearance_matches_the_simulators_and_only_a_moving_obstacle_uses_it():
+    from continuum_bench.envs.env import TendonRobotEnv
+    from continuum_bench.envs.tasks import TaskInstance
+    from continuum_bench.harness.runner import controller_observation
+
+    z = np.zeros
+    inst = TaskInstance(
+        task="self_motion", name="t", n_steps=1, shape_ref=z((1, 24)), shape_ref_rate=z((1, 24)),
+        tip_ref=z((1, 3)), tip_ref_rate=z((1, 3)), backbone_ref=z((1, 3)), initial_u=None,
+    )  # fmt: skip
+    u = np.array([0.6, -0.3, 0.2, 0.4, -0.5, 0.1])
+    env = TendonRobotEnv(obs_mode="image")
+    try:
+        _, info = env.reset(seed=0, options={"initial_u": u, "settle_steps": 30})
+        point = info["ground_truth"]["backbone_m"][14]
+        base = env.backend.base_pixels()
+        ctl = PredictiveController(None, np.stack([base[v] for v in env.views]), control_dt_s=DT_S)
+        scenes = []
+        for offset_m in (0.045, 0.040, 0.032):  # the obstacle approaches the body from the side
+            env.set_obstacle(point + np.array([offset_m, 0.0, 0.0]))
+            obs, _, _, _, info = env.step(u)
+            cobs = controller_observation(obs, info, inst, 0, env, needs_images=False)
+            scene = ctl._scene_3d(cobs, ctl._obstacle(cobs))
+            scenes.append(scene)
+            if scene is not None:
+                s_mm = float(ctl._clearance_3d(np.asarray(obs["shape"], float)[None, None, None], scene)[0, 0])
+                assert s_mm == pytest.approx(info["ground_truth"]["min_clearance_m"] * 1e3, abs=3.0)
+        assert scenes[0] is None and scenes[-1] is not None  # static at first: image clearance; then it moved
+    finally:
+        env.close()
