@@ -23,8 +23,8 @@ ensemble member integrating its own trajectory, and scored:
   predicted closer than `hard_margin_px` (which covers the prediction error) is refused (a cost of
   10⁶ per period, larger for deeper predicted overlap): a constraint, not a trade.
 - Moving obstacle: its image centre is extrapolated with the velocity of its last two observations.
-  Once it has moved (its image centre `MOVED_PX` from where it was first seen; latched for the
-  episode) and the cameras are calibrated (`camera_matrices` in the input, the simulator's),
+  Once it has moved (its unoccluded image centre `MOVED_PX` from its reference, `_note_motion`;
+  latched for the episode) and the cameras are calibrated (`camera_matrices` in the input, the simulator's),
   two things change (`clearance_space="3d"`, `body_step_cap`):
   * the clearance is measured in 3D instead of the images: the predicted curves of both views are
     matched point to point with the correspondence of the measured shape (epipolar matching,
@@ -158,7 +158,8 @@ class MpcConfig:
 HYBRID, HOLD, WARM = 0, 1, 2  # rows of the fixed candidates in every batch of plans
 # The staged candidates move these segments only (0 = base segment): every non-empty proper subset.
 SEGMENT_SUBSETS = tuple(c for n in range(1, N_SEGMENTS) for c in combinations(range(N_SEGMENTS), n))
-MOVED_PX = 2.0  # the obstacle counts as moving once its image centre is this far from where it was first seen
+MOVED_PX = 2.0  # the obstacle counts as moving once its unoccluded image centre has moved this far
+UNOCCLUDED_FRACTION = 0.9  # an image radius under this fraction of the largest seen: partly hidden
 CONTACT_COST = 1e6  # per period of predicted contact (plus 1e6 per px of overlap): a constraint, not a trade
 
 
@@ -216,7 +217,8 @@ class PredictiveController(HybridController):
         self._radius_px = np.full(N_VIEWS, np.nan)
         self._prev_centre_m: np.ndarray | None = None
         self._obstacle_moved = False  # latched: the obstacle's image centre has moved this episode
-        self._first_obstacle = np.full((N_VIEWS, 2), np.nan)
+        self._ref_centre_px = np.full((N_VIEWS, 2), np.nan)
+        self._max_radius_px = np.full(N_VIEWS, np.nan)
 
     # -- observation -----------------------------------------------------------------------
     def _obstacle(self, obs: ControllerInput) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -230,15 +232,28 @@ class PredictiveController(HybridController):
             self._last_obstacle[ok] = seen[ok]
             moving = ok & np.isfinite(self._prev_obstacle).all(axis=1)
             velocity[moving] = self._last_obstacle[moving] - self._prev_obstacle[moving]
-            first = np.isnan(self._first_obstacle).any(axis=1) & ok
-            self._first_obstacle[first] = seen[first]
-            shift = np.abs(self._last_obstacle - self._first_obstacle)
-            self._obstacle_moved = self._obstacle_moved or bool(np.nan_to_num(shift).max() > MOVED_PX)
         radius = obs.get("obstacle_radius_px")
         if radius is not None:
             r = np.asarray(radius, dtype=np.float64).reshape(N_VIEWS)
             self._radius_px[np.isfinite(r)] = r[np.isfinite(r)]
+            if seen is not None:
+                self._note_motion(seen, r)
         return self._last_obstacle.copy(), velocity, self._radius_px.copy()
+
+    def _note_motion(self, centre: np.ndarray, radius: np.ndarray) -> None:
+        """Latch `_obstacle_moved` once a view's unoccluded image centre is `MOVED_PX` from its
+        reference: the centre seen with the largest image radius so far. An observation whose
+        radius is under `UNOCCLUDED_FRACTION` of that largest one is partly hidden by the robot,
+        and its centre (of the visible part) is not evidence of motion."""
+        for v in range(N_VIEWS):
+            if not (np.isfinite(centre[v]).all() and np.isfinite(radius[v])):
+                continue
+            if not radius[v] <= self._max_radius_px[v]:  # a new largest (or the first) sighting
+                self._max_radius_px[v] = radius[v]
+                self._ref_centre_px[v] = centre[v]
+            elif radius[v] >= UNOCCLUDED_FRACTION * self._max_radius_px[v]:
+                if np.abs(centre[v] - self._ref_centre_px[v]).max() > MOVED_PX:
+                    self._obstacle_moved = True
 
     # -- sampling --------------------------------------------------------------------------
     def _feasible(self, u0: np.ndarray, plans: np.ndarray) -> np.ndarray:
