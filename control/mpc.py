@@ -242,18 +242,19 @@ class PredictiveController(HybridController):
 
     def _note_motion(self, centre: np.ndarray, radius: np.ndarray) -> None:
         """Latch `_obstacle_moved` once a view's unoccluded image centre is `MOVED_PX` from its
-        reference: the centre seen with the largest image radius so far. An observation whose
-        radius is under `UNOCCLUDED_FRACTION` of that largest one is partly hidden by the robot,
-        and its centre (of the visible part) is not evidence of motion."""
+        reference centre. An observation whose radius is under `UNOCCLUDED_FRACTION` of the
+        largest seen is partly hidden by the robot, and its centre (of the visible part) is no
+        evidence of motion; the reference is the first sighting, replaced when a sighting's radius
+        shows that it was itself partly hidden."""
         for v in range(N_VIEWS):
             if not (np.isfinite(centre[v]).all() and np.isfinite(radius[v])):
                 continue
-            if not radius[v] <= self._max_radius_px[v]:  # a new largest (or the first) sighting
-                self._max_radius_px[v] = radius[v]
+            if not radius[v] * UNOCCLUDED_FRACTION <= self._max_radius_px[v]:  # first, or the reference was hidden
                 self._ref_centre_px[v] = centre[v]
             elif radius[v] >= UNOCCLUDED_FRACTION * self._max_radius_px[v]:
                 if np.abs(centre[v] - self._ref_centre_px[v]).max() > MOVED_PX:
                     self._obstacle_moved = True
+            self._max_radius_px[v] = np.fmax(self._max_radius_px[v], radius[v])
 
     # -- sampling --------------------------------------------------------------------------
     def _feasible(self, u0: np.ndarray, plans: np.ndarray) -> np.ndarray:
