@@ -55,6 +55,18 @@ def atomic_write(path: str | Path, write: Callable[[Path], None]) -> Path:
     return path
 
 
+def is_zip(path: str | Path) -> bool:
+    """Whether the file starts with a zip archive's header (torch.save files and .npz are zips)."""
+    with open(path, "rb") as f:
+        return f.read(4) == b"PK\x03\x04"
+
+
+def first_line(exc: BaseException) -> str:
+    """An exception's first message line (its type name when it has none), for one-line errors."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 def write_json(path: str | Path, obj: Any) -> Path:
     """Atomically write `obj` as indented JSON."""
     text = json.dumps(obj, indent=2)
@@ -123,9 +135,8 @@ def load_torch(
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint; {hint}")
-    with open(path, "rb") as f:
-        if f.read(4) != b"PK\x03\x04":  # torch.save writes a zip archive
-            raise CheckpointError(f"{path}: not a readable checkpoint (not a torch file: no zip header); {hint}")
+    if not is_zip(path):
+        raise CheckpointError(f"{path}: not a readable checkpoint (not a torch file: no zip header); {hint}")
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
@@ -134,8 +145,7 @@ def load_torch(
             f"them can run code); {hint}"
         ) from exc
     except Exception as exc:  # noqa: BLE001  (torch raises many types for a bad file)
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"{path}: not a readable checkpoint ({first}); {hint}") from exc
+        raise CheckpointError(f"{path}: not a readable checkpoint ({first_line(exc)}); {hint}") from exc
     if not isinstance(blob, dict) or not isinstance(blob.get("meta_json"), str):
         raise CheckpointError(f"{path}: not a continuum_bench {label + ' ' if label else ''}checkpoint; {hint}")
     try:

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from continuum_bench.checkpoint import atomic_write
+from continuum_bench.checkpoint import atomic_write, first_line, is_zip
 from continuum_bench.contracts import N_INPUTS, SHAPE_DIM
 
 SCHEMA = "continuum_bench.dataset"
@@ -272,15 +272,13 @@ def load(path: str | Path) -> Dataset:
     path = Path(path)
     if not path.exists():
         raise DatasetError(f"{path}: no such dataset; make one with `continuum-bench collect --out {path}`")
-    with open(path, "rb") as f:
-        if f.read(4) != b"PK\x03\x04":  # every .npz is a zip archive
-            raise DatasetError(f"{path}: not an .npz file (no zip header); make one with `continuum-bench collect`")
+    if not is_zip(path):
+        raise DatasetError(f"{path}: not an .npz file (no zip header); make one with `continuum-bench collect`")
     try:
         with np.load(path, allow_pickle=False) as z:
             files = dict(z)
     except Exception as exc:  # noqa: BLE001  (zip/format errors come in many types)
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise DatasetError(f"{path}: not a readable .npz dataset ({first})") from exc
+        raise DatasetError(f"{path}: not a readable .npz dataset ({first_line(exc)})") from exc
     if "meta_json" not in files:
         raise DatasetError(f"{path}: no meta_json entry; this is not a continuum_bench dataset")
     again = "collect it again with `continuum-bench collect`"
