@@ -70,7 +70,7 @@ def controller_observation(
     out.update(inst.observation_at(k))
     out["obstacle_px"] = _obstacle_px(info, env.views)
     out["obstacle_radius_px"] = _obstacle_radius_px(info, env.views)
-    cameras = getattr(env.backend, "camera_matrices", None)  # calibrated cameras: the simulator's
+    cameras = getattr(getattr(env, "backend", None), "camera_matrices", None)  # calibrated: the simulator's
     if cameras is not None:
         out["camera_matrices"] = np.stack([cameras()[v] for v in env.views])
     if needs_images:
