@@ -79,7 +79,13 @@ from continuum_bench.control.jacobians import damped_pinv
 from continuum_bench.control.obstacle import curve_weights
 from continuum_bench.envs import bezier
 from continuum_bench.selfmodel.node import SelfModels
-from continuum_bench.selfmodel.reconstruction import TwoViewGeometry, reconstruct, triangulate, triangulate_batch
+from continuum_bench.selfmodel.reconstruction import (
+    TwoViewGeometry,
+    image_scale_px_per_m,
+    reconstruct,
+    triangulate,
+    triangulate_batch,
+)
 
 PREDICTIONS = ("delta", "absolute")  # MpcConfig.prediction: see the module docstring
 CLEARANCE_SPACES = ("image", "3d")  # MpcConfig.clearance_space: see the module docstring
@@ -161,23 +167,6 @@ SEGMENT_SUBSETS = tuple(c for n in range(1, N_SEGMENTS) for c in combinations(ra
 MOVED_PX = 2.0  # the obstacle counts as moving once its unoccluded image centre has moved this far
 UNOCCLUDED_FRACTION = 0.9  # an image radius under this fraction of the largest seen: partly hidden
 CONTACT_COST = 1e6  # per period of predicted contact (plus 1e6 per px of overlap): a constraint, not a trade
-
-
-def _global_weights(t: np.ndarray) -> np.ndarray:
-    """(len(t), 7) Bernstein weights of the curve points at global parameters t in [0, 1]
-    (segment floor(3t), local s = 3t − segment), so that points = weights @ control points."""
-    out = []
-    for ti in np.clip(np.asarray(t, dtype=np.float64), 0.0, 1.0):
-        seg = min(int(ti * N_SEGMENTS), N_SEGMENTS - 1)
-        out.append(bezier.bernstein_weights(N_SEGMENTS, seg, ti * N_SEGMENTS - seg))
-    return np.array(out)
-
-
-def _px_per_m(p: np.ndarray, x: np.ndarray) -> float:
-    """Image scale (px per m) of camera p at the 3D point x, across the viewing ray."""
-    h = p @ np.append(x, 1.0)
-    jac = (p[:2, :3] * h[2] - np.outer(h[:2], p[2, :3])) / h[2] ** 2  # (2, 3) ∂(u, v)/∂x
-    return float(np.linalg.norm(jac) / np.sqrt(2.0))
 
 
 def _pseudo_huber(x: np.ndarray) -> np.ndarray:
@@ -388,11 +377,13 @@ class PredictiveController(HybridController):
         prev = self._prev_centre_m
         self._prev_centre_m = centre
         velocity = np.zeros(3) if prev is None else centre - prev
-        radius = float(np.mean([radius_px[v] / _px_per_m(geometry.cameras[v], centre) for v in range(N_VIEWS)]))
+        radius = float(
+            np.mean([radius_px[v] / image_scale_px_per_m(geometry.cameras[v], centre) for v in range(N_VIEWS)])
+        )
         return {
             "cameras": geometry.cameras,
-            "w1": _global_weights(t1),
-            "w2": _global_weights(rec.t_view2),
+            "w1": bezier.weights_at(t1),
+            "w2": bezier.weights_at(rec.t_view2),
             "centre_m": centre,
             "velocity_m": velocity,
             "radius_m": radius,
@@ -503,7 +494,8 @@ class PredictiveController(HybridController):
                     **self.last_terms,
                     "avoid": False,
                     "mpc": True,
-                    "clearance_px": float(s[HYBRID].min()),
+                    "clearance": float(s[HYBRID].min()),  # px, or mm in 3D (`clearance_space`)
+                    "clearance_space": "image" if scene is None else "3d",
                 }
                 return u_hybrid
         staged = self._staged(obs, u, js, jp)
@@ -533,7 +525,8 @@ class PredictiveController(HybridController):
             "avoid": True,
             "mpc": True,
             "cost": best_cost,
-            "clearance_px": float(s_best.min()),
+            "clearance": float(s_best.min()),
+            "clearance_space": "image" if scene is None else "3d",
             "plan_shape_px": best_pred,  # (H, 24) the sent plan's predicted shapes (figures draw them)
         }
         if c.body_step_cap is None or scene is None:

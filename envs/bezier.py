@@ -41,6 +41,17 @@ def bernstein_weights(n_segments: int, segment: int, s: float) -> np.ndarray:
     return w
 
 
+def weights_at(t: np.ndarray, n_segments: int = N_SEGMENTS) -> np.ndarray:
+    """(len(t), 2M+1) Bernstein weights of the curve points at global parameters t in [0, 1]
+    (segment floor(M t), local s = M t − segment): points = weights @ control points. `evaluate`
+    samples the same parameters uniformly."""
+    out = []
+    for ti in np.clip(np.asarray(t, dtype=np.float64), 0.0, 1.0):
+        seg = min(int(ti * n_segments), n_segments - 1)
+        out.append(bernstein_weights(n_segments, seg, ti * n_segments - seg))
+    return np.array(out)
+
+
 def arc_length(points: np.ndarray) -> np.ndarray:
     """Cumulative arc length along an ordered polyline, starting at 0."""
     seg = np.linalg.norm(np.diff(points, axis=0), axis=1)

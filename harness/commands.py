@@ -46,16 +46,12 @@ def cmd_bench_env(args: argparse.Namespace) -> int:
     return 0
 
 
-CACHE_DIR = "results/cache"  # EvalConfig's default cache_dir
-
-
 def cached_dataset_path(n_samples: int = 1000, seed: int = 0) -> Path:
     """The file `eval --samples n_samples --seed seed` collects into and reads (harness/cache.py)."""
-    from types import SimpleNamespace
-
     from continuum_bench.harness.cache import dataset_path
+    from continuum_bench.harness.evaluate import EvalConfig
 
-    return dataset_path(SimpleNamespace(cache_dir=CACHE_DIR, n_samples=n_samples, seed=seed))
+    return dataset_path(EvalConfig(n_samples=n_samples, seed=seed))
 
 
 def _dataset_arg(args: argparse.Namespace) -> Path:
@@ -79,7 +75,9 @@ def cmd_collect(args: argparse.Namespace) -> int:
     elif args.obs_mode == "image":
         out = cached_dataset_path(args.samples, args.seed)  # what eval with these settings would collect
     else:
-        out = Path(CACHE_DIR) / f"dataset_projected_n{args.samples}_seed{args.seed}.npz"
+        out = cached_dataset_path(args.samples, args.seed).with_name(
+            f"dataset_projected_n{args.samples}_seed{args.seed}.npz"
+        )
     if out.exists() and not args.force:
         raise FileExistsError(f"{out} exists; pass --force to overwrite it, or --out another file")
     ds = dataset.collect(dataset.CollectConfig(n_samples=args.samples, seed=args.seed, obs_mode=args.obs_mode))

@@ -67,6 +67,14 @@ def camera_centre(p: np.ndarray) -> np.ndarray:
     return c / c[3]
 
 
+def image_scale_px_per_m(p: np.ndarray, x: np.ndarray) -> float:
+    """Image scale (px per m) of camera p (3, 4) at the 3D point x (3,), across the viewing ray:
+    the RMS singular value of the projection's Jacobian ∂(u, v)/∂x there."""
+    h = p @ np.append(x, 1.0)
+    jac = (p[:2, :3] * h[2] - np.outer(h[:2], p[2, :3])) / h[2] ** 2
+    return float(np.linalg.norm(jac) / np.sqrt(2.0))
+
+
 def triangulate(x1: np.ndarray, x2: np.ndarray, cameras: np.ndarray) -> np.ndarray:
     """Linear (DLT) triangulation of N matched pixel pairs (N, 2), (N, 2) -> (N, 3) m."""
     p1, p2 = cameras
