@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from continuum_bench.contracts import Controller, ControllerInput
 from continuum_bench.envs import bezier
+from continuum_bench.envs.backend import SimBackend
 from continuum_bench.envs.tasks import TaskInstance, image_distances
 from continuum_bench.harness.records import EpisodeRecord, Snapshot
 from continuum_bench.harness.video import VideoWriter
@@ -70,9 +71,10 @@ def controller_observation(
     out.update(inst.observation_at(k))
     out["obstacle_px"] = _obstacle_px(info, env.views)
     out["obstacle_radius_px"] = _obstacle_radius_px(info, env.views)
-    cameras = getattr(getattr(env, "backend", None), "camera_matrices", None)  # calibrated: the simulator's
-    if cameras is not None:
-        out["camera_matrices"] = np.stack([cameras()[v] for v in env.views])
+    backend = getattr(env, "backend", None)  # a stand-in env may have none
+    if isinstance(backend, SimBackend):  # calibrated cameras: the simulator's
+        cameras = backend.camera_matrices()
+        out["camera_matrices"] = np.stack([cameras[v] for v in env.views])
     if needs_images:
         imgs = env.last_images()
         if imgs is None:
@@ -105,7 +107,7 @@ def run_episode(
     if not isinstance(controller, Controller):
         raise TypeError(
             f"{type(controller).__name__} is not a Controller: it needs name, needs_images, needs_shape_reference, "
-            "last_terms, reset() and predict(obs, state=None, episode_start=None, deterministic=True) "
+            "last_terms, checkpoint, reset() and predict(obs, state=None, episode_start=None, deterministic=True) "
             "(continuum_bench.contracts; subclass BaseController for the defaults)"
         )
     obs, info = env.reset(seed=seed, options=options)
