@@ -122,12 +122,16 @@ class Controller(Protocol):
             reference only are skipped for it).
         last_terms: diagnostics of the latest `predict` (may be empty); key "avoid" (bool) says
             whether an obstacle mode was active.
+        checkpoint: the contender's own weights as loaded (JSON-able, e.g. path, sha256 and
+            config of a DVIK or RL checkpoint), recorded in metrics.json; None for a controller
+            without its own weights (the self-model controllers' models are recorded apart).
     """
 
     name: str
     needs_images: bool
     needs_shape_reference: bool
     last_terms: dict[str, Any]
+    checkpoint: dict[str, Any] | None
 
     def reset(self) -> None:
         """Forget the episode's state; called before every episode."""
@@ -157,7 +161,7 @@ def input_array(observation: Any, key: str, size: int, default: np.ndarray | Non
 
 
 class BaseController:
-    """Defaults for a `Controller`: needs neither images nor a shape reference, no diagnostics.
+    """Defaults for a `Controller`: needs neither images nor a shape reference, no diagnostics, no checkpoint.
 
     Subclass it and implement `predict` (and set `name`); override `reset` for episode state.
     """
@@ -165,6 +169,7 @@ class BaseController:
     name: str = "controller"
     needs_images: bool = False
     needs_shape_reference: bool = False
+    checkpoint: dict[str, Any] | None = None
 
     def __init__(self) -> None:
         self.last_terms: dict[str, Any] = {}

@@ -92,6 +92,7 @@ class HybridController:
     name = "node_hybrid"
     needs_images = False
     needs_shape_reference = False
+    checkpoint: dict | None = None  # no weights of its own (the self-models are recorded by the harness)
 
     def __init__(
         self, models: SelfModels | None, config: HybridConfig = HybridConfig(), control_dt_s: float | None = None

@@ -283,7 +283,7 @@ def run_eval(cfg: EvalConfig, log=print) -> dict:
             "dataset_sha256": models.meta.get("dataset_sha256"),
             **models.meta.get("report", {}),
         },
-        "checkpoint": getattr(controller, "checkpoint", None),  # a contender's own weights (DVIK, RL): as loaded
+        "checkpoint": controller.checkpoint,  # a contender's own weights (DVIK, RL): as loaded
         "bars": BARS,
         "episodes": metrics,
         "summary": summarize(metrics),
