@@ -38,7 +38,7 @@ import numpy as np
 from tqdm import tqdm
 
 from continuum_bench.checkpoint import atomic_write, first_line, is_zip
-from continuum_bench.contracts import N_INPUTS, SHAPE_DIM
+from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM
 
 SCHEMA = "continuum_bench.dataset"
 SCHEMA_VERSION = 2
@@ -75,8 +75,8 @@ def small_gray(image: np.ndarray, size_px: int = IMAGE_PX) -> np.ndarray:
 ARRAYS = {  # name -> (trailing shape, dtype)
     "shape_t0": ((SHAPE_DIM,), np.float32),
     "shape_t1": ((SHAPE_DIM,), np.float32),
-    "tip_t0": ((3,), np.float32),
-    "tip_t1": ((3,), np.float32),
+    "tip_t0": ((TIP_DIM,), np.float32),
+    "tip_t1": ((TIP_DIM,), np.float32),
     "u": ((N_INPUTS,), np.float32),
     "episode": ((), np.int32),
 }

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from continuum_bench.contracts import N_INPUTS
+
 
 def firmware_dir() -> Path:
     from continuum_bench.assets.params import ASSET_DIR
@@ -95,7 +97,7 @@ class CCore:
 
     @property
     def out_cdeg(self) -> np.ndarray:
-        return np.array([self.lib.pc_board_output(self._b, i) for i in range(6)], dtype=np.int64)
+        return np.array([self.lib.pc_board_output(self._b, i) for i in range(N_INPUTS)], dtype=np.int64)
 
     @property
     def outputs_enabled(self) -> bool:

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from continuum_bench.contracts import N_INPUTS
+
 
 def _write_template(out: Path, force: bool) -> Path:
     from continuum_bench.envs.hardware.calibration import FIELD_DOCS, template
@@ -66,7 +68,7 @@ def _interactive(args, input_fn=input, out_fn=print) -> int:
                     out_fn(f"    outside the limits {s.min_deg}..{s.max_deg} deg; refused")
                     continue
                 zero = val
-                deg = hw.calibration.u_to_deg(np.zeros(6))
+                deg = hw.calibration.u_to_deg(np.zeros(N_INPUTS))
                 deg[i] = zero  # this servo at the trial angle, the others at their current zero
                 for _ in range(10):  # rate-limited: several control periods to get there
                     hw.apply(np.clip(hw.calibration.deg_to_u(deg), -1.0, 1.0))
@@ -157,7 +159,7 @@ def run_check(
             encoder = ShapeEncoder(hw.base_pixels())
             names = [s.input_name for s in hw.calibration.servos]
             for i, name in enumerate(names):
-                u = np.zeros(6)
+                u = np.zeros(N_INPUTS)
                 u[i] = jog_u
                 for _ in range(jog_periods):
                     hw.apply(u)
@@ -165,7 +167,7 @@ def run_check(
                 imgs = hw.capture()
                 enc = encoder.encode_views(imgs)
                 for _ in range(jog_periods):
-                    hw.apply(np.zeros(6))
+                    hw.apply(np.zeros(N_INPUTS))
                 out_fn(
                     f"  jog {name} (channel {hw.calibration.servos[i].channel}) to u={jog_u:+.2f} "
                     f"({deg:.1f} deg) and back: ok; encodings "
