@@ -3,7 +3,9 @@
 The loaded MJCF is the single source of truth at run time: besides the physics, every robot and
 scene constant the backend needs (servo range and speed, cable travel and pretension, chain size,
 image size) is read from the model's `<custom><numeric>` elements, which assets/generate.py writes
-(see assets/README.md). An MJCF that lacks one is rejected with the element's name.
+(see assets/README.md). An MJCF that lacks one is rejected with the element's name. `reset`
+returns to the MJCF's `home` keyframe (straight pose, zero command, obstacle parked out of view),
+which the same generator writes.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ class SimState:
     broken: bool
 
 
-OBSTACLE_PARKED_M = np.array([0.0, 0.0, -10.0])  # far below the scene, out of every view
+HOME_KEYFRAME = "home"  # the straight, zero-command pose `reset` returns to (assets/generate.py writes it)
 REGENERATE_COMMAND = "python -m continuum_bench.assets.generate"
 
 # What each `<custom><numeric>` the backend reads means (the unit is part of the name).
@@ -75,6 +77,22 @@ def model_numeric(model: mujoco.MjModel, name: str, source: str = "the MJCF") ->
             f"{source}: <numeric name='{name}'> ({what}) must hold one number, has {model.numeric_size[i]}"
         )
     return float(model.numeric_data[model.numeric_adr[i]])
+
+
+def home_keyframe(model: mujoco.MjModel, source: str = "the MJCF") -> int:
+    """The id of the keyframe named `HOME_KEYFRAME` (the reset state: pose, command and parked obstacle).
+
+    Raises:
+        ValueError: the model has no such keyframe (the message says how to regenerate the assets).
+    """
+    key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, HOME_KEYFRAME)
+    if key < 0:
+        raise ValueError(
+            f"{source} has no <keyframe><key name='{HOME_KEYFRAME}' .../> (the straight, zero-command pose "
+            f"with the obstacle parked out of view); MujocoBackend resets to it. Regenerate robot.xml and "
+            f"scene.xml with `{REGENERATE_COMMAND}`."
+        )
+    return key
 
 
 def _model_count(model: mujoco.MjModel, name: str, source: str) -> int:
@@ -202,6 +220,9 @@ class MujocoBackend:
         self._tip_site = m.site("tip").id
         self._obstacle_body = m.body("obstacle").id
         self._obstacle_mocap = int(m.body_mocapid[self._obstacle_body])
+        self._home_key = home_keyframe(m, config.scene_path)
+        # where the absent obstacle waits (out of every view): its position in the home keyframe
+        self._obstacle_parked_m = m.key_mpos[self._home_key].reshape(m.nmocap, 3)[self._obstacle_mocap].copy()
         self._obstacle_geom = m.geom("obstacle_geom").id
         self._link_bodies = np.array(
             [
@@ -229,11 +250,11 @@ class MujocoBackend:
 
     # -- lifecycle -------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> None:
+        """Return to the `home` keyframe (straight pose, zero command, obstacle parked); reseed the noise."""
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        mujoco.mj_resetData(self.model, self.data)
+        mujoco.mj_resetDataKeyframe(self.model, self.data, self._home_key)  # the obstacle parked, as in the key
         self.servo_u = np.zeros(N_INPUTS)
-        self.data.mocap_pos[self._obstacle_mocap] = OBSTACLE_PARKED_M
         self._obstacle_present = False
         self._broken = False
         self._set_ctrl()
@@ -332,7 +353,7 @@ class MujocoBackend:
     # -- obstacle --------------------------------------------------------------------------
     def set_obstacle(self, position_m: np.ndarray | None) -> None:
         if position_m is None:
-            self.data.mocap_pos[self._obstacle_mocap] = OBSTACLE_PARKED_M
+            self.data.mocap_pos[self._obstacle_mocap] = self._obstacle_parked_m
             self._obstacle_present = False
         else:
             pos = np.asarray(position_m, dtype=np.float64)
