@@ -14,44 +14,24 @@ ensemble member integrating its own trajectory, and scored:
 - ē_s,k: root-mean-square control-point error (px) of the ensemble-mean predicted shape against the
   reference, which is extrapolated with its rate, x^d(t_k) = x^d + (k + 1) Δt ẋ^d. The pseudo-Huber
   ρ grows linearly far from the reference, so a distant goal cannot outweigh safety.
-- Clearance, per view v and member e: d_{e,v,k} = min over the discretized predicted curve (p0
-  fixed, p1..p6 predicted) of the distance to the obstacle's predicted image centre, minus its
-  image radius and the robot's half-width (px). Pessimistic over the ensemble: c_{v,k} = mean_e d −
-  κ std_e d (`risk_std`). A 3D contact point projects into both views, so contact needs c_1 < 0 and
-  c_2 < 0: the safety measure is s_k = max_v c_{v,k} (one clear view proves no contact). The
-  barrier B(s) = w_B (1 − s/m)² for s < m (`clearance_margin_px`) grows before contact, and a plan
-  predicted closer than `hard_margin_px` (which covers the prediction error) is refused (a cost of
-  10⁶ per period, larger for deeper predicted overlap): a constraint, not a trade.
+- s_k and B (control/clearance.py): the pessimistic clearance between the predicted robot and the
+  obstacle, in the images (px, one clear view proves no contact) or in 3D (mm, below); the barrier
+  grows inside `clearance_margin_px` and refuses plans predicted closer than `hard_margin_px`.
 - Moving obstacle: its image centre is extrapolated with the velocity of its last two observations.
-  Once it has moved (its unoccluded image centre `MOVED_PX` from its reference, `_note_motion`;
-  latched for the episode) and the cameras are calibrated (`camera_matrices` in the input, the simulator's),
-  two things change (`clearance_space="3d"`, `body_step_cap`):
-  * the clearance is measured in 3D instead of the images: the predicted curves of both views are
-    matched point to point with the correspondence of the measured shape (epipolar matching,
-    selfmodel/reconstruction.py) and triangulated; the obstacle's centre is triangulated from its
-    two image centres (and extrapolated with its 3D velocity), its radius is its image radius
-    over the image scale there; s_k (mm) = pessimistic min distance − obstacle radius − the
-    robot's `robot_radius_m`, with the barrier from `clearance_margin_mm` and plans refused below
-    `hard_margin_mm`. Two overlapping views do not mean contact (measured: the witnesses pass at
-    ≥ 5 mm in 3D where the image measure says −0.7 to +1.3 px), and a 20 mm margin starts the
-    body moving early and slowly;
+  Once it has moved (its unoccluded image centre 2 px from its reference; control/obstacle_track.py,
+  latched for the episode) and the cameras are calibrated (`camera_matrices` in the input, the
+  simulator's), two things change (`clearance_space="3d"`, `body_step_cap`):
+  * the clearance is measured in 3D (the predicted curves and the obstacle triangulated), less
+    `robot_radius_m`, with `clearance_margin_mm` and `hard_margin_mm`: two overlapping views do not
+    mean contact (docs/decisions.md §10a), and a 20 mm margin starts the body moving early and slowly;
   * the command sent is the tip law's (position controller's) step plus the best plan's first step
-    projected onto the tip Jacobian's null space and capped at `body_step_cap` per period: the
-    body gives way at most this fast, and the tip is held by feedback every period, as the
-    paper's self-motion task intends.
+    projected onto the tip Jacobian's null space and capped at `body_step_cap` per period: the body
+    gives way at most this fast, and the tip is held by feedback every period, as the paper's
+    self-motion task intends.
 
-Candidates, all feasible by construction (|Δu| ≤ `max_du_per_step` per axis, the servo rate limit
-the hybrid law also respects, and u ∈ [−1, 1]):
-- fixed: the hybrid law's command continued at the same rate (HYBRID), the current command held
-  (HOLD), the best plan of the last period shifted by one period (WARM, the warm start), and 2m
-  two-phase detours (one input ramped up or down at the rate limit for a third of the horizon, then
-  the hybrid law's motion), the sideways moves around an obstacle that random samples rarely find,
-  and 6 staged plans (the hybrid law solved with the inputs of one or two segments only, as the
-  obstacle witnesses move one segment at a time);
-- random: MPPI-style perturbations (random walks of the command change, `noise_std`) around the
-  previous period's weighted mean plan, of which `null_space_fraction` are projected onto the null
-  space of the tip Jacobian and centred on the position controller's own command (body motions
-  that leave the tip to the tip term).
+Candidates (control/mpc_candidates.py), feasible by construction (|Δu| ≤ `max_du_per_step`, |u| ≤ 1):
+the hybrid law's plan, the held command, the warm start, the `detour_candidates`, the
+`staged_candidates`, and MPPI random plans (`noise_std`, `null_space_fraction`) around the mean plan.
 After each of `iterations` rounds the mean plan becomes the exp(−(J − J_min)/λ)-weighted mean of
 the plans without a predicted contact (λ = `temperature` × their median cost spread). The command
 sent is the first step of the lowest-cost plan. Far from the obstacle (HYBRID's predicted s_k ≥ m
@@ -68,24 +48,20 @@ docs/decisions.md.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from itertools import combinations
 
 import numpy as np
 import torch
 
-from continuum_bench.contracts import N_INPUTS, N_SEGMENTS, N_VIEWS, SHAPE_DIM, TIP_DIM, ControllerInput, input_array
+from continuum_bench.contracts import N_INPUTS, N_VIEWS, SHAPE_DIM, TIP_DIM, ControllerInput, input_array
+from continuum_bench.control import clearance, mpc_candidates
+from continuum_bench.control.clearance import CONTACT_COST
 from continuum_bench.control.hybrid import HybridConfig, HybridController
 from continuum_bench.control.jacobians import damped_pinv
+from continuum_bench.control.mpc_candidates import HOLD, HYBRID, SEGMENT_SUBSETS
 from continuum_bench.control.obstacle import curve_weights
+from continuum_bench.control.obstacle_track import ObstacleTrack
 from continuum_bench.envs import bezier
 from continuum_bench.selfmodel.node import SelfModels
-from continuum_bench.selfmodel.reconstruction import (
-    TwoViewGeometry,
-    image_scale_px_per_m,
-    reconstruct,
-    triangulate,
-    triangulate_batch,
-)
 
 PREDICTIONS = ("delta", "absolute")  # MpcConfig.prediction: see the module docstring
 CLEARANCE_SPACES = ("image", "3d")  # MpcConfig.clearance_space: see the module docstring
@@ -101,7 +77,7 @@ class MpcConfig:
     noise_std: float = 0.07  # std of the per-period command-change perturbation
     temperature: float = 0.1  # MPPI λ as a fraction of the samples' cost spread
     shape_weight: float = 1.0
-    shape_weight_near_obstacle: float = 1.0  # w_s while the obstacle matters (measured best; docs/decisions.md)
+    shape_weight_near_obstacle: float = 1.0  # w_s while the obstacle matters (docs/decisions.md §10a)
     shape_scale_px: float = 2.0  # σ_s
     tip_weight: float = 10.0
     tip_scale_m: float = 2e-3  # σ_p
@@ -115,8 +91,8 @@ class MpcConfig:
     curve_points: int = 30  # points on the discretized predicted curve (both views)
     max_du_per_step: float = 0.15  # servo rate limit per period (as HybridConfig.max_du_per_step)
     hybrid_when_clear: bool = True
-    detour_candidates: bool = True  # 2m ramp candidates besides the random samples (`_detours`)
-    staged_candidates: bool = True  # the hybrid law on one or two segments only (`_staged`)
+    detour_candidates: bool = True  # 2m ramp candidates besides the random samples (mpc_candidates.detours)
+    staged_candidates: bool = True  # the hybrid law on one or two segments only (mpc_candidates.staged)
     null_space_fraction: float = 0.9  # perturbations that move the body but not (to first order) the tip
     prediction: str = "delta"  # "delta": measured state + the plan's predicted change against holding u
     # a moving obstacle (module docstring, "Moving obstacle")
@@ -161,14 +137,6 @@ class MpcConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
 
-HYBRID, HOLD, WARM = 0, 1, 2  # rows of the fixed candidates in every batch of plans
-# The staged candidates move these segments only (0 = base segment): every non-empty proper subset.
-SEGMENT_SUBSETS = tuple(c for n in range(1, N_SEGMENTS) for c in combinations(range(N_SEGMENTS), n))
-MOVED_PX = 2.0  # the obstacle counts as moving once its unoccluded image centre has moved this far
-UNOCCLUDED_FRACTION = 0.9  # an image radius under this fraction of the largest seen: partly hidden
-CONTACT_COST = 1e6  # per period of predicted contact (plus 1e6 per px of overlap): a constraint, not a trade
-
-
 def _pseudo_huber(x: np.ndarray) -> np.ndarray:
     """√(1 + x²) − 1: x²/2 near the reference, |x| far from it (so a far reference cannot outweigh safety)."""
     return np.sqrt(1.0 + x * x) - 1.0
@@ -193,6 +161,7 @@ class PredictiveController(HybridController):
         self.base_px = np.asarray(base_px, dtype=np.float64).reshape(N_VIEWS, 2)
         self.mpc = mpc
         self._weights = curve_weights(mpc.curve_points)  # (P, 7)
+        self._track = ObstacleTrack()  # the obstacle's image centre, velocity, radius and motion latch
         self.reset()
 
     def reset(self) -> None:
@@ -201,120 +170,25 @@ class PredictiveController(HybridController):
         self._plan: np.ndarray | None = None  # (H, 6) MPPI mean plan: the centre of the next samples
         self._best: np.ndarray | None = None  # (H, 6) the best plan sent last period: the next WARM candidate
         self._last_du = np.zeros(N_INPUTS)  # the command change sent last period
-        self._last_obstacle = np.full((N_VIEWS, 2), np.nan)
-        self._prev_obstacle = np.full((N_VIEWS, 2), np.nan)
-        self._radius_px = np.full(N_VIEWS, np.nan)
-        self._prev_centre_m: np.ndarray | None = None
-        self._obstacle_moved = False  # latched: the obstacle's image centre has moved this episode
-        self._ref_centre_px = np.full((N_VIEWS, 2), np.nan)
-        self._max_radius_px = np.full(N_VIEWS, np.nan)
+        self._track.reset()
 
-    # -- observation -----------------------------------------------------------------------
     def _obstacle(self, obs: ControllerInput) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(centre (2, 2) px, velocity (2, 2) px per period, radius (2,) px); NaN where never seen."""
-        seen = obs.get("obstacle_px")
-        velocity = np.zeros((N_VIEWS, 2))
-        if seen is not None:
-            seen = np.asarray(seen, dtype=np.float64).reshape(N_VIEWS, 2)
-            ok = np.isfinite(seen).all(axis=1)
-            self._prev_obstacle = self._last_obstacle.copy()
-            self._last_obstacle[ok] = seen[ok]
-            moving = ok & np.isfinite(self._prev_obstacle).all(axis=1)
-            velocity[moving] = self._last_obstacle[moving] - self._prev_obstacle[moving]
-        radius = obs.get("obstacle_radius_px")
-        if radius is not None:
-            r = np.asarray(radius, dtype=np.float64).reshape(N_VIEWS)
-            self._radius_px[np.isfinite(r)] = r[np.isfinite(r)]
-            if seen is not None:
-                self._note_motion(seen, r)
-        return self._last_obstacle.copy(), velocity, self._radius_px.copy()
+        return self._track.update(obs)
 
-    def _note_motion(self, centre: np.ndarray, radius: np.ndarray) -> None:
-        """Latch `_obstacle_moved` once a view's unoccluded image centre is `MOVED_PX` from its
-        reference centre. An observation whose radius is under `UNOCCLUDED_FRACTION` of the
-        largest seen is partly hidden by the robot, and its centre (of the visible part) is no
-        evidence of motion; the reference is the first sighting, replaced when a sighting's radius
-        shows that it was itself partly hidden."""
-        for v in range(N_VIEWS):
-            if not (np.isfinite(centre[v]).all() and np.isfinite(radius[v])):
-                continue
-            if not radius[v] * UNOCCLUDED_FRACTION <= self._max_radius_px[v]:  # first, or the reference was hidden
-                self._ref_centre_px[v] = centre[v]
-            elif radius[v] >= UNOCCLUDED_FRACTION * self._max_radius_px[v]:
-                if np.abs(centre[v] - self._ref_centre_px[v]).max() > MOVED_PX:
-                    self._obstacle_moved = True
-            self._max_radius_px[v] = np.fmax(self._max_radius_px[v], radius[v])
-
-    # -- sampling --------------------------------------------------------------------------
-    def _feasible(self, u0: np.ndarray, plans: np.ndarray) -> np.ndarray:
-        """Project (K, H, 6) plans onto the rate limit and the bounds, period by period from u0."""
-        out = np.empty_like(plans)
-        prev = np.broadcast_to(u0, plans[:, 0].shape)
-        lim = self.mpc.max_du_per_step
-        for k in range(plans.shape[1]):
-            prev = np.clip(prev + np.clip(plans[:, k] - prev, -lim, lim), -1.0, 1.0)
-            out[:, k] = prev
-        return out
-
-    def _samples(
-        self,
-        u0: np.ndarray,
-        mean: np.ndarray,
-        fixed: list[np.ndarray],
-        n: int,
-        std: float,
-        tip_null: np.ndarray,
-        tip_plan: np.ndarray,
-    ) -> np.ndarray:
-        """The fixed candidates (rows HYBRID, HOLD, WARM) and n random plans around `mean`, all feasible.
-
-        A fraction `null_space_fraction` of the perturbations is projected onto the null space of
-        the tip Jacobian (`tip_null`, 6 × 6) and centred on `tip_plan`, the position controller's own
-        command: body motions that leave the tip to the tip term, to first order.
-        """
+    # -- candidates (control/mpc_candidates.py) ------------------------------------------
+    def _structured(
+        self, obs: ControllerInput, u: np.ndarray, u_hybrid: np.ndarray, js: np.ndarray, jp: np.ndarray
+    ) -> list[np.ndarray]:
+        """The fixed candidates after HYBRID, HOLD and WARM: the detours, then the staged plans."""
         c = self.mpc
-        steps = self._rng.normal(0.0, std, (n, c.horizon, N_INPUTS))
-        n_null = int(round(c.null_space_fraction * n))
-        steps[:n_null] = steps[:n_null] @ tip_null.T
-        steps = steps.cumsum(axis=1)
-        centres = np.concatenate(
-            [np.broadcast_to(tip_plan, (n_null, *mean.shape)), np.broadcast_to(mean, (n - n_null, *mean.shape))]
-        )
-        random = self._feasible(u0, centres + steps)
-        return np.concatenate([self._feasible(u0, np.stack(fixed)), random])
 
-    def _detours(self, u: np.ndarray, u_hybrid: np.ndarray) -> list[np.ndarray]:
-        """2m structured two-phase candidates: one input ramped up or down at the rate limit for the
-        first third of the horizon (a sideways move out of the obstacle's way), then the hybrid law's
-        motion continued from there. Random perturbations rarely find such plans."""
-        if not self.mpc.detour_candidates:
-            return []
-        h, lim = self.mpc.horizon, self.mpc.max_du_per_step
-        m = max(1, h // 3)
-        k = np.arange(1, h + 1)
-        out = []
-        for j in range(N_INPUTS):
-            for sign in (1.0, -1.0):
-                plan = np.repeat(u[None], h, axis=0) + np.clip(k - m, 0, None)[:, None] * (u_hybrid - u)
-                plan[:, j] = u[j] + sign * lim * np.minimum(k, m) + np.clip(k - m, 0, None) * (u_hybrid[j] - u[j])
-                out.append(plan)
-        return out
-
-    def _staged(self, obs: ControllerInput, u: np.ndarray, js: np.ndarray, jp: np.ndarray) -> list[np.ndarray]:
-        """The hybrid law solved with one or two segments' inputs only (`SEGMENT_SUBSETS`), each
-        continued over the horizon: the segment-by-segment paths around an obstacle that the
-        full law's straight way to the reference blocks."""
-        if not self.mpc.staged_candidates:
-            return []
-        steps = np.arange(1, self.mpc.horizon + 1)[:, None]
-        out = []
-        for segments in SEGMENT_SUBSETS:
-            mask = np.zeros(N_INPUTS)
-            for seg in segments:
-                mask[2 * seg : 2 * seg + 2] = 1.0
+        def step(mask: np.ndarray) -> np.ndarray:  # the hybrid law on the masked inputs only
             du, _ = self.hybrid_rate(obs, js * mask, jp * mask)
-            out.append(u + steps * (self.integrate(u, du * mask) - u))
-        return out
+            return self.integrate(u, du * mask)
+
+        detours = mpc_candidates.detours(u, u_hybrid, c.horizon, c.max_du_per_step) if c.detour_candidates else []
+        return detours + (mpc_candidates.staged(u, c.horizon, step) if c.staged_candidates else [])
 
     # -- cost --------------------------------------------------------------------------------
     def _clearance(
@@ -322,72 +196,30 @@ class PredictiveController(HybridController):
     ) -> np.ndarray:
         """Safety measure s (K, H) px: max over views of the pessimistic curve-obstacle clearance."""
         c = self.mpc
-        e, k, h, _ = shapes.shape
-        cps = bezier.split_shape_vector(shapes)  # (E, K, H, 2, 6, 2)
-        per_view = np.full((k, h, N_VIEWS), np.inf)
-        steps = np.arange(1, h + 1)[:, None]
-        for v in range(N_VIEWS):
-            if not np.isfinite(centre[v]).all():
-                continue
-            full = np.concatenate([np.broadcast_to(self.base_px[v], (e, k, h, 1, 2)), cps[..., v, :, :]], axis=-2)
-            obstacle = centre[v] + steps * velocity[v]  # (H, 2)
-            rel = np.matmul(self._weights, full - obstacle[None, None, :, None, :])  # (E, K, H, P, 2); Σ weights = 1
-            dist = np.sqrt(np.einsum("ekhpd,ekhpd->ekhp", rel, rel).min(-1))  # (E, K, H)
-            r = radius[v] if np.isfinite(radius[v]) else 0.0
-            d = dist - r - c.robot_half_width_px
-            per_view[..., v] = d.mean(0) - c.risk_std * (d.std(0) if e > 1 else 0.0)
-        return per_view.max(-1)
+        return clearance.image_clearance(
+            shapes, self.base_px, self._weights, centre, velocity, radius, c.robot_half_width_px, c.risk_std
+        )
 
     def _clearance_3d(self, shapes: np.ndarray, scene: dict) -> np.ndarray:
         """Safety measure s (K, H) mm: pessimistic 3D distance between the triangulated predicted
-        backbone and the obstacle sphere (module docstring)."""
-        c = self.mpc
-        e, k, h, _ = shapes.shape
-        cps = bezier.split_shape_vector(shapes)  # (E, K, H, 2, 6, 2)
-        full = [
-            np.concatenate([np.broadcast_to(self.base_px[v], (e, k, h, 1, 2)), cps[..., v, :, :]], axis=-2)
-            for v in range(N_VIEWS)
-        ]
-        x1 = np.matmul(scene["w1"], full[0])  # (E, K, H, P, 2)
-        x2 = np.matmul(scene["w2"], full[1])
-        pts = triangulate_batch(x1, x2, scene["cameras"])  # (E, K, H, P, 3)
-        steps = np.arange(1, h + 1)[:, None]
-        centre = scene["centre_m"] + steps * scene["velocity_m"]  # (H, 3)
-        dist = np.linalg.norm(pts - centre[None, None, :, None, :], axis=-1).min(-1)  # (E, K, H)
-        d = (dist - scene["radius_m"] - c.robot_radius_m) * 1e3
-        return d.mean(0) - c.risk_std * (d.std(0) if e > 1 else 0.0)
+        backbone and the obstacle sphere (control/clearance.py)."""
+        return clearance.clearance_3d(shapes, self.base_px, scene, self.mpc.robot_radius_m, self.mpc.risk_std)
 
     def _scene_3d(self, obs: ControllerInput, obstacle) -> dict | None:
-        """What the 3D clearance needs this period, or None (image clearance) without calibrated
-        cameras or with the obstacle unseen in a view: the correspondence of the measured shape's
-        two views (epipolar matching), the triangulated obstacle centre, velocity and radius."""
+        """What the 3D clearance needs this period (`clearance.scene_3d`), or None (image clearance)
+        without calibrated cameras, before the obstacle has moved, or with it unseen in a view."""
         cams = obs.get("camera_matrices")
         centre_px, _, radius_px = obstacle
-        if self.mpc.clearance_space != "3d" or cams is None or not self._obstacle_moved:
+        if self.mpc.clearance_space != "3d" or cams is None or not self._track.moved:
             return None
         if not (np.isfinite(centre_px).all() and np.isfinite(radius_px).all()):
             return None
-        geometry = TwoViewGeometry(np.asarray(cams, dtype=np.float64), self.base_px)
         shape, _, _ = self._state(obs)
-        spp = self.mpc.reconstruction_points
-        rec = reconstruct(shape, geometry, samples_per_segment=spp)
-        n1 = len(rec.points_m)
-        t1 = np.linspace(0.0, 1.0, n1)
-        centre = triangulate(centre_px[:1], centre_px[1:], geometry.cameras)[0]
-        prev = self._prev_centre_m
-        self._prev_centre_m = centre
-        velocity = np.zeros(3) if prev is None else centre - prev
-        radius = float(
-            np.mean([radius_px[v] / image_scale_px_per_m(geometry.cameras[v], centre) for v in range(N_VIEWS)])
+        scene = clearance.scene_3d(
+            shape, cams, self.base_px, centre_px, radius_px, self._track.prev_centre_m, self.mpc.reconstruction_points
         )
-        return {
-            "cameras": geometry.cameras,
-            "w1": bezier.weights_at(t1),
-            "w2": bezier.weights_at(rec.t_view2),
-            "centre_m": centre,
-            "velocity_m": velocity,
-            "radius_m": radius,
-        }
+        self._track.prev_centre_m = scene["centre_m"]
+        return scene
 
     def _safety(self, shapes: np.ndarray, obstacle, scene: dict | None) -> np.ndarray:
         """s (K, H): the 3D clearance (mm) where `scene` is known, else the image clearance (px)."""
@@ -400,11 +232,8 @@ class PredictiveController(HybridController):
 
     def _barrier(self, s: np.ndarray, scene: dict | None = None) -> np.ndarray:
         """B(s) per step: quadratic inside the margin; a predicted contact (s < 0) outweighs any tracking gain."""
-        c = self.mpc
         margin, hard = self._margins(scene)
-        b = c.barrier_weight * np.clip(1.0 - s / margin, 0.0, None) ** 2
-        inside = s < hard
-        return np.where(inside, CONTACT_COST * (1.0 + hard - s) + b, b)
+        return clearance.barrier(s, self.mpc.barrier_weight, margin, hard)
 
     def _predict_plans(self, obs: ControllerInput, plans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The model's raw predictions (E, K, H, 24) px and (E, K, H, 3) m; subclasses bring other models."""
@@ -474,8 +303,9 @@ class PredictiveController(HybridController):
         obstacle = self._obstacle(obs)
         # the hybrid law's command, continued at the same rate (how the paper's law keeps moving)
         steps = np.arange(1, c.horizon + 1)[:, None]
-        hybrid_plan = self._feasible(u, (u + steps * (u_hybrid - u))[None])[0]
-        tip_plan = self._feasible(u, (u + steps * (u_tip - u))[None])[0]
+        lim = c.max_du_per_step
+        hybrid_plan = mpc_candidates.feasible(u, (u + steps * (u_hybrid - u))[None], lim)[0]
+        tip_plan = mpc_candidates.feasible(u, (u + steps * (u_tip - u))[None], lim)[0]
         if not np.isfinite(obstacle[0]).all(axis=1).any():  # no obstacle known in either view
             self._plan = self._best = hybrid_plan
             self.last_terms = {**self.last_terms, "avoid": False, "mpc": False}
@@ -498,11 +328,14 @@ class PredictiveController(HybridController):
                     "clearance_space": "image" if scene is None else "3d",
                 }
                 return u_hybrid
-        staged = self._staged(obs, u, js, jp)
+        structured = self._structured(obs, u, u_hybrid, js, jp)
         best_cost, best_plan, best_pred, s_best = np.inf, None, None, None
         for it in range(c.iterations):
-            fixed = [hybrid_plan, hold, warm, *self._detours(u, u_hybrid), *staged]
-            plans = self._samples(u, mean, fixed, c.samples - len(fixed), c.noise_std / (1 + it), tip_null, tip_plan)
+            fixed = [hybrid_plan, hold, warm, *structured]  # rows HYBRID, HOLD, WARM first
+            n, std = c.samples - len(fixed), c.noise_std / (1 + it)
+            plans = mpc_candidates.with_random_plans(
+                self._rng, u, mean, fixed, n, std, tip_null, tip_plan, c.null_space_fraction, lim
+            )
             ys, yp = self._rollout(obs, plans)
             s = self._safety(ys, obstacle, scene)
             shape_term, other = self._tracking_costs(obs, plans, ys, yp)
@@ -519,7 +352,7 @@ class PredictiveController(HybridController):
             else:
                 mean = plans[i]
         self._best = best_plan
-        self._plan = self._feasible(u, mean[None])[0]
+        self._plan = mpc_candidates.feasible(u, mean[None], lim)[0]
         self.last_terms = {
             **self.last_terms,
             "avoid": True,

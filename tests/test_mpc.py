@@ -217,11 +217,12 @@ def test_three_d_clearance_matches_the_simulators_and_only_a_moving_obstacle_use
 
 def test_a_partly_hidden_static_obstacle_does_not_count_as_moving():
     ctl = PredictiveController(None, BASE_PX, control_dt_s=DT_S)
+    track = ctl._track  # the obstacle's memory (control/obstacle_track.py)
     centre, r = np.array([[100.0, 80.0], [120.0, 90.0]]), np.array([5.0, 5.0])
-    ctl._note_motion(centre, r)
-    ctl._note_motion(centre + [[3.0, 0.0], [0.0, 0.0]], np.array([4.0, 5.0]))  # view 1 partly hidden: centroid shifts
-    assert not ctl._obstacle_moved
-    ctl._note_motion(centre + [[0.2, 0.0], [0.0, 2.5]], np.array([5.0, 5.1]))  # fully seen, 2.5 px away in view 2
-    assert ctl._obstacle_moved
+    track.note_motion(centre, r)
+    track.note_motion(centre + [[3.0, 0.0], [0.0, 0.0]], np.array([4.0, 5.0]))  # view 1 partly hidden: centroid shifts
+    assert not track.moved
+    track.note_motion(centre + [[0.2, 0.0], [0.0, 2.5]], np.array([5.0, 5.1]))  # fully seen, 2.5 px away in view 2
+    assert track.moved
     ctl.reset()
-    assert not ctl._obstacle_moved
+    assert not track.moved

@@ -1,0 +1,152 @@
+"""How close a predicted robot comes to the obstacle: node_mpc's safety measure s and its barrier B(s).
+
+Every function takes predicted shape vectors `shapes` (E, K, H, 24) px (E ensemble members, K plans,
+H control periods; layout in continuum_bench.contracts) and returns s (K, H), pessimistic over the
+ensemble: mean_e d − κ std_e d (κ = `risk_std`; no spread term for E = 1). p0, the base, is fixed
+at `base_px` (2, 2) px; p1..p6 are predicted.
+
+Image clearance (`image_clearance`, px)
+    Per view v and member e: d_{e,v,k} = min over the discretized predicted curve (the weights of
+    `control.obstacle.curve_weights`) of the distance to the obstacle's image centre, extrapolated
+    with its velocity (px per period), minus its image radius (0 where unknown) and the robot's
+    half-width. A view where the obstacle is unknown (NaN centre) counts as clear. A 3D contact
+    point projects into both views, so contact needs c_1 < 0 and c_2 < 0: s_k = max_v c_{v,k} (one
+    clear view proves no contact).
+
+3D clearance (`scene_3d`, then `clearance_3d`, mm)
+    For calibrated cameras. `scene_3d` takes, once per period, the correspondence of the measured
+    shape's two views (epipolar matching, selfmodel/reconstruction.py) and the obstacle triangulated
+    from its two image centres (velocity: against its previous triangulated centre; radius: its
+    image radius over the image scale there, mean of the views). `clearance_3d` matches the
+    predicted curves of both views point to point with that correspondence, triangulates them, and
+    returns s_k = min distance to the extrapolated centre − obstacle radius − the robot's radius.
+    Two overlapping views do not mean contact (docs/decisions.md §10a).
+
+Barrier (`barrier`)
+    B(s) = w_B (1 − s/m)² for s < m (m: the barrier margin, in the units of s), and a plan predicted
+    closer than the hard margin (which covers the prediction error) costs `CONTACT_COST` × (1 +
+    hard − s) more per period: a constraint, not a trade.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from continuum_bench.contracts import N_VIEWS
+from continuum_bench.envs import bezier
+from continuum_bench.selfmodel.reconstruction import (
+    TwoViewGeometry,
+    image_scale_px_per_m,
+    reconstruct,
+    triangulate,
+    triangulate_batch,
+)
+
+CONTACT_COST = 1e6  # per period of predicted contact (plus 1e6 per unit of overlap): a constraint, not a trade
+
+
+def _pessimistic(d: np.ndarray, risk_std: float) -> np.ndarray:
+    """(E, K, H) member distances -> (K, H): mean − κ std over the members."""
+    return d.mean(0) - risk_std * (d.std(0) if d.shape[0] > 1 else 0.0)
+
+
+def _curve(cps: np.ndarray, base_px: np.ndarray, v: int) -> np.ndarray:
+    """(E, K, H, 7, 2) control points p0..p6 of view v, from (E, K, H, 2, 6, 2) predicted p1..p6."""
+    e, k, h = cps.shape[:3]
+    return np.concatenate([np.broadcast_to(base_px[v], (e, k, h, 1, 2)), cps[..., v, :, :]], axis=-2)
+
+
+def image_clearance(
+    shapes: np.ndarray,
+    base_px: np.ndarray,
+    weights: np.ndarray,
+    centre: np.ndarray,
+    velocity: np.ndarray,
+    radius: np.ndarray,
+    half_width_px: float,
+    risk_std: float,
+) -> np.ndarray:
+    """s (K, H) px: max over views of the pessimistic curve-obstacle clearance (module docstring).
+
+    Args:
+        weights: (P, 7) Bézier weights of the P points of the discretized curve.
+        centre, velocity: (2, 2) px and px per period, per view; NaN centre: unknown (clear).
+        radius: (2,) px, NaN where unknown.
+    """
+    e, k, h, _ = shapes.shape
+    cps = bezier.split_shape_vector(shapes)  # (E, K, H, 2, 6, 2)
+    per_view = np.full((k, h, N_VIEWS), np.inf)
+    steps = np.arange(1, h + 1)[:, None]
+    for v in range(N_VIEWS):
+        if not np.isfinite(centre[v]).all():
+            continue
+        full = _curve(cps, base_px, v)
+        obstacle = centre[v] + steps * velocity[v]  # (H, 2)
+        rel = np.matmul(weights, full - obstacle[None, None, :, None, :])  # (E, K, H, P, 2); Σ weights = 1
+        dist = np.sqrt(np.einsum("ekhpd,ekhpd->ekhp", rel, rel).min(-1))  # (E, K, H)
+        r = radius[v] if np.isfinite(radius[v]) else 0.0
+        d = dist - r - half_width_px
+        per_view[..., v] = _pessimistic(d, risk_std)
+    return per_view.max(-1)
+
+
+def scene_3d(
+    shape: np.ndarray,
+    cameras: np.ndarray,
+    base_px: np.ndarray,
+    centre_px: np.ndarray,
+    radius_px: np.ndarray,
+    prev_centre_m: np.ndarray | None,
+    samples_per_segment: int,
+) -> dict:
+    """What `clearance_3d` needs this period (module docstring).
+
+    Args:
+        shape: (24,) px, the measured shape vector.
+        cameras: (2, 3, 4) the views' projection matrices (m to px).
+        centre_px, radius_px: (2, 2) and (2,) px, the obstacle in both views (finite).
+        prev_centre_m: (3,) m, the obstacle's triangulated centre a period ago, or None.
+        samples_per_segment: view-1 samples per Bézier segment of the triangulated curves.
+    Returns:
+        {"cameras", "w1", "w2" (Bézier weights of the matched points per view), "centre_m" (3,),
+        "velocity_m" (3,) m per period, "radius_m"}.
+    """
+    geometry = TwoViewGeometry(np.asarray(cameras, dtype=np.float64), base_px)
+    rec = reconstruct(shape, geometry, samples_per_segment=samples_per_segment)
+    n1 = len(rec.points_m)
+    t1 = np.linspace(0.0, 1.0, n1)
+    centre = triangulate(centre_px[:1], centre_px[1:], geometry.cameras)[0]
+    velocity = np.zeros(3) if prev_centre_m is None else centre - prev_centre_m
+    radius = float(np.mean([radius_px[v] / image_scale_px_per_m(geometry.cameras[v], centre) for v in range(N_VIEWS)]))
+    return {
+        "cameras": geometry.cameras,
+        "w1": bezier.weights_at(t1),
+        "w2": bezier.weights_at(rec.t_view2),
+        "centre_m": centre,
+        "velocity_m": velocity,
+        "radius_m": radius,
+    }
+
+
+def clearance_3d(
+    shapes: np.ndarray, base_px: np.ndarray, scene: dict, robot_radius_m: float, risk_std: float
+) -> np.ndarray:
+    """s (K, H) mm: pessimistic 3D distance between the triangulated predicted backbone and the
+    obstacle sphere of `scene` (from `scene_3d`), less the robot's radius."""
+    cps = bezier.split_shape_vector(shapes)  # (E, K, H, 2, 6, 2)
+    h = shapes.shape[2]
+    x1 = np.matmul(scene["w1"], _curve(cps, base_px, 0))  # (E, K, H, P, 2)
+    x2 = np.matmul(scene["w2"], _curve(cps, base_px, 1))
+    pts = triangulate_batch(x1, x2, scene["cameras"])  # (E, K, H, P, 3)
+    steps = np.arange(1, h + 1)[:, None]
+    centre = scene["centre_m"] + steps * scene["velocity_m"]  # (H, 3)
+    dist = np.linalg.norm(pts - centre[None, None, :, None, :], axis=-1).min(-1)  # (E, K, H)
+    d = (dist - scene["radius_m"] - robot_radius_m) * 1e3
+    return _pessimistic(d, risk_std)
+
+
+def barrier(s: np.ndarray, weight: float, margin: float, hard: float) -> np.ndarray:
+    """B(s) per step: quadratic inside `margin`; below `hard` a predicted contact outweighs any tracking gain."""
+    b = weight * np.clip(1.0 - s / margin, 0.0, None) ** 2
+    inside = s < hard
+    return np.where(inside, CONTACT_COST * (1.0 + hard - s) + b, b)

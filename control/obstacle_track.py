@@ -1,0 +1,75 @@
+"""What node_mpc remembers of the obstacle from one control period to the next (`ObstacleTrack`).
+
+Per view, from the encoder's `obstacle_px` (2, 2) px and `obstacle_radius_px` (2,) px (NaN where
+not seen):
+- the centre: the last one seen; a view where the obstacle was seen and is now hidden keeps it
+  (as in control/obstacle.py), a view where it was never seen stays NaN (clear);
+- the velocity: the difference of the last two observations (px per period), 0 unless both exist;
+- the radius: the last finite one;
+- `moved`, latched for the episode once a view's unoccluded image centre is `MOVED_PX` from its
+  reference centre (`note_motion`). An observation whose radius is under `UNOCCLUDED_FRACTION` of
+  the largest seen is partly hidden by the robot, and its centre (of the visible part) is no
+  evidence of motion; the reference is the first sighting, replaced when a sighting's radius shows
+  that it was itself partly hidden.
+It also holds `prev_centre_m`, the obstacle's triangulated centre (3,) m of the last period with a
+3D clearance, from which the 3D velocity follows (control/clearance.py `scene_3d`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from continuum_bench.contracts import N_VIEWS
+
+MOVED_PX = 2.0  # the obstacle counts as moving once its unoccluded image centre has moved this far
+UNOCCLUDED_FRACTION = 0.9  # an image radius under this fraction of the largest seen: partly hidden
+
+
+class ObstacleTrack:
+    """The obstacle's image centre, velocity, radius and motion latch over one episode (module docstring)."""
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the episode: nothing seen, not moved."""
+        self._last_px = np.full((N_VIEWS, 2), np.nan)
+        self._prev_px = np.full((N_VIEWS, 2), np.nan)
+        self._radius_px = np.full(N_VIEWS, np.nan)
+        self.prev_centre_m: np.ndarray | None = None
+        self.moved = False  # latched: the obstacle's image centre has moved this episode
+        self._ref_centre_px = np.full((N_VIEWS, 2), np.nan)
+        self._max_radius_px = np.full(N_VIEWS, np.nan)
+
+    def update(self, obs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Take this period's observation; (centre (2, 2) px, velocity (2, 2) px per period, radius (2,) px)."""
+        seen = obs.get("obstacle_px")
+        velocity = np.zeros((N_VIEWS, 2))
+        if seen is not None:
+            seen = np.asarray(seen, dtype=np.float64).reshape(N_VIEWS, 2)
+            ok = np.isfinite(seen).all(axis=1)
+            self._prev_px = self._last_px.copy()
+            self._last_px[ok] = seen[ok]
+            moving = ok & np.isfinite(self._prev_px).all(axis=1)
+            velocity[moving] = self._last_px[moving] - self._prev_px[moving]
+        radius = obs.get("obstacle_radius_px")
+        if radius is not None:
+            r = np.asarray(radius, dtype=np.float64).reshape(N_VIEWS)
+            self._radius_px[np.isfinite(r)] = r[np.isfinite(r)]
+            if seen is not None:
+                self.note_motion(seen, r)
+        return self._last_px.copy(), velocity, self._radius_px.copy()
+
+    def note_motion(self, centre: np.ndarray, radius: np.ndarray) -> None:
+        """Latch `moved` from one sighting: centre (2, 2) px and radius (2,) px per view (NaN: not seen)."""
+        for v in range(N_VIEWS):
+            if not (np.isfinite(centre[v]).all() and np.isfinite(radius[v])):
+                continue
+            if not radius[v] * UNOCCLUDED_FRACTION <= self._max_radius_px[v]:  # first, or the reference was hidden
+                self._ref_centre_px[v] = centre[v]
+            elif radius[v] >= UNOCCLUDED_FRACTION * self._max_radius_px[v]:
+                if np.abs(centre[v] - self._ref_centre_px[v]).max() > MOVED_PX:
+                    self.moved = True
+            self._max_radius_px[v] = np.fmax(self._max_radius_px[v], radius[v])
