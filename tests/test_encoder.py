@@ -113,13 +113,7 @@ def test_tip_that_curls_in_the_image_keeps_its_hook(encoder):
 def test_accuracy_against_projected_ground_truth(sim_backend):
     """>= 100 random reachable configurations, both views, default noise.
 
-    Issue bar: mean <= 0.75 px and 99th percentile <= 2 px per view. Measured on these 100
-    configurations: view1 mean 0.35 px, 99th percentile 1.05 px (max 1.30); view2 mean 0.41 px,
-    99th percentile 1.15 px (max 1.41). On 2 x 400 further configurations (other seeds) the 99th
-    percentile is 1.09-1.13 px and the worst control point 2.5 px. The former 2.7 px tail came from
-    tips that curl in the image (tip segment foreshortened along the camera axis): the tip
-    reconstruction cut the last 4 centre-line points and extended along a 4-point tangent, i.e.
-    along the pre-hook direction; it now trims 2 points and uses a 3-point tangent.
+    The bar: mean <= 0.75 px and 99th percentile <= 2 px per view (measured: docs/decisions.md §15).
     """
     encoder = ShapeEncoder(sim_backend.base_pixels())
     rng = np.random.default_rng(0)
