@@ -21,7 +21,8 @@ from tqdm import tqdm
 from continuum_bench.contracts import Controller, ControllerInput
 from continuum_bench.envs import bezier
 from continuum_bench.envs.backend import SimBackend
-from continuum_bench.envs.tasks import TaskInstance, image_distances
+from continuum_bench.envs.obstacle_tasks import image_distances
+from continuum_bench.envs.tasks import TaskInstance
 from continuum_bench.harness.records import EpisodeRecord, Snapshot
 from continuum_bench.harness.video import VideoWriter
 
