@@ -9,7 +9,8 @@ from continuum_bench.baselines.reference import BroydenConfig, BroydenController
 from continuum_bench.contracts import BaseController
 from continuum_bench.envs.env import TendonRobotEnv
 from continuum_bench.envs.oracle import SimulatorJacobian
-from continuum_bench.harness.compare import CompareConfig, markdown, paper_claims, run_compare
+from continuum_bench.harness.compare import CompareConfig, paper_claims, run_compare
+from continuum_bench.harness.compare_report import markdown
 from continuum_bench.harness.stats import success_rate
 
 
