@@ -3,7 +3,8 @@
 Modules
     config      `RlConfig`, `ALGOS` (name -> SB3 class name), `DEFAULT_TIMESTEPS`, file names.
     wrappers    the training env: `make_goal_env`, `NormalizedGoalObs`, `ObsScale`.
-    training    `train_rl`, `build_model`, `build_policy`, `evaluate_policy_goals`, `plot_learning_curve`.
+    training    `train_rl`, `build_model`, `build_policy`, `default_out_dir`.
+    monitoring  `evaluate_policy_goals`, the training callbacks, `plot_learning_curve`, `curve_title`.
     controller  `resolve_checkpoint`, `load_policy`, `load_rl_controller`, `RlController`.
 
 Training (`train_rl`, `continuum-bench train rl`)
@@ -43,15 +44,8 @@ from continuum_bench.baselines.rl.config import (
     require_sb3,
 )
 from continuum_bench.baselines.rl.controller import RlController, load_policy, load_rl_controller, resolve_checkpoint
-from continuum_bench.baselines.rl.training import (
-    build_model,
-    build_policy,
-    curve_title,
-    default_out_dir,
-    evaluate_policy_goals,
-    plot_learning_curve,
-    train_rl,
-)
+from continuum_bench.baselines.rl.monitoring import curve_title, evaluate_policy_goals, plot_learning_curve
+from continuum_bench.baselines.rl.training import build_model, build_policy, default_out_dir, train_rl
 from continuum_bench.baselines.rl.wrappers import ROBOT_LENGTH_M, NormalizedGoalObs, ObsScale, make_goal_env
 
 __all__ = [
