@@ -53,12 +53,18 @@ def _custom(numerics: dict[str, float]) -> list[str]:
     return ["  <custom>", *rows, "  </custom>"]
 
 
-def robot_xml(p: RobotParams = RobotParams()) -> str:
-    """MJCF of the robot alone (a <mujoco> fragment meant to be included by scene.xml)."""
+def robot_xml(p: RobotParams = RobotParams(), *, plain_rod: bool = False) -> str:
+    """MJCF of the robot alone (a <mujoco> fragment meant to be included by scene.xml).
+
+    With `plain_rod` the same backbone chain without sleeve, disks, cables and actuators: links of
+    the rod's own radius and mass (`p.rod_*`), for validating the chain against rod theory
+    (assets/statics.py). The robot's other parameters are then unused.
+    """
     p.validate()
     L = p.link_length_m
-    r_sleeve = p.sleeve_outer_diameter_m / 2
-    disk_links = set(p.disk_link_indices())
+    r_geom = p.rod_diameter_m / 2 if plain_rod else p.sleeve_outer_diameter_m / 2
+    link_mass_kg = p.rod_line_density_kg_m * L if plain_rod else p.link_mass_kg
+    disk_links = set() if plain_rod else set(p.disk_link_indices())
     lines: list[str] = []
     add = lines.append
     add("<mujoco model='continuum_robot'>")
@@ -74,8 +80,8 @@ def robot_xml(p: RobotParams = RobotParams()) -> str:
     add(f"        <joint axis='0 0 1' stiffness='{_f(p.joint_torsion_stiffness_nm_rad)}'/>")
     add("      </default>")
     add(
-        f"      <geom type='capsule' size='{_f(r_sleeve)}' fromto='0 0 0 0 0 {_f(-L)}'"
-        f" mass='{_f(p.link_mass_kg)}' material='robot' contype='1' conaffinity='0' group='0'/>"
+        f"      <geom type='capsule' size='{_f(r_geom)}' fromto='0 0 0 0 0 {_f(-L)}'"
+        f" mass='{_f(link_mass_kg)}' material='robot' contype='1' conaffinity='0' group='0'/>"
     )
     add("      <site type='sphere' size='0.001' group='4'/>")
     add("    </default>")
@@ -106,7 +112,7 @@ def robot_xml(p: RobotParams = RobotParams()) -> str:
         " material='mount' contype='0' conaffinity='0'/>"
     )
     add("      <site name='base_center' class='backbone' pos='0 0 0'/>")
-    for name, ang in zip(CABLE_NAMES, CABLE_ANGLES_DEG):
+    for name, ang in zip(CABLE_NAMES, CABLE_ANGLES_DEG) if not plain_rod else ():
         for seg in range(p.n_segments):
             x = p.cable_radius_m * math.cos(math.radians(ang))
             y = p.cable_radius_m * math.sin(math.radians(ang))
@@ -137,6 +143,9 @@ def robot_xml(p: RobotParams = RobotParams()) -> str:
         add(f"{indent}</body>")
     add("    </body>")
     add("  </worldbody>")
+    if plain_rod:
+        add("</mujoco>")
+        return "\n".join(lines) + "\n"
     # Tendons: every cable of segment s runs from the base through all disks up to s's last disk.
     add("  <tendon>")
     for seg in range(1, p.n_segments + 1):

@@ -33,17 +33,16 @@ class RobotParams:
     base_height_m: float = 0.42  # world z of the backbone's fixed base (robot hangs down, -z)
 
     # Backbone: superelastic NiTi rod (the elastic element) inside a dark silicone sleeve.
-    rod_diameter_m: float = 1.5e-3
+    rod_diameter_m: float = 1.5e-3  # outer diameter
+    rod_inner_diameter_m: float = 0.0  # a tube's bore; 0 = solid rod
     rod_youngs_modulus_pa: float = 60e9  # NiTi austenite, ~40-75 GPa
     rod_poisson_ratio: float = 0.33
     rod_density_kg_m3: float = 6450.0
     sleeve_outer_diameter_m: float = 10e-3  # what the cameras see and what collides
     sleeve_inner_diameter_m: float = 9e-3
     sleeve_density_kg_m3: float = 1200.0  # thin braided PET sleeve; its bending stiffness is neglected
-    # Internal (material + sleeve + cable friction) damping per joint, N·m·s/rad. Chosen so that a
-    # command step settles within about two control periods instead of ringing at ~10 Hz: the
-    # one-period response the self-models learn is then a function of (shape, command), not of
-    # hidden velocities (measured: residual after 2 periods 4 % of the step, 37 % at 0.004).
+    # Internal (material + sleeve + cable friction) damping per joint, N·m·s/rad, chosen so that a
+    # command step settles within about two control periods (assets/README.md, Parameters).
     joint_damping_nms_rad: float = 0.04
     # Rotor-like inertia added to every backbone joint (kg·m²) so the 2.5 ms explicit spring
     # integration is stable; small against the chain's own inertia about the base.
@@ -85,8 +84,17 @@ class RobotParams:
         return self.n_segments * self.segment_length_m
 
     @property
+    def rod_area_m2(self) -> float:
+        """Cross-section area of the rod (tube), m²."""
+        return math.pi * (self.rod_diameter_m**2 - self.rod_inner_diameter_m**2) / 4.0
+
+    @property
+    def rod_line_density_kg_m(self) -> float:
+        return self.rod_density_kg_m3 * self.rod_area_m2
+
+    @property
     def rod_area_moment_m4(self) -> float:
-        return math.pi * self.rod_diameter_m**4 / 64.0
+        return math.pi * (self.rod_diameter_m**4 - self.rod_inner_diameter_m**4) / 64.0
 
     @property
     def bending_stiffness_nm2(self) -> float:
@@ -111,7 +119,7 @@ class RobotParams:
     @property
     def link_mass_kg(self) -> float:
         """Rod plus sleeve mass of one link (disks are separate geoms with their own mass)."""
-        rod = self.rod_density_kg_m3 * math.pi * (self.rod_diameter_m / 2) ** 2
+        rod = self.rod_density_kg_m3 * self.rod_area_m2
         sleeve = (
             self.sleeve_density_kg_m3
             * math.pi
@@ -159,8 +167,8 @@ class RobotParams:
             raise ValueError(f"rod_poisson_ratio must be < 0.5, got {self.rod_poisson_ratio!r}")
         if self.sleeve_inner_diameter_m >= self.sleeve_outer_diameter_m:
             raise ValueError("sleeve_inner_diameter_m must be smaller than sleeve_outer_diameter_m")
-        if self.links_per_segment < 8:
-            raise ValueError("links_per_segment must be at least 8")
+        if self.rod_inner_diameter_m >= self.rod_diameter_m:
+            raise ValueError("rod_inner_diameter_m must be smaller than rod_diameter_m")
         if self.links_per_segment % self.disks_per_segment:
             raise ValueError("links_per_segment must be a multiple of disks_per_segment")
         if self.cable_radius_m >= self.disk_radius_m:
@@ -169,7 +177,14 @@ class RobotParams:
 
 # Float parameters that may be 0 (ideal, undamped, slack); every other float must be > 0.
 _MAY_BE_ZERO = frozenset(
-    {"joint_damping_nms_rad", "joint_armature_kgm2", "cable_friction_n", "cable_pretension_m", "base_height_m"}
+    {
+        "joint_damping_nms_rad",
+        "joint_armature_kgm2",
+        "cable_friction_n",
+        "cable_pretension_m",
+        "base_height_m",
+        "rod_inner_diameter_m",
+    }
 )
 
 

@@ -14,7 +14,6 @@ a progress line per half minute instead of one per update.
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 
@@ -28,40 +27,9 @@ from continuum_bench.control.jacobians import JACOBIAN_MODES  # noqa: E402
 from continuum_bench.envs.env import OBS_MODES  # noqa: E402
 from continuum_bench.envs.tasks import TASK_NAMES  # noqa: E402
 from continuum_bench.harness import commands  # noqa: E402
+from continuum_bench.harness.cli_types import COUNT, NON_NEGATIVE, positive  # noqa: E402
+from continuum_bench.harness.cli_validate import add_validate_parser  # noqa: E402
 from continuum_bench.harness.contenders import CONTROLLER_NAMES, CONTROLLERS  # noqa: E402
-
-
-def _count(minimum: int):
-    """argparse type: an integer >= minimum (counts, budgets, seeds)."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {value}")
-        return value
-
-    return parse
-
-
-def _positive(unit: str):
-    """argparse type: a finite number > 0 (a duration in `unit`)."""
-
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be a number of {unit} > 0, got {text!r}") from None
-        if not math.isfinite(value) or value <= 0:
-            raise argparse.ArgumentTypeError(f"must be a finite number of {unit} > 0, got {text}")
-        return value
-
-    return parse
-
-
-COUNT, NON_NEGATIVE = _count(1), _count(0)  # counts and budgets; seeds and optional counts
 
 
 def _add_demo(sub) -> None:
@@ -73,7 +41,7 @@ def _add_demo(sub) -> None:
         "period and write DEMO/demo.mp4, DEMO/demo.png (three instants) and DEMO/demo.json.",
     )
     p.add_argument("--out", default="results/demo", help="output folder (default: results/demo)")
-    p.add_argument("--duration-s", type=_positive("seconds"), default=6.0, help="episode length in seconds (default 6)")
+    p.add_argument("--duration-s", type=positive("seconds"), default=6.0, help="episode length in seconds (default 6)")
     p.add_argument("--seed", type=NON_NEGATIVE, default=0, help="seed of the env's noise (default 0)")
     p.add_argument("--no-obstacle", action="store_true", help="leave the red obstacle out of the scene")
     p.set_defaults(func=commands.cmd_demo)
@@ -191,7 +159,7 @@ def _add_train(sub) -> None:
     )
     t.add_argument(
         "--max-wall-min",
-        type=_positive("minutes"),
+        type=positive("minutes"),
         default=None,
         help="stop training early after this many minutes (recorded in the sidecar)",
     )
@@ -332,32 +300,6 @@ def _add_bench(sub) -> None:
     b.set_defaults(func=commands.cmd_bench_control)
 
 
-def _add_validate(sub) -> None:
-    p = sub.add_parser(
-        "validate", help="scientific checks against ground truth", description="Checks against ground truth."
-    )
-    vsub = p.add_subparsers(dest="target", required=True, metavar="TARGET")
-    v = vsub.add_parser(
-        "shape",
-        help="two-view 3D reconstruction of the backbone vs the simulator's 3D truth",
-        description="Does the 24-number shape vector (both views' Bezier control points) determine the 3D "
-        "backbone? Triangulates it (epipolar matching, selfmodel/reconstruction.py) over random, planar "
-        "(edge-on in one view) and S-shaped poses and compares it with the simulator's backbone: error per "
-        "backbone point (mm: mean, percentiles, max), the worst poses, a histogram and the worst pose.",
-    )
-    v.add_argument("--poses", type=COUNT, default=200, help="poses, drawn in turn from the 4 families (default 200)")
-    v.add_argument("--seed", type=NON_NEGATIVE, default=0)
-    v.add_argument(
-        "--obs-mode",
-        choices=OBS_MODES,
-        default="image",
-        help="image: the encoder's control points (default); projected: fitted to the projected true backbone",
-    )
-    v.add_argument("--out", default="results/validate/shape", help="results folder (default results/validate/shape)")
-    v.add_argument("--json", action="store_true", help="print the results as JSON instead of the table")
-    v.set_defaults(func=commands.cmd_validate_shape)
-
-
 def _add_torch_threads(p) -> None:
     p.add_argument(
         "--torch-threads",
@@ -379,7 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--debug", action="store_true", help="show the full traceback of an error")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (_add_demo, _add_collect, _add_train, _add_eval, _add_compare, _add_bench, _add_validate):
+    for add in (_add_demo, _add_collect, _add_train, _add_eval, _add_compare, _add_bench, add_validate_parser):
         add(sub)
     add_hardware_parser(sub)
     return parser

@@ -297,3 +297,27 @@ def cmd_validate_shape(args: argparse.Namespace) -> int:
     if not args.json:
         print(f"wrote {out / 'results.json'} and {out / 'shape_reconstruction.png'}")
     return 0
+
+
+def cmd_validate_physics(args: argparse.Namespace) -> int:
+    from continuum_bench.harness.validate_physics import validate_physics
+    from continuum_bench.harness.validate_physics_report import (
+        dumps,
+        format_physics_validation,
+        write_physics_validation,
+    )
+
+    if args.study_cases > min(args.robot_cases, args.rod_cases):
+        raise ValueError("--study-cases must not exceed --robot-cases and --rod-cases")
+    res = validate_physics(
+        robot_cases=args.robot_cases,
+        rod_cases=args.rod_cases,
+        seed=args.seed,
+        links=tuple(args.links),
+        study_cases=args.study_cases,
+    )
+    out = write_physics_validation(res, args.out)
+    print(dumps(res) if args.json else format_physics_validation(res))
+    if not args.json:
+        print(f"wrote {out / 'results.json'}, shapes.png, error_along_arc.png and convergence.png in {out}")
+    return 0

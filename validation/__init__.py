@@ -1,0 +1,1 @@
+"""Independent reference models for validating the simulated robot (numpy and SciPy only)."""
