@@ -10,8 +10,9 @@ Loads in MuJoCo:
     point wrench  force F (N) at the backbone point at arc length s and couple C (N·m), world frame,
                   as `xfrc_applied` on the link holding s: torque C + (x(s) − com) × F, updated
                   every step (the point moves with the link);
-    cable tension T_i (N) through the cable's own actuator, whose force is k (ctrl − length):
-                  ctrl = length − T_i / k every step gives exactly −T_i along the cable.
+    cable tension T_i (N) through the cable's own actuator, made a pure force source: its
+                  length term is removed (bias 0) and ctrl = −T_i / k gives k · ctrl = −T_i along
+                  the cable (the servo spring of the robot is not part of the static load case).
 
 At rest means: the largest joint speed below `rest_speed_rad_s` and the tip moved less than
 `rest_motion_m` over the last `rest_window_s`; otherwise `StaticsError`.
@@ -163,15 +164,15 @@ def solve_static(
         if np.any(tension < 0) or np.any(tension > params.cable_max_tension_n):
             raise ValueError(f"cable tensions must lie in [0, {params.cable_max_tension_n}] N")
         actuators = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{c}_servo") for c in cable_names(params)]
-        tendons = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TENDON, c) for c in cable_names(params)]
-        stiffness = model.actuator_gainprm[actuators, 0]
+        # the cable's actuator as a pure force source: force = gain · ctrl without the length term
+        model.actuator_biasprm[actuators, :] = 0.0
+        data.ctrl[actuators] = -tension / model.actuator_gainprm[actuators, 0]
     dt = model.opt.timestep
     window = max(1, round(rest_window_s / dt))
     mujoco.mj_forward(model, data)
     tip_before = data.site_xpos[tip].copy()
+    speed = moved = math.inf
     for step in range(1, math.ceil(max_time_s / dt) + 1):
-        if tension is not None:
-            data.ctrl[actuators] = data.ten_length[tendons] - tension / stiffness
         data.xfrc_applied[:] = 0.0
         for w in wrenches:
             k = min(int(w.arc_length_m / l_m), n - 1)

@@ -7,11 +7,10 @@ at the chain's joints and tip and the reference at the same arc lengths):
                   (validation/closed_forms.py): end moment, small and large tip force, one tendon;
     frequency     the first bending frequency of clamped plain rods in MuJoCo (undamped, no
                   armature: the robot's numerical armature is reported separately) vs Euler-Bernoulli;
-    robot         `robot_cases` load cases on the default robot: the cable tensions the robot
-                  itself holds after settling at a random command u ∈ [-1, 1]^6 (so the cases are
-                  the loads it works under), applied as constant tensions to frictionless cables,
-                  with gravity; reference: the Cosserat rod with the cables through the disks
-                  (routing "disks", the robot's routing; the parallel routing is reported beside);
+    robot         `robot_cases` load cases on the default robot, drawn in turn from
+                  `TENSION_FAMILIES`, applied as constant tensions to frictionless cables, with
+                  gravity; reference: the Cosserat rod with the cables through the disks (routing
+                  "disks", the robot's routing; the parallel routing is reported beside);
     rod           `rod_cases` cases on plain rods (steel and TPU, alternating), hanging along −z:
                   gravity in a random direction of the lower hemisphere (from hanging to a
                   horizontal cantilever), a random wrench at mid length and one at the tip (forces
@@ -84,6 +83,14 @@ def robot_reference(
     return rod, loads, tuple(tendons)
 
 
+INDEPENDENT_MAX_TENSION_N = 12.0
+
+
+def independent_tensions(n_cases: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Each cable slack or pulled with U(0, 12 N), independently (probability 1/2 each)."""
+    return [rng.uniform(0, INDEPENDENT_MAX_TENSION_N, 12) * (rng.uniform(size=12) < 0.5) for _ in range(n_cases)]
+
+
 def operating_tensions(n_cases: int, rng: np.random.Generator, settle_steps: int = 30) -> list[np.ndarray]:
     """Cable tensions (N, `cable_names` order) the default robot holds at rest at random commands."""
     from continuum_bench.envs.env import TendonRobotEnv
@@ -100,6 +107,15 @@ def operating_tensions(n_cases: int, rng: np.random.Generator, settle_steps: int
         return out
     finally:
         env.close()
+
+
+# Tension families of the robot cases (name -> draw(n, rng)):
+#   operating    what the robot itself holds at rest `settle_steps` periods after a random command
+#                u ∈ [-1, 1]^6 (servo springs, friction): the loads it works under, with the
+#                co-contraction of the coupled pairs (a distal cable is stretched where a proximal
+#                segment bends), up to ~60 N;
+#   independent  lighter and uncoupled (INDEPENDENT_MAX_TENSION_N).
+TENSION_FAMILIES = {"operating": operating_tensions, "independent": independent_tensions}
 
 
 def _errors_pct(positions_m: np.ndarray, s_m: np.ndarray, ref, length_m: float) -> np.ndarray:
@@ -287,7 +303,10 @@ def validate_physics(
     t_start = time.perf_counter()
     res: dict = {"seed": seed, "bars": BARS, "closed_forms": check_closed_forms(), "frequency": check_frequencies()}
     p = RobotParams()
-    tensions = operating_tensions(robot_cases, rng)
+    names = list(TENSION_FAMILIES)
+    family_of = [names[i % len(names)] for i in range(robot_cases)]
+    drawn = {name: iter(TENSION_FAMILIES[name](family_of.count(name), rng)) for name in names}
+    tensions = [next(drawn[name]) for name in family_of]
     robot = {"disks": [], "continuous": []}
     shapes = []
     for i, t in enumerate(tqdm(tensions, desc="validate physics: robot", unit="case", disable=not progress)):
@@ -308,10 +327,21 @@ def validate_physics(
             )
     res["robot"] = {
         "tensions_n": [t.tolist() for t in tensions],
+        "families": family_of,
         "summary": {routing: _summary(e) for routing, e in robot.items()},
+        "per_family": {
+            name: _summary([e for e, f in zip(robot["disks"], family_of) if f == name])
+            for name in names
+            if name in family_of
+        },
         "per_case": [
-            {"tip_pct": float(d[-1]), "backbone_mean_pct": float(d.mean()), "continuous_tip_pct": float(c[-1])}
-            for d, c in zip(robot["disks"], robot["continuous"])
+            {
+                "family": f,
+                "tip_pct": float(d[-1]),
+                "backbone_mean_pct": float(d.mean()),
+                "continuous_tip_pct": float(c[-1]),
+            }
+            for d, c, f in zip(robot["disks"], robot["continuous"], family_of)
         ],
         "error_along_arc_pct": {routing: np.array(e).mean(axis=0).tolist() for routing, e in robot.items()},
         "arc_length_m": (np.arange(p.n_links + 1) * p.link_length_m).tolist(),

@@ -26,6 +26,11 @@ def format_physics_validation(res: dict) -> str:
             f"  routing {routing:10s} {s['cases']:3d} cases: tip {s['tip_mean_pct']:.2f} / {s['tip_max_pct']:.2f}, "
             f"backbone {s['backbone_mean_pct']:.2f} / {s['backbone_max_pct']:.2f}"
         )
+    for name, s in res["robot"]["per_family"].items():
+        lines.append(
+            f"  disks, {name:11s} {s['cases']:3d} cases: tip {s['tip_mean_pct']:.2f} / {s['tip_max_pct']:.2f}, "
+            f"backbone {s['backbone_mean_pct']:.2f} / {s['backbone_max_pct']:.2f}"
+        )
     lines.append(
         f"  bars (routing disks): tip mean <= 1 %, max <= 2 %, backbone mean <= 1.5 %: "
         f"{'met' if res['robot']['meets_bars'] else 'NOT met'}"
