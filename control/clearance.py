@@ -15,7 +15,7 @@ Image clearance (`image_clearance`, px)
 
 3D clearance (`scene_3d`, then `clearance_3d`, mm)
     For calibrated cameras. `scene_3d` takes, once per period, the correspondence of the measured
-    shape's two views (epipolar matching, selfmodel/reconstruction.py) and the obstacle triangulated
+    shape's two views (epipolar matching, envs/reconstruction.py) and the obstacle triangulated
     from its two image centres (velocity: against its previous triangulated centre; radius: its
     image radius over the image scale there, mean of the views). `clearance_3d` matches the
     predicted curves of both views point to point with that correspondence, triangulates them, and
@@ -34,7 +34,7 @@ import numpy as np
 
 from continuum_bench.contracts import N_VIEWS
 from continuum_bench.envs import bezier
-from continuum_bench.selfmodel.reconstruction import (
+from continuum_bench.envs.reconstruction import (
     TwoViewGeometry,
     image_scale_px_per_m,
     reconstruct,

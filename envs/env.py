@@ -23,6 +23,7 @@ from continuum_bench.envs import bezier
 from continuum_bench.envs.backend import Backend, is_sim_backend
 from continuum_bench.envs.encoder import EncoderConfig, Encoding, ShapeEncoder
 from continuum_bench.envs.projection import projected_control_points
+from continuum_bench.envs.reconstruction import TwoViewGeometry, reconstruct
 
 OBS_MODES = ("image", "projected")  # render and encode | project the simulated backbone (no rendering)
 SHAPE_LOW_PX, SHAPE_HIGH_PX = -1024.0, 1280.0
@@ -37,6 +38,7 @@ class EncodingError(RuntimeError):
 class EnvConfig:
     obs_mode: str = "image"  # one of OBS_MODES
     include_images: bool = False  # add "images" (K, H, W, 3) uint8 to the observation
+    reconstruct_3d: bool = False  # add the two-view 3D backbone to info["encoder"]["backbone_3d"]
     encoder: EncoderConfig = EncoderConfig()
 
 
@@ -106,7 +108,11 @@ class TendonRobotEnv(gym.Env):
       (int), `skeleton_length_px` (float), `obstacle_px` ([u, v] px or None),
       `obstacle_radius_px` (px or None), `held` (bool: this view's encoding failed and the
       observation keeps its last good control points). Projected mode: `ok` True, `reason` "",
-      `held` False, `projected` True.
+      `held` False, `projected` True. With `reconstruct_3d=True` also `backbone_3d`: the backbone
+      triangulated from both views' curves and the camera matrices (envs/reconstruction.py):
+      `points_m` (61, 3) m base to tip, world frame; `sin_angle` (61,), the sine of the epipolar
+      crossing angle of each point (below ~0.15 the point is ill-conditioned: the curve runs along
+      the epipolar line there).
     - `tip_available` (always): bool, False when the backend has no tip tracker.
     - `action_clipped` (`step`): bool, the action had values outside [-1, 1].
     - `ground_truth` (simulation only, `contracts.GroundTruth`): `backbone_m` (N, 3) m, backbone
@@ -151,6 +157,8 @@ class TendonRobotEnv(gym.Env):
       default), both views side by side with the fitted curves (blue, dashed) and the curves of
       `set_reference_curves` (red); None without "rgb_array".
     - `include_images`: add `images` to the observation.
+    - `reconstruct_3d`: add `info["encoder"]["backbone_3d"]` (simulator backend only: it needs the
+      camera matrices; about 1-2 ms per step).
     - `encoder_config`: `EncoderConfig` of the shape encoder.
     - `**backend_kwargs`: for "mujoco", `SimConfig` fields (`control_dt_s`, `cable_friction`,
       `image_noise_std`, `tip_noise_std_m`, ...) or `sim_config=SimConfig(...)`; for "hardware",
@@ -170,6 +178,7 @@ class TendonRobotEnv(gym.Env):
         render_mode: str | None = None,
         include_images: bool = False,
         encoder_config: EncoderConfig = EncoderConfig(),
+        reconstruct_3d: bool = False,
         **backend_kwargs,
     ):
         if obs_mode not in OBS_MODES:
@@ -178,7 +187,9 @@ class TendonRobotEnv(gym.Env):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if include_images and obs_mode != "image":
             raise ValueError("include_images=True needs obs_mode='image' (the projected mode renders no images)")
-        self.config = EnvConfig(obs_mode=obs_mode, include_images=include_images, encoder=encoder_config)
+        self.config = EnvConfig(
+            obs_mode=obs_mode, include_images=include_images, encoder=encoder_config, reconstruct_3d=reconstruct_3d
+        )
         self.obs_mode = obs_mode
         self.render_mode = render_mode
         self.backend = make_backend(backend, obs_mode, **backend_kwargs)
@@ -186,6 +197,17 @@ class TendonRobotEnv(gym.Env):
             raise ValueError("obs_mode='projected' needs a simulator backend (ground truth)")
         self.views = tuple(self.backend.views)
         self.encoder = ShapeEncoder(self.backend.base_pixels(), encoder_config)
+        self._geometry: TwoViewGeometry | None = None
+        if reconstruct_3d:
+            if not is_sim_backend(self.backend):
+                raise ValueError(
+                    "reconstruct_3d=True needs the cameras' projection matrices, which only the simulator backend "
+                    "has (a hardware calibration carries no camera matrices)"
+                )
+            cams, base = self.backend.camera_matrices(), self.backend.base_pixels()
+            self._geometry = TwoViewGeometry(
+                np.stack([cams[v] for v in self.views]), np.stack([base[v] for v in self.views])
+            )
         size = self.backend.image_size_px
         obs = {
             "shape": spaces.Box(SHAPE_LOW_PX, SHAPE_HIGH_PX, (SHAPE_DIM,), np.float32),
@@ -314,6 +336,9 @@ class TendonRobotEnv(gym.Env):
         if self.config.include_images:
             imgs = self._last_images if self._last_images is not None else self.backend.capture()
             obs["images"] = np.stack([imgs[v] for v in self.views])
+        if self._geometry is not None:
+            rec = reconstruct(shape, self._geometry)
+            encoder_info["backbone_3d"] = {"points_m": rec.points_m, "sin_angle": rec.sin_angle}
         info["encoder"] = encoder_info
         info["tip_available"] = tip_ok
         if gt is not None:

@@ -17,7 +17,7 @@ def add_validate_parser(sub) -> None:
         "shape",
         help="two-view 3D reconstruction of the backbone vs the simulator's 3D truth",
         description="Does the 24-number shape vector (both views' Bezier control points) determine the 3D "
-        "backbone? Triangulates it (epipolar matching, selfmodel/reconstruction.py) over random, planar "
+        "backbone? Triangulates it (epipolar matching, envs/reconstruction.py) over random, planar "
         "(edge-on in one view) and S-shaped poses and compares it with the simulator's backbone: error per "
         "backbone point (mm: mean, percentiles, max), the worst poses, a histogram and the worst pose.",
     )

@@ -36,7 +36,7 @@ def run_demo(out_dir: Path, duration_s: float = 6.0, seed: int = 0, obstacle: bo
     with VideoWriter(out_dir / "demo.mp4", fps, (w * scale, h * scale)) as video:
         for k in tqdm(range(n_steps), desc="demo episode", unit="step"):
             obs, _, _, _, info = env.step(demo_command(k * env.backend.control_dt_s))
-            held += sum(bool(d["held"]) for d in info["encoder"].values())
+            held += sum(bool(info["encoder"][view]["held"]) for view in env.views)
             contacts += bool(info["ground_truth"]["contact"])
             frame = env.render()
             big = cv2.resize(frame, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)

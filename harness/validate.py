@@ -1,4 +1,4 @@
-"""`continuum-bench validate shape`: the two-view reconstruction (selfmodel/reconstruction.py)
+"""`continuum-bench validate shape`: the two-view reconstruction (envs/reconstruction.py)
 against the simulator's 3D backbone over many poses.
 
 Pose families (`POSE_FAMILIES`), drawn in turn, each held `settle_steps` periods from straight:
@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from continuum_bench.checkpoint import write_json
 from continuum_bench.envs.env import TendonRobotEnv
-from continuum_bench.selfmodel.reconstruction import TwoViewGeometry, backbone_errors_m, reconstruct
+from continuum_bench.envs.reconstruction import TwoViewGeometry, backbone_errors_m, reconstruct
 
 ILL_CONDITIONED_SIN = 0.15  # a match whose epipolar line meets the view-2 curve at < ~9° is ill-conditioned
 BARS_MM = {"mean": 2.0, "p99": 5.0}  # backbone error over all poses (issue bars: mean, 99th percentile)

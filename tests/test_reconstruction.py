@@ -1,4 +1,4 @@
-"""Two-view reconstruction (selfmodel/reconstruction.py) and `continuum-bench validate shape`."""
+"""Two-view reconstruction (envs/reconstruction.py) and `continuum-bench validate shape`."""
 
 import json
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from continuum_bench.envs.env import TendonRobotEnv
-from continuum_bench.selfmodel.reconstruction import (
+from continuum_bench.envs.reconstruction import (
     TwoViewGeometry,
     backbone_errors_m,
     reconstruct,
@@ -69,3 +69,22 @@ def test_validate_shape_cli_writes_table_json_and_figure(tmp_path, capsys):
     res = json.loads((out / "results.json").read_text())
     assert len(res["poses"]) == 8 and res["summary"]["mean_mm"] < 2.0
     assert (out / "shape_reconstruction.png").stat().st_size > 10_000
+
+
+def test_env_exposes_the_two_view_3d_backbone_in_the_encoder_info():
+    env = TendonRobotEnv(obs_mode="projected", reconstruct_3d=True)
+    try:
+        _, info = env.reset(seed=0, options={"initial_u": [0.6, -0.4, 0.3, 0.5, -0.7, 0.2], "settle_steps": 30})
+        rec = info["encoder"]["backbone_3d"]
+        assert rec["points_m"].shape == (61, 3) and rec["sin_angle"].shape == (61,)
+        cover, _ = backbone_errors_m(rec["points_m"], info["ground_truth"]["backbone_m"])
+        assert cover.mean() < 2e-3  # the reconstruction bar, on one bent pose
+        _, _, _, _, info = env.step(np.zeros(6))
+        assert "backbone_3d" in info["encoder"]
+    finally:
+        env.close()
+    plain = TendonRobotEnv(obs_mode="projected")
+    try:
+        assert "backbone_3d" not in plain.reset(seed=0)[1]["encoder"]
+    finally:
+        plain.close()
