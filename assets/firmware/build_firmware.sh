@@ -2,6 +2,10 @@
 # Build the servo-board sketch for the Arduino Mega 2560 with Debian's Arduino toolchain
 # (apt-get install arduino-core-avr gcc-avr avr-libc arduino-builder arduino-ctags).
 # Usage: build_firmware.sh [BUILD_DIR]   (default: a temporary folder; prints the .hex path)
+# BUILD_DIR keeps continuum_servo.ino.hex (to flash) and continuum_servo.ino.elf (the same program
+# with symbols: avr-size, and the simulator tests in tests/test_firmware_simavr.py).
+# CONTINUUM_SERVO_TEST_FLAGS (default empty): extra compiler flags for test builds only, e.g.
+# -DCONTINUUM_SERVO_TEST_HANG (see continuum_servo.ino); never set it for a board you flash.
 set -euo pipefail
 HERE="$(cd "$(dirname "$0")" && pwd)"
 BUILD="${1:-$(mktemp -d)}"
@@ -16,6 +20,8 @@ done
 # float.h defines it for C99 only, not C++11; define it to the compiler's own value.
 arduino-builder -compile -hardware "$HW_BUILDER" -hardware "$HW_CORE" -tools "$BUILD/.tools" \
   -fqbn arduino:avr:mega:cpu=atmega2560 -build-path "$BUILD" -warnings all \
-  -prefs "compiler.cpp.extra_flags=-DDECIMAL_DIG=__DECIMAL_DIG__" \
+  -prefs "compiler.cpp.extra_flags=-DDECIMAL_DIG=__DECIMAL_DIG__ ${CONTINUUM_SERVO_TEST_FLAGS:-}" \
   "$HERE/continuum_servo/continuum_servo.ino"
+[ -z "${CONTINUUM_SERVO_TEST_FLAGS:-}" ] || echo "TEST BUILD (${CONTINUUM_SERVO_TEST_FLAGS}): do not flash this firmware"
 echo "firmware: $BUILD/continuum_servo.ino.hex"
+echo "elf: $BUILD/continuum_servo.ino.elf"

@@ -111,5 +111,13 @@ void loop() {
   n = pc_board_take_tx(&board, tx, sizeof(tx));
   if (n) Serial.write(tx, n);
   digitalWrite(STATUS_LED_PIN, board.state == PC_STATE_ACTIVE ? HIGH : LOW);
+#ifdef CONTINUUM_SERVO_TEST_HANG
+  /* Test build only (CONTINUUM_SERVO_TEST_FLAGS=-DCONTINUUM_SERVO_TEST_HANG build_firmware.sh):
+   * once the board is ACTIVE the main loop hangs (interrupts still send the queued ACK), so the
+   * simulator tests can watch the AVR watchdog reset the MCU. */
+  if (board.state == PC_STATE_ACTIVE) {
+    for (;;) __asm__ __volatile__("");
+  }
+#endif
   wdt_reset();
 }

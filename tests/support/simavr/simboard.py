@@ -1,0 +1,248 @@
+"""The continuum_servo firmware running in simavr (board_sim.c), seen from Python.
+
+`SimBoard` starts the harness on a firmware ELF, exposes the board's pty (`port`, for
+`SerialLink` / `HardwareBackend`) and parses the harness's event log: servo pulses with their
+simulated rise time and width, bytes in and out of UART0, MCU resets. Times are simulated
+seconds since power-up (the harness counts CPU cycles at `freq_hz`).
+
+    elf = build_firmware(tmp_dir)                  # build_firmware.sh, the .elf it keeps
+    with SimBoard(build_harness(tmp_dir), elf, tmp_dir / "log.txt") as board:
+        link = SerialLink(LinkConfig(port=board.port))
+        ...
+        board.wait_sim_s(board.now_s() + 0.1)      # let 100 ms of simulated time pass
+        board.pulses(channel=0, after_s=t)         # [(rise_s, width_us), ...]
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from continuum_bench.envs.hardware import protocol
+from continuum_bench.envs.hardware.protocol import Frame
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[2]
+HARNESS_SRC = HERE / "board_sim.c"
+BUILD_SCRIPT = REPO / "assets" / "firmware" / "build_firmware.sh"
+SIMAVR_INCLUDE = Path("/usr/include/simavr")
+
+# Debian packages that provide what these tests need.
+FIRMWARE_PKGS = "arduino-core-avr gcc-avr avr-libc arduino-builder arduino-ctags"
+SIMAVR_PKGS = "simavr libsimavr-dev libsimavrparts1"
+
+SERVO_MIN_US = 544  # continuum_servo.ino: 0 cdeg
+SERVO_MAX_US = 2400  # continuum_servo.ino: 18000 cdeg
+PWM_PERIOD_S = 0.020  # timers 3 and 4: ICR = 39999 at 0.5 us per tick
+
+
+def missing_tools() -> list[str]:
+    """What is missing to build the firmware and the harness and run them (empty: all present)."""
+    missing = [t for t in ("arduino-builder", "avr-gcc", "arduino-ctags", "gcc") if shutil.which(t) is None]
+    if not Path("/usr/share/arduino/hardware/arduino/avr").is_dir():
+        missing.append("arduino-core-avr")
+    if not (SIMAVR_INCLUDE / "sim_avr.h").is_file() or not (SIMAVR_INCLUDE / "parts" / "uart_pty.h").is_file():
+        missing.append("libsimavr-dev")
+    libdirs = [Path("/usr/lib/x86_64-linux-gnu"), Path("/usr/lib/aarch64-linux-gnu"), Path("/usr/lib")]
+    if not any((d / "libsimavrparts.so").exists() for d in libdirs):
+        missing.append("libsimavrparts1 (libsimavrparts.so)")
+    return missing
+
+
+def cdeg_to_us(cdeg: int) -> int:
+    """The firmware's angle -> pulse mapping (integer arithmetic, as continuum_servo.ino)."""
+    cdeg = min(int(cdeg), 18000)
+    return SERVO_MIN_US + (cdeg * (SERVO_MAX_US - SERVO_MIN_US)) // 18000
+
+
+def deg_to_us_exact(deg: float) -> float:
+    """The calibrated mapping without the firmware's integer rounding: 0..180 deg -> 544..2400 us."""
+    return SERVO_MIN_US + deg / 180.0 * (SERVO_MAX_US - SERVO_MIN_US)
+
+
+def build_harness(out_dir: Path) -> Path:
+    """Compile board_sim.c against libsimavr with strict warnings; returns the executable."""
+    out = Path(out_dir) / "board_sim"
+    cmd = [
+        shutil.which("gcc") or "gcc",
+        "-std=c99",
+        "-O2",
+        "-Wall",
+        "-Wextra",
+        "-Werror",
+        f"-I{SIMAVR_INCLUDE}",
+        str(HARNESS_SRC),
+        "-o",
+        str(out),
+        "-lsimavr",
+        "-lsimavrparts",
+        "-lpthread",
+        "-lutil",
+    ]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    if res.returncode != 0:
+        raise RuntimeError(f"building the simavr harness failed:\n{' '.join(cmd)}\n{res.stdout}{res.stderr}")
+    return out
+
+
+def build_firmware(out_dir: Path, test_flags: str = "") -> Path:
+    """Run build_firmware.sh into out_dir (test_flags: CONTINUUM_SERVO_TEST_FLAGS); returns the .elf."""
+    env = dict(os.environ, CONTINUUM_SERVO_TEST_FLAGS=test_flags)
+    res = subprocess.run(
+        ["bash", str(BUILD_SCRIPT), str(out_dir)], capture_output=True, text=True, timeout=300, env=env
+    )
+    if res.returncode != 0:
+        raise RuntimeError(f"build_firmware.sh failed ({test_flags or 'default build'}):\n{res.stdout}{res.stderr}")
+    elf = Path(out_dir) / "continuum_servo.ino.elf"
+    if not elf.is_file():
+        raise RuntimeError(f"build_firmware.sh succeeded but left no ELF at {elf}")
+    return elf
+
+
+def _frames(stream: list[tuple[float, int]]) -> list[tuple[float, Frame]]:
+    parser = protocol.FrameParser(0)
+    out = []
+    for t, byte in stream:
+        f = parser.feed_byte(byte, int(t * 1000))
+        if f is not None:
+            out.append((t, f))
+    return out
+
+
+@dataclass(frozen=True)
+class Pulse:
+    channel: int
+    rise_s: float  # simulated time of the rising edge
+    width_us: float  # high time
+
+
+class SimBoard:
+    """One simulated board: the harness process, its pty and its parsed event log."""
+
+    def __init__(self, harness: Path, elf: Path, log_path: Path, speed: float = 1.0, max_s: float = 120.0):
+        """speed: simulated seconds per wall second at most (1.0 keeps the host's wall-clock
+        heartbeat and reply timeouts meaningful); max_s: the simulation stops after this long."""
+        self.log_path = Path(log_path)
+        self.stderr_path = self.log_path.with_suffix(".stderr.txt")
+        with open(self.stderr_path, "w") as err:
+            self._proc = subprocess.Popen(
+                [str(harness), str(elf), str(self.log_path), "--speed", str(speed), "--max-s", str(max_s)],
+                stdout=subprocess.PIPE,
+                stderr=err,
+                text=True,
+            )
+        self.port = None
+        for line in self._proc.stdout:
+            if line.startswith("PTY "):
+                self.port = line.split(None, 1)[1].strip()
+                break
+        if self.port is None:
+            self._proc.wait(5)
+            err = self.stderr_path.read_text()
+            raise RuntimeError(f"the simavr harness exited without a pty (rc {self._proc.returncode}): {err}")
+        self.freq_hz = 0
+        self._fh = None
+        self._partial = ""
+        self._now_cycle = 0
+        self.pulse_log: list[Pulse] = []
+        self.rx: list[tuple[float, int]] = []  # (time s, byte) into the board
+        self.tx: list[tuple[float, int]] = []  # (time s, byte) out of the board
+        self.resets: list[tuple[float, int]] = []  # (time s, MCUSR)
+        self.errors: list[str] = []
+
+    # -- log -----------------------------------------------------------------------------------
+    def poll(self) -> None:
+        """Read the log lines the harness has flushed since the last call."""
+        if self._fh is None:
+            if not self.log_path.exists():
+                return
+            self._fh = open(self.log_path)  # kept open: each poll reads what was appended
+        chunk = self._fh.read()
+        if not chunk:
+            return
+        data = self._partial + chunk
+        lines = data.split("\n")
+        self._partial = lines.pop()
+        f = self.freq_hz
+        for ln in lines:
+            p = ln.split()
+            if not p:
+                continue
+            k = p[0]
+            if k == "C":
+                self._now_cycle = int(p[1])
+            elif k == "W":
+                self.pulse_log.append(Pulse(int(p[1]), int(p[2]) / f, int(p[3]) * 1e6 / f))
+            elif k == "R":
+                self.rx.append((int(p[1]) / f, int(p[2], 16)))
+            elif k == "T":
+                self.tx.append((int(p[1]) / f, int(p[2], 16)))
+            elif k == "X":
+                self.resets.append((int(p[1]) / f, int(p[2], 16)))
+            elif k == "FREQ":
+                self.freq_hz = f = int(p[1])
+            else:
+                self.errors.append(ln)
+
+    def now_s(self) -> float:
+        """Simulated time the log has reached (s)."""
+        self.poll()
+        return self._now_cycle / self.freq_hz if self.freq_hz else 0.0
+
+    def wait_sim_s(self, t_s: float, timeout_s: float = 60.0) -> None:
+        """Block until the simulation has passed t_s simulated seconds (raises after timeout_s of wall time)."""
+        deadline = time.monotonic() + timeout_s
+        while self.now_s() < t_s:
+            if self._proc.poll() is not None:
+                raise RuntimeError(f"the simavr harness exited (rc {self._proc.returncode}) before t = {t_s:.3f} s")
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"simulated time reached only {self.now_s():.3f} s of {t_s:.3f} s in {timeout_s} s")
+            time.sleep(0.002)
+
+    def pulses(self, channel: int | None = None, after_s: float = 0.0, before_s: float = float("inf")) -> list[Pulse]:
+        """Complete pulses whose rising edge lies in [after_s, before_s), optionally on one channel."""
+        self.poll()
+        return [
+            p for p in self.pulse_log if after_s <= p.rise_s < before_s and (channel is None or p.channel == channel)
+        ]
+
+    def rx_frames(self) -> list[tuple[float, Frame]]:
+        """Valid frames the board received, each with the simulated time its last byte entered UART0."""
+        self.poll()
+        return _frames(self.rx)
+
+    def tx_frames(self) -> list[tuple[float, Frame]]:
+        """Valid frames the board sent, each with the simulated time of its last byte."""
+        self.poll()
+        return _frames(self.tx)
+
+    def last_rx_s(self) -> float:
+        """Simulated time of the last byte the board received (s)."""
+        self.poll()
+        return self.rx[-1][0] if self.rx else 0.0
+
+    # -- lifecycle -----------------------------------------------------------------------------
+    def close(self) -> None:
+        if self._proc.poll() is None:
+            self._proc.terminate()
+            try:
+                self._proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait(5)
+        self.poll()
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+        if self._proc.stdout is not None:
+            self._proc.stdout.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
