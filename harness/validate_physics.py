@@ -34,7 +34,14 @@ import numpy as np
 from tqdm import tqdm
 
 from continuum_bench.assets.params import CABLE_ANGLES_DEG, RobotParams
-from continuum_bench.assets.statics import PointWrench, build_model, cable_names, rod_params, solve_static
+from continuum_bench.assets.statics import (
+    PointWrench,
+    StaticsError,
+    build_model,
+    cable_names,
+    rod_params,
+    solve_static,
+)
 from continuum_bench.validation import closed_forms
 from continuum_bench.validation.cosserat import CosseratRod, PointLoad, Tendon, solve_statics
 
@@ -279,6 +286,23 @@ def physics_real_time_factor(links_per_segment: int, duration_s: float = 2.0) ->
     return steps * model.opt.timestep / (time.perf_counter() - t0)
 
 
+# Finer plain-rod chains than this are left out of the study: at 32 links per segment the steel and
+# TPU chains still crept after 60 s at the robot's joint damping, and with a quarter of it the
+# steel chain went unstable at the study's 0.625 ms step (docs/decisions.md §20).
+ROD_STUDY_MAX_LINKS = 16
+
+
+def _settled(run, cases) -> tuple[list, int]:
+    """Errors of the cases that come to rest, and how many did not (StaticsError)."""
+    errors, unsettled = [], 0
+    for case in cases:
+        try:
+            errors.append(run(case))
+        except StaticsError:
+            unsettled += 1
+    return errors, unsettled
+
+
 def _summary(errors: list[np.ndarray]) -> dict:
     tips = np.array([e[-1] for e in errors])
     return {
@@ -362,17 +386,20 @@ def validate_physics(
     study = []
     for n in tqdm(links, desc="validate physics: convergence", unit="count", disable=not progress):
         pn = RobotParams(links_per_segment=n, physics_timestep_s=_timestep_s(n))
-        robot_e = [robot_case(pn, t, routings=("disks",))["disks"][1] for t in tensions[:study_cases]]
-        rod_e = [rod_case(c, n)[0] for c in rod_specs[:study_cases]]
-        study.append(
-            {
-                "links_per_segment": n,
-                "timestep_s": pn.physics_timestep_s,
-                "robot": _summary(robot_e),
-                "rod": _summary(rod_e),
-                "physics_real_time_factor": physics_real_time_factor(n),
-            }
+        robot_e, robot_unsettled = _settled(
+            lambda t, pn=pn: robot_case(pn, t, routings=("disks",))["disks"][1], tensions[:study_cases]
         )
+        row = {
+            "links_per_segment": n,
+            "timestep_s": pn.physics_timestep_s,
+            "robot": _summary(robot_e) if robot_e else None,
+            "robot_not_at_rest": robot_unsettled,
+            "physics_real_time_factor": physics_real_time_factor(n),
+        }
+        if n <= ROD_STUDY_MAX_LINKS:
+            rod_e, rod_unsettled = _settled(lambda c, n=n: rod_case(c, n)[0], rod_specs[:study_cases])
+            row |= {"rod": _summary(rod_e) if rod_e else None, "rod_not_at_rest": rod_unsettled}
+        study.append(row)
     res["convergence"] = study
     res["seconds"] = time.perf_counter() - t_start
     return res

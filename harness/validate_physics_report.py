@@ -43,10 +43,17 @@ def format_physics_validation(res: dict) -> str:
         )
     lines.append("convergence over links per segment (first cases; tip mean / max %; physics real-time factor)")
     for r in res["convergence"]:
+        robot = r["robot"]
+        text = f"robot {robot['tip_mean_pct']:.2f} / {robot['tip_max_pct']:.2f}" if robot else "robot -"
+        if r["robot_not_at_rest"]:
+            text += f" ({r['robot_not_at_rest']} not at rest)"
+        if "rod" in r:
+            rod = r["rod"]
+            text += f", rod {rod['tip_mean_pct']:.3f} / {rod['tip_max_pct']:.3f}" if rod else ", rod -"
+            if r["rod_not_at_rest"]:
+                text += f" ({r['rod_not_at_rest']} not at rest)"
         lines.append(
-            f"  {r['links_per_segment']:3d} links, dt {1e3 * r['timestep_s']:.3g} ms: "
-            f"robot {r['robot']['tip_mean_pct']:.2f} / {r['robot']['tip_max_pct']:.2f}, "
-            f"rod {r['rod']['tip_mean_pct']:.3f} / {r['rod']['tip_max_pct']:.3f}, "
+            f"  {r['links_per_segment']:3d} links, dt {1e3 * r['timestep_s']:.3g} ms: {text}, "
             f"{r['physics_real_time_factor']:.0f}x real time"
         )
     lines.append(f"({res['seconds']:.0f} s)")
@@ -96,8 +103,12 @@ def write_physics_validation(res: dict, out_dir: str | Path) -> Path:
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(5, 3.4))
     n = [r["links_per_segment"] for r in res["convergence"]]
-    ax.loglog(n, [r["robot"]["tip_mean_pct"] for r in res["convergence"]], "ko-", label="robot tip (mean)")
-    ax.loglog(n, [r["rod"]["tip_mean_pct"] for r in res["convergence"]], "bs-", label="plain rods tip (mean)")
+    robot = [(r["links_per_segment"], r["robot"]["tip_mean_pct"]) for r in res["convergence"] if r["robot"]]
+    rod = [(r["links_per_segment"], r["rod"]["tip_mean_pct"]) for r in res["convergence"] if r.get("rod")]
+    if robot:
+        ax.loglog(*zip(*robot), "ko-", label="robot tip (mean)")
+    if rod:
+        ax.loglog(*zip(*rod), "bs-", label="plain rods tip (mean)")
     ax.axhline(1.0, color="gray", ls=":", lw=1)
     ax.set_xlabel("links per segment")
     ax.set_ylabel("tip error (% of length)")

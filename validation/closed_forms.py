@@ -47,7 +47,7 @@ def _quad(fn, psi0: float) -> float:
         sin_ratio = 0.5 * (math.sin(half) / half if half > 0 else 1.0)  # sin(w²/2) / w²
         return 2.0 * fn(psi0 - w * w) / math.sqrt(2.0 * math.cos(psi0 - half) * sin_ratio)
 
-    value, _ = integrate.quad(integrand, 0.0, math.sqrt(psi0), epsabs=1e-12, epsrel=1e-10, limit=200)
+    value, _ = integrate.quad(integrand, 0.0, math.sqrt(psi0), epsabs=1e-11, epsrel=1e-9, limit=200)
     return value
 
 
