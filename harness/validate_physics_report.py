@@ -54,7 +54,7 @@ def format_physics_validation(res: dict) -> str:
                 text += f" ({r['rod_not_at_rest']} not at rest)"
         lines.append(
             f"  {r['links_per_segment']:3d} links, dt {1e3 * r['timestep_s']:.3g} ms: {text}, "
-            f"{r['physics_real_time_factor']:.0f}x real time"
+            f"{r['physics_real_time_factor']:.2g}x real time"
         )
     lines.append(f"({res['seconds']:.0f} s)")
     return "\n".join(lines)
@@ -113,6 +113,7 @@ def write_physics_validation(res: dict, out_dir: str | Path) -> Path:
     ax.set_xlabel("links per segment")
     ax.set_ylabel("tip error (% of length)")
     ax.set_xticks(n, [str(v) for v in n])
+    ax.xaxis.set_minor_formatter(plt.NullFormatter())
     ax2 = ax.twinx()
     ax2.loglog(n, [r["physics_real_time_factor"] for r in res["convergence"]], "r^--", label="physics real-time factor")
     ax2.set_ylabel("real-time factor (physics only)", color="r")
