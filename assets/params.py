@@ -135,6 +135,17 @@ class RobotParams:
     def max_cable_speed_m_s(self) -> float:
         return self.servo_horn_radius_m * math.radians(self.servo_speed_deg_s)
 
+    def link_body_name(self, index: int) -> str:
+        """MJCF body name of the link with 0-based chain index `index` (`segS_linkK`)."""
+        return f"seg{index // self.links_per_segment + 1}_link{index % self.links_per_segment + 1}"
+
+    def cable_offset_m(self, angle_deg: float) -> tuple[float, float]:
+        """(x, y) m of a cable hole at `angle_deg` about the backbone (0 = +x) in the straight pose."""
+        return (
+            self.cable_radius_m * math.cos(math.radians(angle_deg)),
+            self.cable_radius_m * math.sin(math.radians(angle_deg)),
+        )
+
     def disk_link_indices(self) -> list[int]:
         """0-based link indices whose distal end carries a spacer disk."""
         step = self.links_per_segment // self.disks_per_segment

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from continuum_bench.assets.generate import robot_xml
+from continuum_bench.assets.generate import option_xml, robot_xml
 from continuum_bench.assets.params import CABLE_NAMES, RobotParams
 
 
@@ -72,12 +72,7 @@ def build_model(
     params: RobotParams, *, plain_rod: bool, gravity_m_s2: tuple[float, float, float] = (0.0, 0.0, -9.81)
 ) -> mujoco.MjModel:
     """Compile the robot (or plain rod) of `params`, hanging along −z from its base, in a bare world."""
-    scene = (
-        "<mujoco model='statics'>"
-        f"<option timestep='{params.physics_timestep_s!r}' integrator='implicitfast' solver='PGS'"
-        f" gravity='{' '.join(repr(float(g)) for g in gravity_m_s2)}'/>"
-        "<include file='robot.xml'/></mujoco>"
-    )
+    scene = f"<mujoco model='statics'>{option_xml(params, gravity_m_s2)}<include file='robot.xml'/></mujoco>"
     return mujoco.MjModel.from_xml_string(scene, {"robot.xml": robot_xml(params, plain_rod=plain_rod).encode()})
 
 
@@ -95,8 +90,10 @@ class StaticResult:
     """Equilibrium backbone at the joints and the tip.
 
     arc_length_m (n+1,): 0, l, 2l, ..., L; positions_m (n+1, 3) world; rotations (n+1, 3, 3): the
-    frame of the link starting there (the tip: the last link's); settle_time_s: simulated time to
-    rest; max_speed_rad_s: largest joint speed at the end.
+    MuJoCo frame of the link starting there (the tip: the last link's), columns = body axes, whose
+    z points back toward the base (the Cosserat frame [d1 d2 d3] of validation/ is this times
+    diag(1, −1, −1)); settle_time_s: simulated time to rest; max_speed_rad_s: largest joint speed
+    at the end.
     """
 
     arc_length_m: np.ndarray
@@ -146,7 +143,7 @@ def solve_static(
         mujoco.mj_name2id(
             model,
             mujoco.mjtObj.mjOBJ_BODY,
-            f"seg{i // params.links_per_segment + 1}_link{i % params.links_per_segment + 1}",
+            params.link_body_name(i),
         )
         for i in range(n)
     ]

@@ -337,7 +337,7 @@ class TendonRobotEnv(gym.Env):
             imgs = self._last_images if self._last_images is not None else self.backend.capture()
             obs["images"] = np.stack([imgs[v] for v in self.views])
         if self._geometry is not None:
-            rec = reconstruct(shape, self._geometry)
+            rec = reconstruct(obs["shape"].astype(np.float64), self._geometry)
             encoder_info["backbone_3d"] = {"points_m": rec.points_m, "sin_angle": rec.sin_angle}
         info["encoder"] = encoder_info
         info["tip_available"] = tip_ok

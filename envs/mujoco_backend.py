@@ -20,6 +20,7 @@ ensure_gl_backend()
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from continuum_bench.assets.generate import HOME_KEY
 from continuum_bench.assets.params import ASSET_DIR, CABLE_NAMES
 from continuum_bench.contracts import N_INPUTS, VIEWS, GroundTruth  # noqa: E402
 from continuum_bench.envs.backend import SimulationError  # noqa: E402
@@ -35,7 +36,6 @@ class SimState:
     broken: bool
 
 
-HOME_KEYFRAME = "home"  # the straight, zero-command pose `reset` returns to (assets/generate.py writes it)
 REGENERATE_COMMAND = "python -m continuum_bench.assets.generate"
 
 # What each `<custom><numeric>` the backend reads means (the unit is part of the name).
@@ -79,16 +79,16 @@ def model_numeric(model: mujoco.MjModel, name: str, source: str = "the MJCF") ->
     return float(model.numeric_data[model.numeric_adr[i]])
 
 
-def home_keyframe(model: mujoco.MjModel, source: str = "the MJCF") -> int:
-    """The id of the keyframe named `HOME_KEYFRAME` (the reset state: pose, command and parked obstacle).
+def home_key_id(model: mujoco.MjModel, source: str = "the MJCF") -> int:
+    """The id of the keyframe named `HOME_KEY` (the reset state: pose, command and parked obstacle).
 
     Raises:
         ValueError: the model has no such keyframe (the message says how to regenerate the assets).
     """
-    key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, HOME_KEYFRAME)
+    key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, HOME_KEY)
     if key < 0:
         raise ValueError(
-            f"{source} has no <keyframe><key name='{HOME_KEYFRAME}' .../> (the straight, zero-command pose "
+            f"{source} has no <keyframe><key name='{HOME_KEY}' .../> (the straight, zero-command pose "
             f"with the obstacle parked out of view); MujocoBackend resets to it. Regenerate robot.xml and "
             f"scene.xml with `{REGENERATE_COMMAND}`."
         )
@@ -220,7 +220,7 @@ class MujocoBackend:
         self._tip_site = m.site("tip").id
         self._obstacle_body = m.body("obstacle").id
         self._obstacle_mocap = int(m.body_mocapid[self._obstacle_body])
-        self._home_key = home_keyframe(m, config.scene_path)
+        self._home_key = home_key_id(m, config.scene_path)
         # where the absent obstacle waits (out of every view): its position in the home keyframe
         self._obstacle_parked_m = m.key_mpos[self._home_key].reshape(m.nmocap, 3)[self._obstacle_mocap].copy()
         self._obstacle_geom = m.geom("obstacle_geom").id

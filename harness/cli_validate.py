@@ -39,8 +39,8 @@ def add_validate_parser(sub) -> None:
         "forms; MuJoCo's first bending frequency of clamped plain rods against Euler-Bernoulli; the default robot "
         "under the cable tensions it works with (one case per random command) and plain steel and TPU rods under "
         "gravity and mid/tip wrenches against the reference; a convergence study over links per segment with the "
-        "physics real-time factor of each. Errors in %% of the backbone length. Takes about 15 minutes with the "
-        "defaults on 2 cores.",
+        "physics real-time factor of each. Errors in %% of the backbone length. Takes about 13 minutes with the "
+        "defaults on 2 cores. Exits 0 whether or not the bars are met (the tables and results.json say which).",
     )
     v.add_argument("--robot-cases", type=COUNT, default=50, help="load cases on the default robot (default 50)")
     v.add_argument("--rod-cases", type=COUNT, default=50, help="load cases on the plain rods (default 50)")

@@ -300,6 +300,7 @@ def cmd_validate_shape(args: argparse.Namespace) -> int:
 
 
 def cmd_validate_physics(args: argparse.Namespace) -> int:
+    from continuum_bench.assets.params import RobotParams
     from continuum_bench.harness.validate_physics import validate_physics
     from continuum_bench.harness.validate_physics_report import (
         dumps,
@@ -309,6 +310,9 @@ def cmd_validate_physics(args: argparse.Namespace) -> int:
 
     if args.study_cases > min(args.robot_cases, args.rod_cases):
         raise ValueError("--study-cases must not exceed --robot-cases and --rod-cases")
+    disks = RobotParams().disks_per_segment
+    if any(n % disks for n in args.links):
+        raise ValueError(f"--links must be multiples of the {disks} spacer disks per segment, got {args.links}")
     res = validate_physics(
         robot_cases=args.robot_cases,
         rod_cases=args.rod_cases,

@@ -33,7 +33,8 @@ import mujoco
 import numpy as np
 from tqdm import tqdm
 
-from continuum_bench.assets.params import CABLE_ANGLES_DEG, RobotParams
+from continuum_bench.assets.generate import straight_ctrl_m
+from continuum_bench.assets.params import CABLE_ANGLES_DEG, CABLE_NAMES, RobotParams
 from continuum_bench.assets.statics import (
     PointWrench,
     StaticsError,
@@ -42,6 +43,7 @@ from continuum_bench.assets.statics import (
     rod_params,
     solve_static,
 )
+from continuum_bench.contracts import N_INPUTS
 from continuum_bench.validation import closed_forms
 from continuum_bench.validation.cosserat import CosseratRod, PointLoad, Tendon, solve_statics
 
@@ -60,7 +62,9 @@ RODS = {
 
 
 def _timestep_s(links_per_segment: int) -> float:
-    return RobotParams().physics_timestep_s * min(1.0, 8 / links_per_segment)
+    """The study's physics step (s): the default step, scaled down for finer chains than the default."""
+    default = RobotParams()
+    return default.physics_timestep_s * min(1.0, default.links_per_segment / links_per_segment)
 
 
 def robot_reference(
@@ -78,15 +82,14 @@ def robot_reference(
     disks = [(i + 1) * p.link_length_m for i in p.disk_link_indices()]
     weight = tuple(p.disk_mass_kg * np.asarray(gravity_m_s2, dtype=float))
     loads = tuple(PointLoad(arc_length_m=s, force_n=weight) for s in disks)
-    tendons, k = [], 0
-    for seg in range(p.n_segments):
+    tendons = []
+    for k in range(len(cable_names(p))):  # seg1 a..d, seg2 a..d, ...
+        seg, cable = divmod(k, len(CABLE_NAMES))
         end = (seg + 1) * p.segment_length_m
-        for angle in CABLE_ANGLES_DEG:
-            x, y = p.cable_radius_m * math.cos(math.radians(angle)), p.cable_radius_m * math.sin(math.radians(angle))
-            if tensions_n[k] > 0:
-                on = tuple(d for d in disks if d <= end + 1e-12)
-                tendons.append(Tendon(offset_m=(x, -y), end_m=end, tension_n=float(tensions_n[k]), disks_m=on))
-            k += 1
+        x, y = p.cable_offset_m(CABLE_ANGLES_DEG[cable])
+        if tensions_n[k] > 0:
+            on = tuple(d for d in disks if d <= end + 1e-12)
+            tendons.append(Tendon(offset_m=(x, -y), end_m=end, tension_n=float(tensions_n[k]), disks_m=on))
     return rod, loads, tuple(tendons)
 
 
@@ -95,7 +98,8 @@ INDEPENDENT_MAX_TENSION_N = 12.0
 
 def independent_tensions(n_cases: int, rng: np.random.Generator) -> list[np.ndarray]:
     """Each cable slack or pulled with U(0, 12 N), independently (probability 1/2 each)."""
-    return [rng.uniform(0, INDEPENDENT_MAX_TENSION_N, 12) * (rng.uniform(size=12) < 0.5) for _ in range(n_cases)]
+    n = len(cable_names(RobotParams()))
+    return [rng.uniform(0, INDEPENDENT_MAX_TENSION_N, n) * (rng.uniform(size=n) < 0.5) for _ in range(n_cases)]
 
 
 def operating_tensions(n_cases: int, rng: np.random.Generator, settle_steps: int = 30) -> list[np.ndarray]:
@@ -108,7 +112,7 @@ def operating_tensions(n_cases: int, rng: np.random.Generator, settle_steps: int
         ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{c}_servo") for c in cable_names(RobotParams())]
         out = []
         for i in range(n_cases):
-            u = rng.uniform(-1.0, 1.0, 6)
+            u = rng.uniform(-1.0, 1.0, N_INPUTS)
             env.reset(seed=i, options={"initial_u": u, "settle_steps": settle_steps})
             out.append(np.clip(-data.actuator_force[ids], 0.0, None))
         return out
@@ -232,7 +236,7 @@ def first_bending_frequency(p: RobotParams, duration_s: float = 3.0, amplitude: 
     data = mujoco.MjData(model)
     n, l_m = p.n_links, p.link_length_m
     for i in range(n):
-        joint = model.joint(f"seg{i // p.links_per_segment + 1}_link{i % p.links_per_segment + 1}_by")
+        joint = model.joint(f"{p.link_body_name(i)}_by")
         moment_share = (p.total_length_m - i * l_m) / p.total_length_m
         data.qpos[model.jnt_qposadr[joint.id]] = 3 * amplitude * moment_share * l_m / p.total_length_m
     tip = model.site("tip").id
@@ -278,7 +282,7 @@ def physics_real_time_factor(links_per_segment: int, duration_s: float = 2.0) ->
     model = build_model(p, plain_rod=False)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
-    data.ctrl[:] = data.ten_length[model.actuator_trnid[:, 0]] - p.cable_pretension_m
+    data.ctrl[:] = straight_ctrl_m(model, data, p.cable_pretension_m)
     steps = math.ceil(duration_s / model.opt.timestep)
     t0 = time.perf_counter()
     for _ in range(steps):

@@ -12,9 +12,12 @@ from continuum_bench.checkpoint import write_json
 
 def format_physics_validation(res: dict) -> str:
     """Plain-text tables of every check."""
-    lines = ["Cosserat reference vs closed forms (tip error, % of length; bar <= 0.1 %)"]
+    bars = res["bars"]
+    lines = [f"Cosserat reference vs closed forms (tip error, % of length; bar <= {bars['closed_form_pct']} %)"]
     lines += [f"  {r['case']:42s} {r['error_pct']:.2e} %" for r in res["closed_forms"]]
-    lines.append("first bending frequency, MuJoCo vs Euler-Bernoulli (default links; bar within 5 %)")
+    lines.append(
+        f"first bending frequency, MuJoCo vs Euler-Bernoulli (default links; bar within {bars['frequency_pct']} %)"
+    )
     for r in res["frequency"]:
         lines.append(
             f"  {r['rod']:6s} armature {r['armature_kgm2']:.0e} kg m^2: {r['mujoco_hz']:.3f} Hz vs "
@@ -32,10 +35,14 @@ def format_physics_validation(res: dict) -> str:
             f"backbone {s['backbone_mean_pct']:.2f} / {s['backbone_max_pct']:.2f}"
         )
     lines.append(
-        f"  bars (routing disks): tip mean <= 1 %, max <= 2 %, backbone mean <= 1.5 %: "
+        f"  bars (routing disks): tip mean <= {bars['robot_tip_mean_pct']} %, max <= {bars['robot_tip_max_pct']} %, "
+        f"backbone mean <= {bars['robot_backbone_mean_pct']} %: "
         f"{'met' if res['robot']['meets_bars'] else 'NOT met'}"
     )
-    lines.append("plain rods vs Cosserat reference, % of length (gravity + mid and tip wrenches; bar tip mean <= 1 %)")
+    lines.append(
+        "plain rods vs Cosserat reference, % of length (gravity + mid and tip wrenches; "
+        f"bar tip mean <= {bars['rod_tip_mean_pct']} %)"
+    )
     for name, s in res["rod"].items():
         lines.append(
             f"  {name:6s} {s['cases']:3d} cases: tip {s['tip_mean_pct']:.3f} / {s['tip_max_pct']:.3f}, "
@@ -74,6 +81,7 @@ def write_physics_validation(res: dict, out_dir: str | Path) -> Path:
     fig, axes = plt.subplots(2, max(1, len(shapes)), figsize=(2.2 * max(1, len(shapes)), 5.2), squeeze=False)
     for k, shape in enumerate(shapes):
         sim = np.asarray(shape["mujoco_m"]) * 1e3
+        axes[0, k].set_title(res["robot"]["families"][k], fontsize=7)
         for row, (a, name) in enumerate(((0, "x"), (1, "y"))):
             ax = axes[row, k]
             for routing, style in (("disks", "k-"), ("continuous", "c--")):
@@ -86,7 +94,7 @@ def write_physics_validation(res: dict, out_dir: str | Path) -> Path:
             if k == 0:
                 ax.set_ylabel("z (mm)", fontsize=7)
     axes[0, 0].legend(fontsize=6)
-    fig.suptitle("default robot under its operating cable tensions: MuJoCo vs Cosserat rod", fontsize=9)
+    fig.suptitle("default robot under cable tensions (family above each case): MuJoCo vs Cosserat rod", fontsize=9)
     fig.tight_layout()
     fig.savefig(out / "shapes.png", dpi=110)
     plt.close(fig)

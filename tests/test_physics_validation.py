@@ -9,6 +9,7 @@ import pytest
 
 from continuum_bench.assets.params import RobotParams
 from continuum_bench.assets.statics import PointWrench, StaticsError, rod_params, solve_static
+from continuum_bench.harness.validate_physics import R_HANGING, RODS, _timestep_s
 from continuum_bench.validation import closed_forms
 from continuum_bench.validation.cosserat import CosseratRod, PointLoad, Tendon, solve_statics
 
@@ -77,15 +78,7 @@ def test_reference_rejects_bad_input_with_the_rule():
 
 def test_a_converged_plain_rod_in_mujoco_matches_the_reference():
     # steel rod of the bars at 32 links per segment, gravity sideways and a tip force
-    p = rod_params(
-        length_m=0.6,
-        outer_radius_m=0.8e-3,
-        youngs_modulus_pa=200e9,
-        poisson_ratio=0.33,
-        density_kg_m3=7870.0,
-        links_per_segment=32,
-        physics_timestep_s=6.25e-4,
-    )
+    p = rod_params(**RODS["steel"], links_per_segment=32, physics_timestep_s=_timestep_s(32))
     gravity = (9.81, 0.0, 0.0)
     wrench = PointWrench(arc_length_m=0.6, force_n=(0.0, 0.05, 0.0))
     sim = solve_static(p, plain_rod=True, gravity_m_s2=gravity, wrenches=(wrench,))
@@ -94,7 +87,7 @@ def test_a_converged_plain_rod_in_mujoco_matches_the_reference():
         bending_stiffness_nm2=p.bending_stiffness_nm2,
         torsional_stiffness_nm2=p.torsional_stiffness_nm2,
         line_density_kg_m=p.rod_line_density_kg_m,
-        base_rotation=((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0)),
+        base_rotation=R_HANGING,
     )
     ref = solve_statics(rod, gravity_m_s2=gravity, loads=(PointLoad(arc_length_m=0.6, force_n=wrench.force_n),))
     deflection = np.linalg.norm(sim.positions_m[-1] - [0.0, 0.0, -0.6])

@@ -25,8 +25,8 @@ from the tendons crossing the cut (`routing`):
                   the rod and acts only at the disks, with the point force
                   T (ĥ_prev + ĥ_next) at hole h = p + R r_i (ĥ: unit vectors to the neighbouring
                   holes; the first neighbour is the hole in the clamp at s = 0, the anchor disk has
-                  only ĥ_prev). The forces depend on the shape; they are iterated to a fixed point
-                  (each pass a full solve), starting from the continuous-routing solution.
+                  only ĥ_prev). The forces depend on the shape through the hole positions, which
+                  are unknowns of the solve (below), so the routing is solved fully coupled.
 
 Solution: multiple shooting. The rod is cut at its stations (point loads, disks, tendon ends,
 and at most L/12 apart); the unknowns are each piece's start state (p, R as a rotation vector

@@ -103,7 +103,7 @@ class Problem:
 
     def balance(self, p: np.ndarray, R: np.ndarray):
         """N, M (P+1, 3) at every station of the shape (p, R at the stations) from the loads distal
-        of it (the distributed weight by the trapezoid rule between stations)."""
+        of it (each piece's distributed weight lumped at its middle)."""
         S = len(self.stations)
         weights = self.f * self.scale * self.lengths[:, None]  # weight of each piece, at its middle
         mids = (p[1:] + p[:-1]) / 2

@@ -141,7 +141,13 @@ class SimBoard:
                 self.port = line.split(None, 1)[1].strip()
                 break
         if self.port is None:
-            self._proc.wait(5)
+            try:
+                self._proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+            finally:
+                self._proc.stdout.close()
             err = self.stderr_path.read_text()
             raise RuntimeError(f"the simavr harness exited without a pty (rc {self._proc.returncode}): {err}")
         self.freq_hz = 0
