@@ -183,8 +183,14 @@ def straight_ctrl_m(model, data, pretension_m: float):
 
 def option_xml(p: RobotParams, gravity_m_s2=(0.0, 0.0, -9.81)) -> str:
     """The `<option>` element: physics timestep, integrator, solver and gravity."""
-    g = " ".join(_f(v) for v in gravity_m_s2)
-    return f"<option timestep='{_f(p.physics_timestep_s)}' integrator='implicitfast' solver='PGS' gravity='{g}'/>"
+    g = " ".join(_short(v) for v in gravity_m_s2)
+    return f"<option timestep='{_short(p.physics_timestep_s)}' integrator='implicitfast' solver='PGS' gravity='{g}'/>"
+
+
+def _short(x: float) -> str:
+    """`_f(x)` where it reads back exactly, else the exact shortest text (e.g. a random gravity)."""
+    text = _f(x)
+    return text if float(text) == float(x) else repr(float(x))
 
 
 def home_keyframe_lines(p: RobotParams, scene_without_key: str) -> list[str]:

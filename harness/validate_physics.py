@@ -67,18 +67,23 @@ def _timestep_s(links_per_segment: int) -> float:
     return default.physics_timestep_s * min(1.0, default.links_per_segment / links_per_segment)
 
 
+def hanging_rod(p: RobotParams, line_density_kg_m: float) -> CosseratRod:
+    """The Cosserat rod of the chain `p`: its length and stiffnesses, clamped at its base, hanging along −z."""
+    return CosseratRod(
+        length_m=p.total_length_m,
+        bending_stiffness_nm2=p.bending_stiffness_nm2,
+        torsional_stiffness_nm2=p.torsional_stiffness_nm2,
+        line_density_kg_m=line_density_kg_m,
+        base_position_m=(0.0, 0.0, p.base_height_m),
+        base_rotation=R_HANGING,
+    )
+
+
 def robot_reference(
     p: RobotParams, tensions_n: np.ndarray, gravity_m_s2, routing: str
 ) -> tuple[CosseratRod, tuple, tuple]:
     """The Cosserat rod, point loads (disk weights) and tendons of robot `p` (hanging along −z)."""
-    rod = CosseratRod(
-        length_m=p.total_length_m,
-        bending_stiffness_nm2=p.bending_stiffness_nm2,
-        torsional_stiffness_nm2=p.torsional_stiffness_nm2,
-        line_density_kg_m=p.link_mass_kg / p.link_length_m,
-        base_position_m=(0.0, 0.0, p.base_height_m),
-        base_rotation=R_HANGING,
-    )
+    rod = hanging_rod(p, p.link_mass_kg / p.link_length_m)
     disks = [(i + 1) * p.link_length_m for i in p.disk_link_indices()]
     weight = tuple(p.disk_mass_kg * np.asarray(gravity_m_s2, dtype=float))
     loads = tuple(PointLoad(arc_length_m=s, force_n=weight) for s in disks)
@@ -176,14 +181,7 @@ def rod_case(case: dict, links_per_segment: int) -> tuple[np.ndarray, object, ob
         **RODS[case["rod"]], links_per_segment=links_per_segment, physics_timestep_s=_timestep_s(links_per_segment)
     )
     sim = solve_static(p, plain_rod=True, gravity_m_s2=case["gravity_m_s2"], wrenches=case["wrenches"])
-    rod = CosseratRod(
-        length_m=p.total_length_m,
-        bending_stiffness_nm2=p.bending_stiffness_nm2,
-        torsional_stiffness_nm2=p.torsional_stiffness_nm2,
-        line_density_kg_m=p.rod_line_density_kg_m,
-        base_position_m=(0.0, 0.0, p.base_height_m),
-        base_rotation=R_HANGING,
-    )
+    rod = hanging_rod(p, p.rod_line_density_kg_m)
     loads = tuple(
         PointLoad(arc_length_m=w.arc_length_m, force_n=w.force_n, moment_nm=w.moment_nm) for w in case["wrenches"]
     )

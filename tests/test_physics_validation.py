@@ -9,7 +9,7 @@ import pytest
 
 from continuum_bench.assets.params import RobotParams
 from continuum_bench.assets.statics import PointWrench, StaticsError, rod_params, solve_static
-from continuum_bench.harness.validate_physics import R_HANGING, RODS, _timestep_s
+from continuum_bench.harness.validate_physics import RODS, _timestep_s, hanging_rod
 from continuum_bench.validation import closed_forms
 from continuum_bench.validation.cosserat import CosseratRod, PointLoad, Tendon, solve_statics
 
@@ -82,13 +82,7 @@ def test_a_converged_plain_rod_in_mujoco_matches_the_reference():
     gravity = (9.81, 0.0, 0.0)
     wrench = PointWrench(arc_length_m=0.6, force_n=(0.0, 0.05, 0.0))
     sim = solve_static(p, plain_rod=True, gravity_m_s2=gravity, wrenches=(wrench,))
-    rod = CosseratRod(
-        length_m=0.6,
-        bending_stiffness_nm2=p.bending_stiffness_nm2,
-        torsional_stiffness_nm2=p.torsional_stiffness_nm2,
-        line_density_kg_m=p.rod_line_density_kg_m,
-        base_rotation=R_HANGING,
-    )
+    rod = hanging_rod(p, p.rod_line_density_kg_m)
     ref = solve_statics(rod, gravity_m_s2=gravity, loads=(PointLoad(arc_length_m=0.6, force_n=wrench.force_n),))
     deflection = np.linalg.norm(sim.positions_m[-1] - [0.0, 0.0, -0.6])
     assert deflection > 0.05  # a large deflection (> 8 % of L), not a trivial case

@@ -77,10 +77,6 @@ class Problem:
         )
 
     # ---- unknowns ---------------------------------------------------------------------------
-    @property
-    def n_unknowns(self) -> int:
-        return 6 + 12 * (self.n_pieces - 1)
-
     def unpack(self, x: np.ndarray):
         """Start states of the pieces for unknowns x (B, n): p (B, P, 3), R (B, P, 3, 3), N, M."""
         B, P = x.shape[0], self.n_pieces
@@ -180,21 +176,20 @@ class Problem:
             h = (self.lengths[pieces] / self.n_steps)[:, None]
             T = self.T_piece[pieces] * self.scale
         y = [p, R, N, M]
+
+        def f(state):
+            return list(self._rhs(state[1], state[3], state[2], T))
+
+        def add(state, k, c):
+            return [
+                state[0] + c * h * k[0],
+                state[1] + c * h[..., None] * k[1],
+                state[2] + c * h * k[2],
+                state[3] + c * h * k[3],
+            ]
+
         path = [y] if keep else None
         for _ in range(self.n_steps):
-
-            def f(state):
-                dp, dR, dN, dM = self._rhs(state[1], state[3], state[2], T)
-                return [dp, dR, dN, dM]
-
-            def add(state, k, c):
-                return [
-                    state[0] + c * h * k[0],
-                    state[1] + c * h[..., None] * k[1],
-                    state[2] + c * h * k[2],
-                    state[3] + c * h * k[3],
-                ]
-
             k1 = f(y)
             k2 = f(add(y, k1, 0.5))
             k3 = f(add(y, k2, 0.5))
