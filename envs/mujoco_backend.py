@@ -25,6 +25,7 @@ from continuum_bench.assets.params import ASSET_DIR, CABLE_NAMES
 from continuum_bench.contracts import N_INPUTS, VIEWS, GroundTruth  # noqa: E402
 from continuum_bench.envs.backend import SimulationError  # noqa: E402
 from continuum_bench.envs.camera import camera_matrix, project  # noqa: E402
+from continuum_bench.envs.perturb import Perturbation, backlash_update, perturb_cameras, perturb_model  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,7 @@ class SimState:
     data: mujoco.MjData
     servo_u: np.ndarray
     broken: bool
+    out_u: np.ndarray | None = None  # cable-side servo positions (with backlash only)
 
 
 REGENERATE_COMMAND = "python -m continuum_bench.assets.generate"
@@ -167,6 +169,7 @@ class SimConfig:
     image_noise_std: float = 2.0  # gray levels, Gaussian, per pixel (same on R, G, B)
     tip_noise_std_m: float = 2e-4  # tracker noise per axis (MicronTracker H3-60: ~0.25 mm RMS)
     render: bool = True  # False: no OpenGL context (projected observations only)
+    perturbation: Perturbation = Perturbation()  # seeded non-idealities beyond these (envs/perturb.py)
 
     def __post_init__(self):
         """Raises ValueError naming the field: control_dt_s must be finite and > 0, the noise levels
@@ -182,6 +185,8 @@ class SimConfig:
         for name in ("cable_friction", "render"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        if not isinstance(self.perturbation, Perturbation):
+            raise ValueError(f"perturbation must be an envs.perturb.Perturbation, got {self.perturbation!r}")
 
 
 class MujocoBackend:
@@ -216,6 +221,7 @@ class MujocoBackend:
             )
         if not config.cable_friction:
             self.model.tendon_frictionloss[:] = 0.0
+        perturb_model(self.model, config.perturbation)  # nothing for the nominal robot
         m = self.model
         self._tip_site = m.site("tip").id
         self._obstacle_body = m.body("obstacle").id
@@ -246,6 +252,16 @@ class MujocoBackend:
         self._straight_lengths = self.data.ten_length[m.actuator_trnid[:, 0]].copy()
         self._cameras = {v: camera_matrix(m, self.data, v, self.image_size_px, self.image_size_px) for v in self.views}
         self._base_px = {v: project(P, m.body("base").pos[None, :])[0] for v, P in self._cameras.items()}
+        # The cameras as they are: moved by a perturbation the calibration above does not know.
+        self._true_cameras, self.camera_errors = self._cameras, None
+        if config.perturbation.moves_cameras:
+            rng = np.random.default_rng(config.perturbation.seed)
+            self.camera_errors = perturb_cameras(m, config.perturbation, self.views, rng)
+            mujoco.mj_forward(m, self.data)
+            self._true_cameras = {
+                v: camera_matrix(m, self.data, v, self.image_size_px, self.image_size_px) for v in self.views
+            }
+        self._half_play_u = 0.5 * config.perturbation.servo_backlash_deg / robot.servo_range_deg
         self.reset(None)
 
     # -- lifecycle -------------------------------------------------------------------------
@@ -255,6 +271,7 @@ class MujocoBackend:
             self._rng = np.random.default_rng(seed)
         mujoco.mj_resetDataKeyframe(self.model, self.data, self._home_key)  # the obstacle parked, as in the key
         self.servo_u = np.zeros(N_INPUTS)
+        self._out_u = np.zeros(N_INPUTS)
         self._obstacle_present = False
         self._broken = False
         self._set_ctrl()
@@ -270,7 +287,7 @@ class MujocoBackend:
         """A copy of the full simulator state: MuJoCo data, servo positions and health (no noise stream)."""
         data = mujoco.MjData(self.model)
         mujoco.mj_copyData(data, self.model, self.data)
-        return SimState(data=data, servo_u=self.servo_u.copy(), broken=self._broken)
+        return SimState(data=data, servo_u=self.servo_u.copy(), broken=self._broken, out_u=self._out_u.copy())
 
     def restore_state(self, state: SimState, recompute: bool = True) -> None:
         """Return exactly to `state` (from `save_state`; it stays reusable).
@@ -282,12 +299,17 @@ class MujocoBackend:
         mujoco.mj_copyData(self.data, self.model, state.data)
         self.servo_u = state.servo_u.copy()
         self._broken = state.broken
+        if state.out_u is not None:
+            self._out_u = state.out_u.copy()
         if recompute:
             mujoco.mj_forward(self.model, self.data)
 
     # -- actuation -------------------------------------------------------------------------
     def _set_ctrl(self) -> None:
-        disp = self.servo_u[self._cable_servo] * self.robot.max_cable_displacement_m
+        u = self.servo_u
+        if self._half_play_u > 0:  # backlash: the cables follow the horns across the play
+            self._out_u = u = backlash_update(self._out_u, u, self._half_play_u)
+        disp = u[self._cable_servo] * self.robot.max_cable_displacement_m
         self.data.ctrl[:] = self._straight_lengths - self._cable_sign * disp - self.robot.cable_pretension_m
 
     def _warning_count(self) -> int:
@@ -348,6 +370,7 @@ class MujocoBackend:
         return {k: v.copy() for k, v in self._base_px.items()}
 
     def camera_matrices(self) -> dict[str, np.ndarray]:
+        """The calibration: nominal cameras (a perturbation's camera error is only in `ground_truth`)."""
         return {k: v.copy() for k, v in self._cameras.items()}
 
     # -- obstacle --------------------------------------------------------------------------
@@ -399,7 +422,7 @@ class MujocoBackend:
     def ground_truth(self) -> GroundTruth:
         return {
             "backbone_m": self.backbone_m(),
-            "camera_matrix": self.camera_matrices(),
+            "camera_matrix": {k: v.copy() for k, v in self._true_cameras.items()},
             "tip_m": self.true_tip_m(),
             "contact": self.contact(),
             "min_clearance_m": self.min_clearance_m(),

@@ -27,6 +27,7 @@ from continuum_bench.control.jacobians import JACOBIAN_MODES  # noqa: E402
 from continuum_bench.envs.env import OBS_MODES  # noqa: E402
 from continuum_bench.envs.tasks import TASK_NAMES  # noqa: E402
 from continuum_bench.harness import commands  # noqa: E402
+from continuum_bench.harness.cli_sweep import add_bench_sweep_parser, add_sweep_parser  # noqa: E402
 from continuum_bench.harness.cli_types import COUNT, NON_NEGATIVE, positive  # noqa: E402
 from continuum_bench.harness.cli_validate import add_validate_parser  # noqa: E402
 from continuum_bench.harness.contenders import CONTROLLER_NAMES, CONTROLLERS  # noqa: E402
@@ -298,6 +299,7 @@ def _add_bench(sub) -> None:
     _add_torch_threads(b)
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=commands.cmd_bench_control)
+    add_bench_sweep_parser(bsub)
 
 
 def _add_torch_threads(p) -> None:
@@ -321,7 +323,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--debug", action="store_true", help="show the full traceback of an error")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (_add_demo, _add_collect, _add_train, _add_eval, _add_compare, _add_bench, add_validate_parser):
+    for add in (
+        _add_demo,
+        _add_collect,
+        _add_train,
+        _add_eval,
+        _add_compare,
+        add_sweep_parser,
+        _add_bench,
+        add_validate_parser,
+    ):
         add(sub)
     add_hardware_parser(sub)
     return parser

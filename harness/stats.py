@@ -1,4 +1,4 @@
-"""Statistics for benchmark claims: success rates with Wilson score intervals.
+"""Statistics for benchmark claims: success rates with Wilson score intervals, paired bootstrap differences.
 
 A benchmark claim is a rate over instances, k successes out of n, with a 95 % interval. The
 Wilson score interval (Wilson 1927; recommended by Brown, Cai & DasGupta 2001 over the normal
@@ -70,3 +70,51 @@ def success_rate(successes: int, trials: int) -> Rate:
     """The 95 % Wilson `Rate` of k successes in n trials."""
     low, high = wilson_interval(successes, trials)
     return Rate(int(successes), int(trials), low, high)
+
+
+@dataclass(frozen=True)
+class PairedDifference:
+    """The mean of paired differences a − b over n pairs, with a percentile bootstrap interval."""
+
+    mean: float
+    low: float
+    high: float
+    n: int
+    confidence: float = 0.95
+
+    def as_dict(self) -> dict:
+        return {"mean": self.mean, "ci_low": self.low, "ci_high": self.high, "pairs": self.n}
+
+
+def paired_bootstrap(a, b, n_resamples: int = 10_000, confidence: float = 0.95, seed: int = 0) -> PairedDifference:
+    """Mean paired difference mean(a − b) with its percentile bootstrap interval.
+
+    The pairs (a_i, b_i) are the same instance under two controllers; the n differences
+    d_i = a_i − b_i are resampled with replacement `n_resamples` times (numpy's default generator
+    seeded with `seed`, so the interval is reproducible), and the interval is the (1 − c)/2 and
+    (1 + c)/2 quantiles of the resampled means (numpy's linear interpolation). Success
+    indicators (0/1) give the paired difference of success rates.
+
+    Args:
+        a, b: (n,) numbers, pair i in position i.
+
+    Raises:
+        ValueError: a and b of different lengths, no pairs, non-finite values, or a confidence
+            outside (0, 1).
+    """
+    import numpy as np
+
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError(f"paired samples must be two 1-D arrays of one length, got shapes {a.shape} and {b.shape}")
+    if len(a) == 0:
+        raise ValueError("paired_bootstrap needs at least one pair")
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        raise ValueError("paired samples must be finite")
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    d = a - b
+    rng = np.random.default_rng(seed)
+    means = d[rng.integers(0, len(d), size=(n_resamples, len(d)))].mean(axis=1)
+    low, high = np.quantile(means, [(1 - confidence) / 2, (1 + confidence) / 2])
+    return PairedDifference(float(d.mean()), float(low), float(high), int(len(d)), confidence)
