@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -91,7 +92,7 @@ def plot_robustness(family: str, by_task: dict, fig_dir: Path) -> Path:
         axes[0, k].legend(fontsize=8)
         for ax in axes[:, k]:
             ax.grid(alpha=0.3)
-    fig.suptitle(f"robustness to {family}: {f.meaning}", fontsize=9)
+    fig.suptitle(textwrap.fill(f"robustness to {family}: {f.meaning}", width=int(11 * 4.2 * len(tasks))), fontsize=9)
     fig.tight_layout()
     path = fig_dir / f"robustness_{family}.png"
     fig.savefig(path, dpi=110)

@@ -253,3 +253,17 @@ def test_robustness_curve_puts_nominal_at_the_family_level():
     pts = curves["friction"]["regulation"]["b"]
     assert [p[0] for p in pts] == [1.0, 2.0]
     assert pts[0][1]["successes"] == 4
+
+
+def test_dry_run_lists_the_grid_and_runs_nothing(tmp_path, capsys):
+    from continuum_bench.harness.cli import main
+
+    out = tmp_path / "out"
+    args = ["sweep", "--seeds", "0,1", "--controllers", "node", "--tasks", "regulation", "--out", str(out)]
+    assert main([*args, "--conditions", "nominal,backlash=1", "--dry-run"]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[0].split() == ["seed0__nominal__regulation__node", "missing"]
+    assert printed[-1].startswith("4 cells, settings key ")
+    assert not out.exists()
+    assert main([*args, "--conditions", "gravity=2", "--dry-run"]) == 2  # a user error, one line
+    assert "gravity=2" in capsys.readouterr().err
