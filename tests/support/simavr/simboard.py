@@ -11,10 +11,15 @@ seconds since power-up (the harness counts CPU cycles at `freq_hz`).
         ...
         board.wait_sim_s(board.now_s() + 0.1)      # let 100 ms of simulated time pass
         board.pulses(channel=0, after_s=t)         # [(rise_s, width_us), ...]
+
+With `gate=True` the harness runs in lock step (board_sim.c --gate): simulated time stands still
+except up to the barrier that `run_until(t_s)` raises and while the link is talking, so a host-side
+simulation (firmware_rig.py) decides how far the board's clock may run.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import subprocess
@@ -51,6 +56,22 @@ def missing_tools() -> list[str]:
     if not any((d / "libsimavrparts.so").exists() for d in libdirs):
         missing.append("libsimavrparts1 (libsimavrparts.so)")
     return missing
+
+
+def require_toolchain() -> None:
+    """For a test fixture: skip (with what to install) when `missing_tools()` is not empty, unless
+    CONTINUUM_BENCH_REQUIRE_FIRMWARE=1 (set by .ci/run once it installed the packages): then fail."""
+    import pytest
+
+    missing = missing_tools()
+    if not missing:
+        return
+    if os.environ.get("CONTINUUM_BENCH_REQUIRE_FIRMWARE") == "1":
+        pytest.fail(f"CONTINUUM_BENCH_REQUIRE_FIRMWARE=1 but the firmware simulator toolchain is missing: {missing}")
+    pytest.skip(
+        f"firmware simulator toolchain not installed ({', '.join(missing)}); apt-get install gcc "
+        f"{FIRMWARE_PKGS} {SIMAVR_PKGS} (CI sets CONTINUUM_BENCH_REQUIRE_FIRMWARE=1)"
+    )
 
 
 def cdeg_to_us(cdeg: int) -> int:
@@ -123,14 +144,31 @@ class Pulse:
 class SimBoard:
     """One simulated board: the harness process, its pty and its parsed event log."""
 
-    def __init__(self, harness: Path, elf: Path, log_path: Path, speed: float = 1.0, max_s: float = 120.0):
+    def __init__(
+        self,
+        harness: Path,
+        elf: Path,
+        log_path: Path,
+        speed: float = 1.0,
+        max_s: float = 120.0,
+        gate: bool = False,
+    ):
         """speed: simulated seconds per wall second at most (1.0 keeps the host's wall-clock
-        heartbeat and reply timeouts meaningful); max_s: the simulation stops after this long."""
+        heartbeat and reply timeouts meaningful; ignored with gate); max_s: the simulation stops
+        after this long (simulated s); gate: lock step, the clock runs only as `run_until` allows
+        and while the link talks (module docstring).
+
+        Raises:
+            RuntimeError: the harness exited without printing its pty (the message has its stderr).
+        """
         self.log_path = Path(log_path)
         self.stderr_path = self.log_path.with_suffix(".stderr.txt")
+        self.gate = gate
+        cmd = [str(harness), str(elf), str(self.log_path), "--speed", str(speed), "--max-s", str(max_s)]
         with open(self.stderr_path, "w") as err:
             self._proc = subprocess.Popen(
-                [str(harness), str(elf), str(self.log_path), "--speed", str(speed), "--max-s", str(max_s)],
+                cmd + (["--gate"] if gate else []),
+                stdin=subprocess.PIPE if gate else None,
                 stdout=subprocess.PIPE,
                 stderr=err,
                 text=True,
@@ -148,6 +186,8 @@ class SimBoard:
                 self._proc.wait()
             finally:
                 self._proc.stdout.close()
+                if self._proc.stdin is not None:
+                    self._proc.stdin.close()
             err = self.stderr_path.read_text()
             raise RuntimeError(f"the simavr harness exited without a pty (rc {self._proc.returncode}): {err}")
         self.freq_hz = 0
@@ -159,6 +199,7 @@ class SimBoard:
         self.tx: list[tuple[float, int]] = []  # (time s, byte) out of the board
         self.resets: list[tuple[float, int]] = []  # (time s, MCUSR)
         self.errors: list[str] = []
+        self._paused_cycle = -1  # gate: the cycle of the last stop ("P" line)
 
     # -- log -----------------------------------------------------------------------------------
     def poll(self) -> None:
@@ -189,6 +230,8 @@ class SimBoard:
                 self.tx.append((int(p[1]) / f, int(p[2], 16)))
             elif k == "X":
                 self.resets.append((int(p[1]) / f, int(p[2], 16)))
+            elif k == "P":
+                self._paused_cycle = self._now_cycle = int(p[1])
             elif k == "FREQ":
                 self.freq_hz = f = int(p[1])
             else:
@@ -208,6 +251,46 @@ class SimBoard:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"simulated time reached only {self.now_s():.3f} s of {t_s:.3f} s in {timeout_s} s")
             time.sleep(0.002)
+
+    def run_until(self, t_s: float, timeout_s: float = 60.0) -> float:
+        """gate only: raise the barrier to t_s (simulated s) and block until the CPU has stopped at
+        or after it. Returns the simulated time it stopped at: t_s up to one instruction (< 1 us),
+        later only if the link was still talking at t_s.
+
+        Raises:
+            RuntimeError: not a gated board, or the harness exited.
+            TimeoutError: the CPU did not stop within timeout_s of wall time.
+        """
+        if not self.gate:
+            raise RuntimeError("run_until needs a board started with gate=True")
+        deadline = time.monotonic() + timeout_s
+        while not self.freq_hz:  # the FREQ line comes first; it is there once the pty is
+            self._check_alive(t_s)
+            if time.monotonic() > deadline:
+                raise TimeoutError("the simavr harness wrote no FREQ line")
+            self.poll()
+            time.sleep(0.001)
+        cycle = math.ceil(t_s * self.freq_hz - 1e-6)
+        self._proc.stdin.write(f"B {cycle}\n")
+        self._proc.stdin.flush()
+        while True:
+            self.poll()
+            if self._paused_cycle >= cycle:
+                return self._paused_cycle / self.freq_hz
+            self._check_alive(t_s)
+            if time.monotonic() > deadline:
+                raise TimeoutError(
+                    f"the gated board did not stop at t = {t_s:.4f} s within {timeout_s} s "
+                    f"(simulated time reached {self.now_s():.4f} s)"
+                )
+            time.sleep(0.0005)
+
+    def _check_alive(self, t_s: float) -> None:
+        if self._proc.poll() is not None:
+            raise RuntimeError(
+                f"the simavr harness exited (rc {self._proc.returncode}) before t = {t_s:.3f} s: "
+                f"{self.stderr_path.read_text().strip()}"
+            )
 
     def pulses(self, channel: int | None = None, after_s: float = 0.0, before_s: float = float("inf")) -> list[Pulse]:
         """Complete pulses whose rising edge lies in [after_s, before_s), optionally on one channel."""
@@ -233,6 +316,11 @@ class SimBoard:
 
     # -- lifecycle -----------------------------------------------------------------------------
     def close(self) -> None:
+        if self._proc.stdin is not None and not self._proc.stdin.closed:
+            try:
+                self._proc.stdin.close()  # gate: EOF ends the simulation
+            except OSError:
+                pass
         if self._proc.poll() is None:
             self._proc.terminate()
             try:
