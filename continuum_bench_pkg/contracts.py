@@ -90,6 +90,8 @@ class ControllerInput(TypedDict, total=False):
     tip_ref_rate:    (3,) m/s.
     obstacle_px:     (2, 2) px, obstacle image centre per view as the encoder found it, NaN where not seen.
     obstacle_radius_px: (2,) px, the obstacle's image radius per view, NaN where not seen.
+    shape_held:      (2,) bool per view: True where this period's encoding failed and `shape` keeps that
+                     view's last trustworthy control points (stale; `info["encoder"][view]["held"]`).
     camera_matrices: (2, 3, 4) the views' projection matrices ([u, v, 1]ᵀ ~ P [x, y, z, 1]ᵀ, m), where
                      the cameras are calibrated (the simulator); absent otherwise.
     images:          (K, H, W, 3) uint8, current camera images (only if `needs_images`).
@@ -105,6 +107,7 @@ class ControllerInput(TypedDict, total=False):
     tip_ref_rate: np.ndarray
     obstacle_px: np.ndarray
     obstacle_radius_px: np.ndarray
+    shape_held: np.ndarray
     camera_matrices: np.ndarray
     images: np.ndarray
     goal_images: np.ndarray | None

@@ -150,3 +150,69 @@ def barrier(s: np.ndarray, weight: float, margin: float, hard: float) -> np.ndar
     b = weight * np.clip(1.0 - s / margin, 0.0, None) ** 2
     inside = s < hard
     return np.where(inside, CONTACT_COST * (1.0 + hard - s) + b, b)
+
+
+def epipolar_clearance(
+    shapes: np.ndarray,
+    base_px: np.ndarray,
+    weights: np.ndarray,
+    scene: dict,
+    half_width_px: float,
+    robot_radius_m: float,
+    risk_std: float,
+    near_mm: float,
+) -> np.ndarray:
+    """s (K, H) mm for a static obstacle: each predicted curve matched by its own epipolar geometry.
+
+    Per member and predicted curve, two lower bounds of the distance between the robot's surface
+    and the obstacle sphere (`scene`: "cameras" (2, 3, 4), "centre_m" (3,), "radius_m", and
+    "scale_px_per_mm" (2,), each view's image scale at the obstacle), the larger of which counts:
+    - the image bound: max over views of the curve's image clearance (as `image_clearance`, per
+      member) over that view's scale: one clear view proves no contact;
+    - the epipolar bound: every point x₁ of the discretized view-1 curve (the P points of
+      `weights`, (P, 7)) whose view-1 image clearance is under `near_mm` is matched to every
+      crossing of its epipolar line with the predicted view-2 polyline; each match is triangulated
+      on x₁'s viewing ray, and the nearest to the obstacle over all crossings counts (several
+      crossings: pessimistic, without a correspondence search). The tips (p6 of both views) are
+      matched to each other. Points farther in view 1 count with their view-1 image bound.
+    Two overlapping views do not mean contact: the epipolar bound admits what the image bound
+    refuses where the views overlap but the 3D points do not meet. Returns mean − κ std over the
+    members, mm.
+    """
+    cams = np.asarray(scene["cameras"], dtype=np.float64)
+    centre_m, scale = np.asarray(scene["centre_m"]), np.asarray(scene["scale_px_per_mm"])
+    centre_px = np.stack([(c @ np.append(centre_m, 1.0))[:2] / (c @ np.append(centre_m, 1.0))[2] for c in cams])
+    radius_px = scene["radius_m"] * 1e3 * scale
+    cps = bezier.split_shape_vector(shapes)  # (E, K, H, 2, 6, 2)
+    x = [np.matmul(weights, _curve(cps, base_px, v)) for v in range(N_VIEWS)]  # (E, K, H, P, 2) per view
+    img = [np.linalg.norm(x[v] - centre_px[v], axis=-1) - radius_px[v] - half_width_px for v in range(N_VIEWS)]
+    image_mm = np.max([img[v].min(-1) / scale[v] for v in range(N_VIEWS)], axis=0)  # (E, K, H)
+    view1_mm = img[0] / scale[0]  # (E, K, H, P)
+    near = view1_mm < near_mm  # view-1 points that may be near the obstacle
+    epi = np.where(near, np.inf, view1_mm).min(-1)  # the far points: their view-1 image bound
+    p1, p2 = cams
+    m1_inv = np.linalg.inv(p1[:, :3])
+    c1 = -m1_inv @ p1[:, 3]  # camera-1 centre (3,)
+    e2 = p2 @ np.append(c1, 1.0)  # its image in view 2 (homogeneous)
+    ie, ik, ih, ip = np.nonzero(near)
+    if len(ie):
+        rays = x[0][ie, ik, ih, ip] @ m1_inv[:, :2].T + m1_inv[:, 2]  # (N, 3) view-1 viewing rays
+        b = rays @ p2[:, :3].T  # (N, 3) each ray's direction imaged in view 2 (homogeneous)
+        lines = np.cross(e2, b)  # the epipolar lines
+        lines /= np.maximum(np.linalg.norm(lines[:, :2], axis=-1, keepdims=True), 1e-12)
+        poly = x[1][ie, ik, ih]  # (N, P, 2) the same curve's view-2 polyline
+        signed = np.einsum("nc,nqc->nq", lines[:, :2], poly) + lines[:, 2:]  # px from the line
+        s0, s1 = signed[:, :-1], signed[:, 1:]
+        cross = (s0 * s1) <= 0.0
+        frac = np.where(cross, s0 / np.where(s0 != s1, s0 - s1, 1.0), 0.0)[..., None]
+        x2 = poly[:, :-1] + frac * (poly[:, 1:] - poly[:, :-1])  # (N, P-1, 2) the crossings
+        a = b[:, None, :2] - x2 * b[:, None, 2:3]  # depth λ on ray 1: x₂ ≃ e₂ + λ b (least squares)
+        lam = (a * (x2 * e2[2] - e2[:2])).sum(-1) / np.maximum((a * a).sum(-1), 1e-18)
+        pts = c1 + lam[..., None] * rays[:, None, :]  # (N, P-1, 3)
+        dist = np.where(cross & (lam > 0), np.linalg.norm(pts - centre_m, axis=-1), np.inf).min(-1)
+        d_mm = (dist - scene["radius_m"] - robot_radius_m) * 1e3  # inf where the line misses the curve
+        np.minimum.at(epi, (ie, ik, ih), d_mm)
+    tips = triangulate_batch(x[0][..., -1, :], x[1][..., -1, :], cams)  # (E, K, H, 3)
+    tip_mm = (np.linalg.norm(tips - centre_m, axis=-1) - scene["radius_m"] - robot_radius_m) * 1e3
+    epi = np.minimum(epi, tip_mm)
+    return _pessimistic(np.minimum(np.maximum(image_mm, epi), 1e3), risk_std)  # 1 m: finite where no point matched

@@ -17,6 +17,17 @@ ensemble member integrating its own trajectory, and scored:
 - s_k and B (control/clearance.py): the pessimistic clearance between the predicted robot and the
   obstacle, in the images (px, one clear view proves no contact) or in 3D (mm, below); the barrier
   grows inside `clearance_margin_px` and refuses plans predicted closer than `hard_margin_px`.
+- Static obstacle with calibrated cameras (`static_clearance="epipolar"`): s_k is
+  `clearance.epipolar_clearance` (mm): the larger of the image bound and the 3D distance of each
+  predicted curve matched to itself by epipolar geometry, with `static_margin_mm` and
+  `static_hard_mm`; the obstacle triangulated from its last unoccluded sightings. Two overlapping
+  views do not mean contact, and the obstacle witnesses pass where both views overlap. While a
+  view's encoding is held (`shape_held`: the shape is stale there) only the image bound counts.
+  Two dead-end remedies: while the planner has held the command (largest change under `stuck_du`)
+  with the shape more than `stuck_shape_px` off, the soft margin relaxes linearly to
+  `stuck_margin_mm` over `stuck_relax_periods`; and after `DetourConfig.stuck_periods` such
+  periods a command-space detour is searched on the models and followed while it stays predicted
+  clear (control/detour.py).
 - Moving obstacle: its image centre is extrapolated with the velocity of its last two observations.
   Once it has moved (its unoccluded image centre 2 px from its reference; control/obstacle_track.py,
   latched for the episode) and the cameras are calibrated (`camera_matrices` in the input, the
@@ -53,7 +64,7 @@ import numpy as np
 import torch
 
 from continuum_bench.contracts import N_INPUTS, N_VIEWS, SHAPE_DIM, TIP_DIM, ControllerInput, input_array
-from continuum_bench.control import clearance, mpc_candidates
+from continuum_bench.control import clearance, detour, mpc_candidates
 from continuum_bench.control.clearance import CONTACT_COST
 from continuum_bench.control.hybrid import HybridConfig, HybridController
 from continuum_bench.control.jacobians import damped_pinv
@@ -61,10 +72,12 @@ from continuum_bench.control.mpc_candidates import HOLD, HYBRID, SEGMENT_SUBSETS
 from continuum_bench.control.obstacle import curve_weights
 from continuum_bench.control.obstacle_track import ObstacleTrack
 from continuum_bench.envs import bezier
+from continuum_bench.envs.reconstruction import image_scale_px_per_m, triangulate
 from continuum_bench.selfmodel.node import SelfModels
 
 PREDICTIONS = ("delta", "absolute")  # MpcConfig.prediction: see the module docstring
 CLEARANCE_SPACES = ("image", "3d")  # MpcConfig.clearance_space: see the module docstring
+STATIC_CLEARANCES = ("epipolar", "image")  # MpcConfig.static_clearance: see the module docstring
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -101,6 +114,14 @@ class MpcConfig:
     hard_margin_mm: float = 5.0  # plans predicted closer in 3D are refused (covers the reconstruction error)
     robot_radius_m: float = 0.009  # the spacer disks' radius (assets/robot.xml)
     reconstruction_points: int = 6  # view-1 samples per Bézier segment of the triangulated curves
+    # a static obstacle with calibrated cameras (module docstring, "Static obstacle")
+    static_clearance: str = "epipolar"  # "epipolar": the image bound or the curves' own epipolar 3D bound; "image"
+    static_margin_mm: float = 15.0  # m of the barrier, mm between the surfaces
+    static_hard_mm: float = 3.0  # plans predicted closer are refused
+    stuck_relax_periods: int = 20  # stuck (no command motion, shape off): margin relaxes over this many periods
+    stuck_margin_mm: float = 6.0  # ... down to this
+    stuck_du: float = 0.01  # a period counts as stuck below this largest command change
+    stuck_shape_px: float = 3.0  # ... while the shape error (largest control-point error) is above this
     body_step_cap: float | None = 0.05  # the plan's tip-null-space step, capped per period; None: the plan's step
     seed: int = 0
 
@@ -110,6 +131,8 @@ class MpcConfig:
             raise ValueError(f"horizon, samples, iterations and curve_points must be integers >= 1, got {ints}")
         if self.prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
+        if self.static_clearance not in STATIC_CLEARANCES:
+            raise ValueError(f"static_clearance must be one of {STATIC_CLEARANCES}, got {self.static_clearance!r}")
         if self.clearance_space not in CLEARANCE_SPACES:
             raise ValueError(f"clearance_space must be one of {CLEARANCE_SPACES}, got {self.clearance_space!r}")
         fixed = 3 + (2 * N_INPUTS if self.detour_candidates else 0)
@@ -154,12 +177,14 @@ class PredictiveController(HybridController):
         config: HybridConfig = HybridConfig(),
         mpc: MpcConfig = MpcConfig(),
         control_dt_s: float | None = None,
+        detours: detour.DetourConfig = detour.DetourConfig(),
     ):
         super().__init__(models, config, control_dt_s)
         if models is not None and models.pair() is None:
             raise ValueError("node_mpc needs shape and tip self-models of the same architecture (PairSolver)")
         self.base_px = np.asarray(base_px, dtype=np.float64).reshape(N_VIEWS, 2)
         self.mpc = mpc
+        self.detours = detours
         self._weights = curve_weights(mpc.curve_points)  # (P, 7)
         self._track = ObstacleTrack()  # the obstacle's image centre, velocity, radius and motion latch
         self.reset()
@@ -170,6 +195,9 @@ class PredictiveController(HybridController):
         self._plan: np.ndarray | None = None  # (H, 6) MPPI mean plan: the centre of the next samples
         self._best: np.ndarray | None = None  # (H, 6) the best plan sent last period: the next WARM candidate
         self._last_du = np.zeros(N_INPUTS)  # the command change sent last period
+        self._detour: np.ndarray | None = None  # (T, 6) the detour being followed (control/detour.py)
+        self._detour_wait = 0  # periods before the next detour search
+        self._stuck = 0  # consecutive periods of planning without command motion while the shape is off
         self._track.reset()
 
     def _obstacle(self, obs: ControllerInput) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -210,6 +238,10 @@ class PredictiveController(HybridController):
         without calibrated cameras, before the obstacle has moved, or with it unseen in a view."""
         cams = obs.get("camera_matrices")
         centre_px, _, radius_px = obstacle
+        held = obs.get("shape_held")
+        stale = held is not None and bool(np.any(held))  # a stale view: only the image bound is trusted
+        if cams is not None and not self._track.moved and self.mpc.static_clearance == "epipolar" and not stale:
+            return self._scene_static(np.asarray(cams, dtype=np.float64))
         if self.mpc.clearance_space != "3d" or cams is None or not self._track.moved:
             return None
         if not (np.isfinite(centre_px).all() and np.isfinite(radius_px).all()):
@@ -221,14 +253,50 @@ class PredictiveController(HybridController):
         self._track.prev_centre_m = scene["centre_m"]
         return scene
 
+    def _scene_static(self, cams: np.ndarray) -> dict | None:
+        """The static obstacle in 3D (`clearance.epipolar_clearance`), triangulated from its least
+        hidden sightings; None (image clearance) until both views have seen it."""
+        centre_px, radius_px = self._track.unoccluded()
+        if not (np.isfinite(centre_px).all() and np.isfinite(radius_px).all()):
+            return None
+        centre = triangulate(centre_px[:1], centre_px[1:], cams)[0]
+        scale = np.array([image_scale_px_per_m(cams[v], centre) * 1e-3 for v in range(N_VIEWS)])
+        radius_m = float(np.mean(radius_px / scale)) * 1e-3
+        return {"kind": "static", "cameras": cams, "centre_m": centre, "radius_m": radius_m, "scale_px_per_mm": scale}
+
     def _safety(self, shapes: np.ndarray, obstacle, scene: dict | None) -> np.ndarray:
         """s (K, H): the 3D clearance (mm) where `scene` is known, else the image clearance (px)."""
-        return self._clearance(shapes, *obstacle) if scene is None else self._clearance_3d(shapes, scene)
+        if scene is None:
+            return self._clearance(shapes, *obstacle)
+        if scene.get("kind") == "static":
+            c = self.mpc
+            return clearance.epipolar_clearance(
+                shapes,
+                self.base_px,
+                self._weights,
+                scene,
+                c.robot_half_width_px,
+                c.robot_radius_m,
+                c.risk_std,
+                c.static_margin_mm,
+            )
+        return self._clearance_3d(shapes, scene)
+
+    @staticmethod
+    def _space(scene: dict | None) -> str:
+        """What `_safety` measured: "image" (px), "epipolar" (mm, static obstacle) or "3d" (mm, moving)."""
+        return "image" if scene is None else ("epipolar" if scene.get("kind") == "static" else "3d")
 
     def _margins(self, scene: dict | None) -> tuple[float, float]:
         """(barrier margin, hard margin) in the units of `_safety`."""
         c = self.mpc
-        return (c.clearance_margin_px, c.hard_margin_px) if scene is None else (c.clearance_margin_mm, c.hard_margin_mm)
+        if scene is None:
+            return c.clearance_margin_px, c.hard_margin_px
+        if scene.get("kind") == "static":  # the soft margin relaxes while the planner is stuck
+            relax = min(1.0, self._stuck / c.stuck_relax_periods) if c.stuck_relax_periods > 0 else 0.0
+            margin = c.static_margin_mm - relax * (c.static_margin_mm - c.stuck_margin_mm)
+            return margin, c.static_hard_mm
+        return c.clearance_margin_mm, c.hard_margin_mm
 
     def _barrier(self, s: np.ndarray, scene: dict | None = None) -> np.ndarray:
         """B(s) per step: quadratic inside the margin; a predicted contact (s < 0) outweighs any tracking gain."""
@@ -289,7 +357,77 @@ class PredictiveController(HybridController):
         _, _, u = self._state(obs)
         action = self._decide(obs)
         self._last_du = action - u
+        self._note_progress(obs)
         return action.astype(np.float32), state
+
+    # -- detours (control/detour.py) ---------------------------------------------------------
+    def _follow_detour(self, obs: ControllerInput, obstacle, scene: dict) -> np.ndarray | None:
+        """The detour's next command while the rest of it stays predicted clear; searches one
+        once the planner is stuck; None: the planner decides this period."""
+        d, c = self.detours, self.mpc
+        _, _, u = self._state(obs)
+        if self._detour is None:
+            self._detour_wait = max(0, self._detour_wait - 1)
+            if self._stuck < d.stuck_periods or self._detour_wait > 0:
+                return None
+            self._detour = self._search_detour(obs, obstacle, scene)
+            if self._detour is None:
+                self._detour_wait = d.retry_periods
+                return None
+        window = self._detour[: c.horizon]
+        if len(window) < c.horizon:
+            window = np.concatenate([window, np.repeat(window[-1:], c.horizon - len(window), axis=0)])
+        hold = np.repeat(u[None], c.horizon, axis=0)
+        ys, _ = self._rollout(obs, np.stack([window, hold]))
+        s = self._safety(ys, obstacle, scene)[0]
+        if s.min() < self._margins(scene)[1]:
+            self._detour, self._detour_wait = None, d.retry_periods
+            return None
+        action, self._detour = self._detour[0], (self._detour[1:] if len(self._detour) > 1 else None)
+        self.last_terms = {
+            **self.last_terms,
+            "avoid": True,
+            "mpc": True,
+            "detour": True,
+            "clearance": float(s.min()),
+            "clearance_space": self._space(scene),
+            "plan_shape_px": ys[:, 0].mean(0),
+        }
+        return action
+
+    def _search_detour(self, obs: ControllerInput, obstacle, scene: dict) -> np.ndarray | None:
+        """(T, 6) the feasible candidate detour with the smallest predicted final shape error, or None."""
+        d = self.detours
+        shape, _, u = self._state(obs)
+        ref = obs.get("shape_ref")
+        if ref is None:
+            return None
+        goal = detour.goal_command(self, obs, d.goal_iterations)
+        paths = detour.candidate_paths(u, goal, detour.waypoints(u, goal, d, self._rng), d, self.mpc.max_du_per_step)
+        hold = np.repeat(u[None, None], paths.shape[1], axis=1)
+        plans = np.concatenate([paths[:1], hold, paths[1:]])  # HOLD in row 1, as `_rollout` expects
+        ys, _ = self._rollout(obs, plans)
+        s = self._safety(ys, obstacle, scene)
+        final = bezier.split_shape_vector(ys.mean(0)[:, -1] - ref)  # (K, 2, 6, 2)
+        err = np.sqrt((final**2).sum(-1).mean((-1, -2)))  # (K,) RMS control-point error, px
+        now = float(np.sqrt((bezier.split_shape_vector(shape - ref) ** 2).sum(-1).mean()))
+        ok = (s.min(-1) >= self._margins(scene)[1]) & (err < now - 1.0)
+        ok[HOLD] = False
+        if not ok.any():
+            return None
+        return plans[int(np.argmin(np.where(ok, err, np.inf)))]
+
+    def _note_progress(self, obs: ControllerInput) -> None:
+        """Count the periods the planner has held the command with the shape off its reference."""
+        c = self.mpc
+        ref = obs.get("shape_ref")
+        off = (
+            ref is not None
+            and float(np.linalg.norm(bezier.split_shape_vector(obs["shape"] - ref), axis=-1).max()) > c.stuck_shape_px
+        )
+        planning = bool(self.last_terms.get("avoid"))
+        still = float(np.abs(self._last_du).max()) < c.stuck_du
+        self._stuck = self._stuck + 1 if (planning and off and still) else 0
 
     def _decide(self, obs: ControllerInput) -> np.ndarray:
         c = self.mpc
@@ -315,6 +453,10 @@ class PredictiveController(HybridController):
         mean = hybrid_plan if self._plan is None else shift(self._plan)
         warm = hybrid_plan if self._best is None else shift(self._best)
         scene = self._scene_3d(obs, obstacle)
+        if self.detours.enabled and scene is not None and scene.get("kind") == "static":
+            action = self._follow_detour(obs, obstacle, scene)
+            if action is not None:
+                return action
         if c.hybrid_when_clear:  # the hybrid law's plan alone first: far from the obstacle nothing else is needed
             ys, _ = self._rollout(obs, np.stack([hybrid_plan, hold]))
             s = self._safety(ys, obstacle, scene)
@@ -325,7 +467,7 @@ class PredictiveController(HybridController):
                     "avoid": False,
                     "mpc": True,
                     "clearance": float(s[HYBRID].min()),  # px, or mm in 3D (`clearance_space`)
-                    "clearance_space": "image" if scene is None else "3d",
+                    "clearance_space": self._space(scene),
                 }
                 return u_hybrid
         structured = self._structured(obs, u, u_hybrid, js, jp)
@@ -359,10 +501,10 @@ class PredictiveController(HybridController):
             "mpc": True,
             "cost": best_cost,
             "clearance": float(s_best.min()),
-            "clearance_space": "image" if scene is None else "3d",
+            "clearance_space": self._space(scene),
             "plan_shape_px": best_pred,  # (H, 24) the sent plan's predicted shapes (figures draw them)
         }
-        if c.body_step_cap is None or scene is None:
+        if c.body_step_cap is None or scene is None or scene.get("kind") == "static":
             return best_plan[0]
         body = tip_null @ (best_plan[0] - u)
         n = float(np.abs(body).max())

@@ -42,6 +42,7 @@ class ObstacleTrack:
         self.moved = False  # latched: the obstacle's image centre has moved this episode
         self._ref_centre_px = np.full((N_VIEWS, 2), np.nan)
         self._max_radius_px = np.full(N_VIEWS, np.nan)
+        self._unoccluded_px = np.full((N_VIEWS, 2), np.nan)  # the last centre seen unoccluded
 
     def update(self, obs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Take this period's observation; (centre (2, 2) px, velocity (2, 2) px per period, radius (2,) px)."""
@@ -62,6 +63,11 @@ class ObstacleTrack:
                 self.note_motion(seen, r)
         return self._last_px.copy(), velocity, self._radius_px.copy()
 
+    def unoccluded(self) -> tuple[np.ndarray, np.ndarray]:
+        """(centre (2, 2) px, radius (2,) px) per view: the last centre seen unoccluded (radius at least
+        `UNOCCLUDED_FRACTION` of the largest) and the largest radius seen; NaN where never seen."""
+        return self._unoccluded_px.copy(), self._max_radius_px.copy()
+
     def note_motion(self, centre: np.ndarray, radius: np.ndarray) -> None:
         """Latch `moved` from one sighting: centre (2, 2) px and radius (2,) px per view (NaN: not seen)."""
         for v in range(N_VIEWS):
@@ -73,3 +79,5 @@ class ObstacleTrack:
                 if np.abs(centre[v] - self._ref_centre_px[v]).max() > MOVED_PX:
                     self.moved = True
             self._max_radius_px[v] = np.fmax(self._max_radius_px[v], radius[v])
+            if radius[v] >= UNOCCLUDED_FRACTION * self._max_radius_px[v]:
+                self._unoccluded_px[v] = centre[v]

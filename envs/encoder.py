@@ -17,12 +17,20 @@ Pipeline per view (pixels (u, v), u right, v down):
    split, closed-form least squares of p1, p3, p5).
 Readings and departures from the paper's pipeline: docs/decisions.md §15.
 
+Occlusion bridging: where the obstacle is in front of the robot, the silhouette is split in two.
+When both pieces come within `bridge_contact_px` of obstacle pixels, no third blob is large, the
+gap between the end of the base piece's centre line and the nearest skeleton point of the other
+piece is at most the obstacle's diameter plus `bridge_slack_px`, and at least
+`bridge_cover_fraction` of the gap's chord lies on (or next to) the obstacle, the two centre lines
+are joined (base piece first, its far end not treated as a tip) and fitted as one curve: the
+hidden stretch is the chord across the obstacle. `Encoding.bridged` says so.
+
 The encoder never raises on bad images. It returns an `Encoding` whose `ok` is False with a
 `reason`: no robot pixels, a largest blob under `min_robot_pixels`, a silhouette split into pieces
-(a second blob over `split_fraction` of the largest), a skeleton under two pixels or shorter than
-`min_skeleton_length_px`. The obstacle (largest red blob of at least `min_obstacle_pixels`: centre
-and equal-area radius, px) is detected in the same pass; `occluded` says its pixels touch the
-robot's silhouette.
+(a second blob over `split_fraction` of the largest) that is not bridged, a skeleton under two
+pixels or shorter than `min_skeleton_length_px`. The obstacle (largest red blob of at least
+`min_obstacle_pixels`: centre and equal-area radius, px) is detected in the same pass; `occluded`
+says its pixels touch the robot's silhouette.
 """
 
 from __future__ import annotations
@@ -56,6 +64,10 @@ class EncoderConfig:
     tip_trim_px: int = 2
     tip_tangent_points: int = 3  # tangent at the tip: from this many points back to the last kept one
     min_obstacle_pixels: int = 4
+    # Occlusion bridging (a robot split in two by the obstacle in front of it, module docstring):
+    bridge_contact_px: int = 2  # both pieces come this close to obstacle pixels
+    bridge_slack_px: float = 6.0  # the gap is at most the obstacle's diameter plus this
+    bridge_cover_fraction: float = 0.5  # this fraction of the gap's chord lies on (or next to) the obstacle
 
 
 @dataclass(frozen=True)
@@ -77,15 +89,17 @@ class Encoding:
     obstacle: ObstacleDetection | None
     occluded: bool = False  # obstacle pixels touch the robot's silhouette
     n_robot_pixels: int = 0
+    bridged: bool = False  # the robot was split by the obstacle and its two pieces joined
 
     def diagnostics(self) -> dict:
-        """JSON-friendly summary for env info: ok, reason, occluded, n_robot_pixels,
+        """JSON-friendly summary for env info: ok, reason, occluded, bridged, n_robot_pixels,
         skeleton_length_px (0.0 without a skeleton), obstacle_px ([u, v] or None) and
         obstacle_radius_px (px or None)."""
         return {
             "ok": self.ok,
             "reason": self.reason,
             "occluded": self.occluded,
+            "bridged": self.bridged,
             "n_robot_pixels": self.n_robot_pixels,
             "skeleton_length_px": float(bezier.arc_length(self.skeleton)[-1])
             if self.skeleton is not None and len(self.skeleton) > 1
@@ -175,7 +189,7 @@ class ShapeEncoder:
             n_pixels=area,
         )
 
-    def _centre_line(self, comp: np.ndarray, path_rc: np.ndarray) -> np.ndarray:
+    def _centre_line(self, comp: np.ndarray, path_rc: np.ndarray, cap: bool = True) -> np.ndarray:
         """Sub-pixel centre line (u, v) in crop coordinates from the ordered skeleton pixels.
 
         Each skeleton pixel moves to the centroid of the silhouette inside a small window around
@@ -202,7 +216,7 @@ class ShapeEncoder:
         pts = np.stack([sx[rr, cc] / n0, sy[rr, cc] / n0], axis=1).astype(np.float64)
         pts = _smooth(pts, cfg.smoothing_sigma_px)
         trim, n_tan = cfg.tip_trim_px, cfg.tip_tangent_points
-        if len(pts) <= trim + n_tan + 1:
+        if not cap or len(pts) <= trim + n_tan + 1:
             return pts
         body = pts[: len(pts) - trim]
         tangent = body[-1] - body[-1 - n_tan]
@@ -270,34 +284,30 @@ class ShapeEncoder:
         area = int(areas[order[0]])
         if area < cfg.min_robot_pixels:
             return fail(f"largest dark blob has only {area} px (< {cfg.min_robot_pixels})", area)
-        x, y, w, h = (int(v) for v in stats[best, :4])
-        m = 2  # margin so closing and thinning see a border
-        y0, x0 = max(y - m, 0), max(x - m, 0)
-        y1, x1 = min(y + h + m, robot.shape[0]), min(x + w + m, robot.shape[1])
-        comp = (labels[y0:y1, x0:x1] == best).astype(np.uint8)
         occluded = False
         if obstacle is not None:
-            near = cv2.dilate(red[y0:y1, x0:x1], np.ones((3, 3), np.uint8))
-            occluded = bool((near & comp).any())
+            near = cv2.dilate(red, np.ones((3, 3), np.uint8))
+            occluded = bool((near & (labels == best)).any())
+        bridged = False
         if len(order) > 1 and areas[order[1]] > cfg.split_fraction * area:
             second = int(areas[order[1]])
-            return fail(
-                f"robot silhouette is split into pieces ({area} px and {second} px); "
-                + ("the obstacle occludes it" if obstacle is not None else "occlusion or a foreign dark object"),
-                area,
-                occluded,
-            )
-        comp = cv2.morphologyEx(comp, cv2.MORPH_CLOSE, self._kernel)
-        skel = skeletonize(comp.astype(bool))
-        rows, cols = np.nonzero(skel)
-        if len(rows) < 2:
-            return fail("skeleton has fewer than two pixels", area, occluded)
-        d2 = (cols + x0 - base[0]) ** 2 + (rows + y0 - base[1]) ** 2
-        start = int(np.argmin(d2))
-        path_rc = _ordered_path(skel, (int(rows[start]), int(cols[start])))
-        path = self._centre_line(comp, path_rc)
-        path[:, 0] += x0
-        path[:, 1] += y0
+            path = self._bridge(labels, order, areas, red, obstacle, base)
+            if path is None:
+                return fail(
+                    f"robot silhouette is split into pieces ({area} px and {second} px); "
+                    + (
+                        "the obstacle occludes it, but the gap is not bridged (module docstring)"
+                        if obstacle is not None
+                        else "occlusion or a foreign dark object"
+                    ),
+                    area,
+                    occluded,
+                )
+            bridged, area = True, area + second
+        else:
+            path = self._piece_path(labels, best, base, cap=True)
+            if path is None:
+                return fail("skeleton has fewer than two pixels", area, occluded)
         if np.linalg.norm(path[0] - base) > 0.5:
             path = np.concatenate([base[None], path], axis=0)
         else:
@@ -315,7 +325,73 @@ class ShapeEncoder:
             obstacle=obstacle,
             occluded=occluded,
             n_robot_pixels=area,
+            bridged=bridged,
         )
+
+    def _piece_path(self, labels: np.ndarray, label: int, start_px: np.ndarray, cap: bool) -> np.ndarray | None:
+        """Centre line (N, 2) px (u, v) of one robot blob, ordered from its skeleton pixel nearest
+        `start_px` (2,) px; `cap`: reconstruct the rounded end (a tip) at the far end. None when the
+        skeleton has fewer than two pixels."""
+        ys, xs = np.nonzero(labels == label)
+        m = 2  # margin so closing and thinning see a border
+        y0, x0 = max(int(ys.min()) - m, 0), max(int(xs.min()) - m, 0)
+        y1, x1 = min(int(ys.max()) + 1 + m, labels.shape[0]), min(int(xs.max()) + 1 + m, labels.shape[1])
+        comp = (labels[y0:y1, x0:x1] == label).astype(np.uint8)
+        comp = cv2.morphologyEx(comp, cv2.MORPH_CLOSE, self._kernel)
+        skel = skeletonize(comp.astype(bool))
+        rows, cols = np.nonzero(skel)
+        if len(rows) < 2:
+            return None
+        start = int(np.argmin((cols + x0 - start_px[0]) ** 2 + (rows + y0 - start_px[1]) ** 2))
+        path_rc = _ordered_path(skel, (int(rows[start]), int(cols[start])))
+        path = self._centre_line(comp, path_rc, cap=cap)
+        path[:, 0] += x0
+        path[:, 1] += y0
+        return path
+
+    def _bridge(
+        self,
+        labels: np.ndarray,
+        order: np.ndarray,
+        areas: np.ndarray,
+        red: np.ndarray,
+        obstacle: ObstacleDetection | None,
+        base: np.ndarray,
+    ) -> np.ndarray | None:
+        """The centre line of a robot that the obstacle hides in one place: the two largest blobs
+        joined across the gap, base piece first (module docstring); None where that is not what the
+        image shows (no obstacle, a third large blob, a gap the obstacle does not cover)."""
+        cfg = self.config
+        if obstacle is None or (len(order) > 2 and areas[order[2]] > cfg.split_fraction * areas[order[0]]):
+            return None
+        pieces = [1 + int(order[0]), 1 + int(order[1])]
+        near_red = cv2.dilate(red, np.ones((2 * cfg.bridge_contact_px + 1,) * 2, np.uint8)).astype(bool)
+        if not all((near_red & (labels == p)).any() for p in pieces):
+            return None  # a piece that does not touch the obstacle: not an occlusion
+        dist = []
+        for p in pieces:
+            ys, xs = np.nonzero(labels == p)
+            dist.append(float(((xs - base[0]) ** 2 + (ys - base[1]) ** 2).min()))
+        first, second = (pieces[0], pieces[1]) if dist[0] <= dist[1] else (pieces[1], pieces[0])
+        proximal = self._piece_path(labels, first, base, cap=False)
+        if proximal is None:
+            return None
+        distal = self._piece_path(labels, second, proximal[-1], cap=True)
+        if distal is None:
+            return None
+        a, b = proximal[-1], distal[0]
+        gap = float(np.linalg.norm(b - a))
+        if gap > 2.0 * obstacle.radius_px + cfg.bridge_slack_px:
+            return None  # the pieces are farther apart than the obstacle is wide
+        t = np.linspace(0.0, 1.0, max(2, int(np.ceil(gap)) + 1))[1:-1, None]
+        q = np.rint(a + t * (b - a)).astype(int)
+        if len(q):
+            inside = (q[:, 0] >= 0) & (q[:, 0] < red.shape[1]) & (q[:, 1] >= 0) & (q[:, 1] < red.shape[0])
+            covered = np.zeros(len(q), dtype=bool)
+            covered[inside] = near_red[q[inside, 1], q[inside, 0]]
+            if covered.mean() < cfg.bridge_cover_fraction:
+                return None  # the gap is not behind the obstacle
+        return np.concatenate([proximal, distal], axis=0)
 
     def encode_views(self, images: dict[str, np.ndarray]) -> dict[str, Encoding]:
         return {view: self.encode(view, img) for view, img in images.items()}

@@ -107,8 +107,15 @@ def bench_control(
     # node_mpc with the obstacle on the body in both views, so that every step plans (its slow path)
     from continuum_bench.control.mpc import PredictiveController
 
-    # and with calibrated cameras: the obstacle moves from state to state, so the 3D clearance is used
-    for label, cameras in (("node_mpc", None), ("node_mpc_3d", cameras_3x4)):
+    # node_mpc: no cameras (image clearance); node_mpc_epipolar: calibrated cameras and the obstacle
+    # fixed where the first state's body is (the static obstacle's epipolar clearance);
+    # node_mpc_3d: calibrated cameras, the obstacle moves from state to state (3D clearance)
+    first_p2 = bezier.split_shape_vector(np.asarray(states[0]["shape"], np.float64))[:, 1]
+    for label, cameras, moving in (
+        ("node_mpc", None, True),
+        ("node_mpc_epipolar", cameras_3x4, False),
+        ("node_mpc_3d", cameras_3x4, True),
+    ):
         ctl = PredictiveController(models, base_px, HybridConfig(jacobian="fd"))
         times, planned = [], 0
         for k in range(warmup_steps + steps):
@@ -118,7 +125,7 @@ def bench_control(
                 st,
                 shape_ref=ref["shape"],
                 tip_ref=ref["tip"],
-                obstacle_px=cps[:, 1],
+                obstacle_px=cps[:, 1] if moving else first_p2,
                 obstacle_radius_px=np.full(2, 5.0),
             )
             if cameras is not None:

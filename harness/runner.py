@@ -47,6 +47,10 @@ def _obstacle_radius_px(info: dict, views) -> np.ndarray:
     return out
 
 
+def _shape_held(info: dict, views) -> np.ndarray:
+    return np.array([bool(info.get("encoder", {}).get(v, {}).get("held", False)) for v in views])
+
+
 def _planned_cps(plan_shape_px: np.ndarray, base_px: dict, views) -> np.ndarray:
     """(H, 24) predicted shapes -> (H, 2, 7, 2) control points with the base."""
     pts = bezier.split_shape_vector(plan_shape_px)  # (H, 2, 6, 2)
@@ -72,6 +76,7 @@ def controller_observation(
     out.update(inst.observation_at(k))
     out["obstacle_px"] = _obstacle_px(info, env.views)
     out["obstacle_radius_px"] = _obstacle_radius_px(info, env.views)
+    out["shape_held"] = _shape_held(info, env.views)
     backend = getattr(env, "backend", None)  # a stand-in env may have none
     if isinstance(backend, SimBackend):  # calibrated cameras: the simulator's
         cameras = backend.camera_matrices()

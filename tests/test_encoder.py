@@ -40,6 +40,25 @@ def test_two_blobs_are_reported_as_split(encoder):
     assert not e.ok and "split" in e.reason
 
 
+def test_robot_split_by_an_obstacle_in_front_is_bridged(encoder):
+    img = white()
+    cv2.line(img, (127, 68), (127, 170), (20, 20, 20), 4)
+    cv2.circle(img, (127, 120), 7, (215, 20, 20), -1)  # hides the robot from v = 113 to 127
+    e = encoder.encode("view1", img)
+    assert e.ok and e.bridged and e.occluded
+    assert abs(e.control_points[-1, 1] - 170) < 2.0  # the tip is the far piece's end
+    assert np.abs(e.control_points[:, 0] - 127.5).max() < 1.0
+
+
+def test_a_gap_the_obstacle_does_not_cover_is_not_bridged(encoder):
+    img = white()
+    cv2.line(img, (127, 68), (127, 120), (20, 20, 20), 4)
+    cv2.line(img, (127, 135), (127, 170), (20, 20, 20), 4)
+    cv2.circle(img, (180, 128), 7, (215, 20, 20), -1)  # an obstacle, but away from the gap
+    e = encoder.encode("view1", img)
+    assert not e.ok and not e.bridged and "split" in e.reason
+
+
 def test_clean_synthetic_robot_is_encoded(encoder):
     img = white()
     cv2.line(img, (127, 68), (127, 170), (20, 20, 20), 4)

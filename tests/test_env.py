@@ -158,18 +158,43 @@ def test_goal_env_goal_is_reachable_by_its_recorded_command():
     env.close()
 
 
-def test_view_occluded_by_obstacle_holds_last_good_encoding_and_says_so(image_env):
+def test_robot_split_by_the_obstacle_in_front_is_bridged_not_held(image_env):
     # in front of the straight robot as view1 sees it (between camera and backbone), clear of it
-    # in 3D and off to the side in view2
-    obs0, info0 = image_env.reset(seed=8)
+    # in 3D and off to the side in view2: view 1 sees the robot in two pieces
+    obs0, _ = image_env.reset(seed=8)
     obs, info = image_env.reset(seed=8, options={"obstacle_m": [0.0, -0.08, 0.3]})
-    assert info["encoder"]["view1"]["ok"] is False and info["encoder"]["view1"]["held"] is True
-    assert "split" in info["encoder"]["view1"]["reason"]
-    assert info["encoder"]["view2"]["ok"] is True
+    enc = info["encoder"]["view1"]
+    assert enc["ok"] is True and enc["bridged"] is True and enc["held"] is False and enc["occluded"] is True
+    assert info["encoder"]["view2"]["ok"] is True and info["encoder"]["view2"]["bridged"] is False
     assert info["ground_truth"]["contact"] is False
-    # the held view-1 values are the last trustworthy ones (the unobstructed start pose)
+    # the same pose as without the obstacle, to within the encoder's accuracy
     view1_u = slice(0, 6)
     assert np.abs(obs["shape"][view1_u] - obs0["shape"][view1_u]).max() < 1.0
+
+
+def test_failed_view_holds_last_good_encoding_and_says_so(image_env, monkeypatch):
+    from continuum_bench.envs.encoder import Encoding
+
+    obs0, _ = image_env.reset(seed=8)
+    encode = image_env.encoder.encode
+
+    def fail_view1(view, image):
+        if view != "view1":
+            return encode(view, image)
+        return Encoding(ok=False, reason="robot silhouette is split into pieces", control_points=None,
+                        curve=None, skeleton=None, obstacle=None)  # fmt: skip
+
+    monkeypatch.setattr(image_env.encoder, "encode", fail_view1)
+    obs, _, _, _, info = image_env.step(np.full(6, 0.3))
+    assert info["encoder"]["view1"]["ok"] is False and info["encoder"]["view1"]["held"] is True
+    assert "split" in info["encoder"]["view1"]["reason"]
+    assert info["encoder"]["view2"]["held"] is False
+    # the held view-1 values are the last trustworthy ones (the start pose); view 2 has moved
+    view1_u, view2_u = slice(0, 6), slice(6, 12)
+    assert np.array_equal(obs["shape"][view1_u], obs0["shape"][view1_u])
+    assert np.abs(obs["shape"][view2_u] - obs0["shape"][view2_u]).max() > 1.0
+    monkeypatch.undo()
+    image_env.reset(seed=8)
 
 
 def test_no_gl_backend_gives_an_error_that_names_the_fix(monkeypatch):

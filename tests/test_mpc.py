@@ -183,7 +183,7 @@ def test_oracle_mpc_is_a_controller_with_its_own_name():
         env.close()
 
 
-def test_three_d_clearance_matches_the_simulators_and_only_a_moving_obstacle_uses_it():
+def test_three_d_clearances_match_the_simulators_static_epipolar_then_moving_3d():
     from continuum_bench.envs.env import TendonRobotEnv
     from continuum_bench.envs.tasks import TaskInstance
     from continuum_bench.harness.runner import controller_observation
@@ -200,17 +200,17 @@ def test_three_d_clearance_matches_the_simulators_and_only_a_moving_obstacle_use
         point = info["ground_truth"]["backbone_m"][14]
         base = env.backend.base_pixels()
         ctl = PredictiveController(None, np.stack([base[v] for v in env.views]), control_dt_s=DT_S)
-        scenes = []
+        kinds = []
         for offset_m in (0.045, 0.040, 0.032):  # the obstacle approaches the body from the side
             env.set_obstacle(point + np.array([offset_m, 0.0, 0.0]))
             obs, _, _, _, info = env.step(u)
             cobs = controller_observation(obs, info, inst, 0, env, needs_images=False)
-            scene = ctl._scene_3d(cobs, ctl._obstacle(cobs))
-            scenes.append(scene)
-            if scene is not None:
-                s_mm = float(ctl._clearance_3d(np.asarray(obs["shape"], float)[None, None, None], scene)[0, 0])
-                assert s_mm == pytest.approx(info["ground_truth"]["min_clearance_m"] * 1e3, abs=3.0)
-        assert scenes[0] is None and scenes[-1] is not None  # static at first: image clearance; then it moved
+            obstacle = ctl._obstacle(cobs)
+            scene = ctl._scene_3d(cobs, obstacle)
+            kinds.append(ctl._space(scene))
+            s_mm = float(ctl._safety(np.asarray(obs["shape"], float)[None, None, None], obstacle, scene)[0, 0])
+            assert s_mm == pytest.approx(info["ground_truth"]["min_clearance_m"] * 1e3, abs=3.0)
+        assert kinds[0] == "epipolar" and kinds[-1] == "3d"  # static at first; then it moved (latched)
     finally:
         env.close()
 
@@ -226,3 +226,82 @@ def test_a_partly_hidden_static_obstacle_does_not_count_as_moving():
     assert track.moved
     ctl.reset()
     assert not track.moved
+
+
+def test_overlap_in_both_views_is_not_contact_for_the_epipolar_clearance():
+    """An obstacle off the body diagonally to both cameras overlaps it in both images while the
+    3D gap is 4 mm: the image measure says contact, the epipolar one measures the gap."""
+    from continuum_bench.envs.env import TendonRobotEnv
+    from continuum_bench.envs.tasks import TaskInstance
+    from continuum_bench.harness.runner import controller_observation
+
+    z = np.zeros
+    inst = TaskInstance(
+        task="obstacle", name="t", n_steps=1, shape_ref=z((1, 24)), shape_ref_rate=z((1, 24)),
+        tip_ref=z((1, 3)), tip_ref_rate=z((1, 3)), backbone_ref=z((1, 3)), initial_u=None,
+    )  # fmt: skip
+    u = np.array([0.3, -0.2, 0.2, 0.1, -0.2, 0.1])
+    env = TendonRobotEnv(obs_mode="image")
+    try:
+        _, info = env.reset(seed=0, options={"initial_u": u, "settle_steps": 30})
+        body = info["ground_truth"]["backbone_m"]
+        cams = env.backend.camera_matrices()
+        axes = [cams[v][2, :3] / np.linalg.norm(cams[v][2, :3]) for v in env.views]
+        tangent = body[15] - body[13]
+        away = axes[0] + axes[1]  # diagonal to both viewing directions, across the body
+        away -= (away @ tangent) / (tangent @ tangent) * tangent
+        centre = body[14] + 0.028 * away / np.linalg.norm(away)
+        env.reset(seed=0, options={"initial_u": u, "settle_steps": 30, "obstacle_m": centre})
+        obs, _, _, _, info = env.step(u)
+        base = env.backend.base_pixels()
+        ctl = PredictiveController(None, np.stack([base[v] for v in env.views]), control_dt_s=DT_S)
+        cobs = controller_observation(obs, info, inst, 0, env, needs_images=False)
+        obstacle = ctl._obstacle(cobs)
+        scene = ctl._scene_3d(cobs, obstacle)
+        shape = np.asarray(obs["shape"], float)[None, None, None]
+        truth_mm = info["ground_truth"]["min_clearance_m"] * 1e3
+        assert 2.0 < truth_mm < 6.0 and not info["ground_truth"]["contact"]
+        assert ctl._clearance(shape, *obstacle)[0, 0] < 0.0  # both views overlap
+        assert ctl._space(scene) == "epipolar"
+        assert float(ctl._safety(shape, obstacle, scene)[0, 0]) == pytest.approx(truth_mm, abs=1.5)
+    finally:
+        env.close()
+
+
+def test_detour_candidates_are_feasible_and_end_held_at_the_goal():
+    from continuum_bench.control import detour
+
+    cfg = detour.DetourConfig()
+    u = np.array([0.0, 0.0, 0.1, -0.1, 0.9, -0.9])
+    goal = np.array([0.8, -0.6, 0.5, -0.7, -0.3, 0.2])
+    ways = detour.waypoints(u, goal, cfg, np.random.default_rng(0))
+    assert ways.shape == (6 + 6 + cfg.n_random, N_INPUTS) and np.abs(ways).max() <= 1.0
+    # the segment-staged waypoints: the goal's commands on their segments, the start's elsewhere
+    np.testing.assert_allclose(ways[0], np.concatenate([goal[:2], u[2:]]))
+    paths = detour.candidate_paths(u, goal, ways, cfg, max_du=0.15)
+    assert paths.shape == (len(ways), 2 * cfg.leg_periods + cfg.hold_periods, N_INPUTS)
+    steps = np.diff(np.concatenate([np.broadcast_to(u, (len(ways), 1, N_INPUTS)), paths], axis=1), axis=1)
+    assert np.abs(steps).max() <= 0.15 + 1e-12 and np.abs(paths).max() <= 1.0
+    np.testing.assert_allclose(paths[:, -cfg.hold_periods :], np.broadcast_to(goal, (len(ways), cfg.hold_periods, 6)))
+    with pytest.raises(ValueError, match="leg_periods"):
+        detour.DetourConfig(leg_periods=0)
+
+
+class _LinearPredict(_LinearMixin):
+    def _predict_plans(self, obs, plans):
+        return self._rollout(obs, plans)
+
+
+class LinearMpcPredict(_LinearPredict, PredictiveController):
+    pass
+
+
+def test_goal_command_finds_the_reference_command_of_a_linear_robot():
+    from continuum_bench.control import detour
+
+    s0, a, t0, c = _shape_map()
+    u_ref = np.array([0.7, -0.4, 0.0, 0.0, 0.0, 0.0])
+    ctl = LinearMpcPredict(_LinearModels(), BASE_PX, HybridConfig(), control_dt_s=DT_S)
+    obs = {"shape": s0, "tip": t0, "u": np.zeros(N_INPUTS), "shape_ref": s0 + a @ u_ref, "tip_ref": t0 + c @ u_ref}
+    goal = detour.goal_command(ctl, obs, iterations=40)
+    np.testing.assert_allclose(goal[:2], u_ref[:2], atol=0.02)

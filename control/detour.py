@@ -1,0 +1,105 @@
+"""node_mpc's way out of a dead end: a command-space detour around a static obstacle, planned on the learned models.
+
+A receding-horizon planner with a short horizon stops in front of an obstacle that lies on the
+straight path to its goal: every plan that makes progress within the horizon comes too close, and
+holding is cheapest. The obstacle witnesses (envs/witness.py) show what solves these instances on
+the simulator: a piecewise-linear command path through one waypoint, often moving one segment at a
+time. `DetourPlanner` searches such paths on the learned self-models once the planner is stuck:
+
+1. Goal command: the hybrid law (control/hybrid.py) run in closed loop on the models' own
+   predictions, without the obstacle, for `goal_iterations` periods from the current state; its
+   last command is where the models expect the reference pose (`goal_command`).
+2. Candidates (`candidate_paths`): from the current command u through a waypoint w to the goal g,
+   each leg `leg_periods` long, then g held for `hold_periods`. Waypoints: the segment-staged ones
+   (u with the goal's commands on one or two segments, `SEGMENT_SUBSETS`), the half-way command
+   with one segment bent by ±`offset_u` across its own path, and `n_random` random ones around the
+   half-way command (the controller's generator).
+3. Every candidate is rolled out on the models in one batch; one whose pessimistic clearance stays
+   above the hard margin over the whole path and whose predicted final shape error is the smallest
+   (and below the current one) is followed.
+4. Following: every period the rest of the path is checked again from the measured state over the
+   controller's horizon; the path is dropped when that check fails or when it ends, and the
+   planner takes over again.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from continuum_bench.contracts import N_INPUTS, N_SEGMENTS
+from continuum_bench.control import mpc_candidates
+from continuum_bench.control.mpc_candidates import SEGMENT_SUBSETS
+
+
+@dataclass(frozen=True, kw_only=True)
+class DetourConfig:
+    """When and how node_mpc searches a detour (module docstring)."""
+
+    enabled: bool = True
+    stuck_periods: int = 10  # the planner has held this many periods with the shape off: search
+    retry_periods: int = 20  # after a search without a feasible path, wait this long for the next
+    goal_iterations: int = 40  # closed-loop periods of the hybrid law on the models (goal command)
+    leg_periods: int = 12  # periods per leg (u -> waypoint, waypoint -> goal)
+    hold_periods: int = 6  # the goal held at the end of a candidate
+    offset_u: float = 0.6  # size of the bent and random waypoint offsets, command units
+    n_random: int = 12
+
+    def __post_init__(self):
+        for name in ("stuck_periods", "retry_periods", "goal_iterations", "leg_periods", "hold_periods"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if not self.offset_u > 0 or self.n_random < 0:
+            raise ValueError(f"offset_u must be > 0 and n_random >= 0, got {self.offset_u}, {self.n_random}")
+
+
+def waypoints(u: np.ndarray, goal: np.ndarray, cfg: DetourConfig, rng: np.random.Generator) -> np.ndarray:
+    """(W, 6) waypoint commands between u and goal (module docstring, step 2), within [-1, 1]."""
+    out = []
+    for segments in SEGMENT_SUBSETS:
+        w = u.copy()
+        for seg in segments:
+            w[2 * seg : 2 * seg + 2] = goal[2 * seg : 2 * seg + 2]
+        out.append(w)
+    mid = 0.5 * (u + goal)
+    for seg in range(N_SEGMENTS):
+        d = goal[2 * seg : 2 * seg + 2] - u[2 * seg : 2 * seg + 2]
+        n = float(np.linalg.norm(d))
+        across = np.array([-d[1], d[0]]) / n if n > 1e-6 else np.array([1.0, 0.0])
+        for sign in (1.0, -1.0):
+            w = mid.copy()
+            w[2 * seg : 2 * seg + 2] += sign * cfg.offset_u * across
+            out.append(w)
+    if cfg.n_random:
+        out.extend(mid + rng.normal(0.0, 0.5 * cfg.offset_u, (cfg.n_random, N_INPUTS)))
+    return np.clip(np.asarray(out), -1.0, 1.0)
+
+
+def candidate_paths(u: np.ndarray, goal: np.ndarray, ways: np.ndarray, cfg: DetourConfig, max_du: float) -> np.ndarray:
+    """(W, 2 leg + hold, 6) command paths u -> waypoint -> goal, then the goal held; rate-limited."""
+    leg = np.arange(1, cfg.leg_periods + 1)[:, None] / cfg.leg_periods  # (L, 1) in (0, 1]
+    paths = []
+    for w in ways:
+        first = u + leg * (w - u)
+        second = w + leg * (goal - w)
+        paths.append(np.concatenate([first, second, np.repeat(goal[None], cfg.hold_periods, axis=0)]))
+    return mpc_candidates.feasible(u, np.asarray(paths), max_du)
+
+
+def goal_command(ctrl, obs: dict, iterations: int) -> np.ndarray:
+    """(6,) the command at which the models expect the reference pose: `ctrl`'s hybrid law
+    (`jacobians`, `hybrid_rate`, `integrate`) run `iterations` periods in closed loop on its own
+    one-period predictions (`_predict_plans`, ensemble mean), without the obstacle."""
+    shape, tip, u = ctrl._state(obs)
+    x_s = np.asarray(shape, dtype=np.float64)
+    x_p = np.zeros(3) if tip is None else np.asarray(tip, dtype=np.float64)
+    for _ in range(iterations):
+        o = {**obs, "shape": x_s, "tip": None if tip is None else x_p, "u": u}
+        js, jp = ctrl.jacobians(o)
+        du, _ = ctrl.hybrid_rate(o, js, jp)
+        nxt = ctrl.integrate(u, du)
+        ys, yp = ctrl._predict_plans(o, nxt[None, None])
+        x_s, x_p, u = ys.mean(0)[0, 0], yp.mean(0)[0, 0], nxt
+    return u
