@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from continuum_bench.harness.cli_types import COUNT, NON_NEGATIVE, positive
 
@@ -188,15 +189,23 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             print(f"{c.cell_id:60s} {state}")
         print(f"{len(cells)} cells, settings key {spec.settings_key}")
         return 0
-    res = run_sweep(
-        spec,
-        Execution(
-            workers=args.workers,
-            address=args.address,
-            retry_failed=not args.no_retry_failed,
-            progress_interval_s=args.progress_interval_s,
-        ),
-    )
+    try:
+        res = run_sweep(
+            spec,
+            Execution(
+                workers=args.workers,
+                address=args.address,
+                retry_failed=not args.no_retry_failed,
+                progress_interval_s=args.progress_interval_s,
+            ),
+        )
+    except KeyboardInterrupt:
+        print(
+            f"sweep interrupted: the finished cells are kept in {spec.out_dir}/cells; rerun the same command to run "
+            "the missing ones (results.csv and report.md are written when the grid is complete or a run ends)",
+            file=sys.stderr,
+        )
+        return 130
     print(
         f"sweep: {res['ok']}/{res['cells']} cells ok, {res['failed']} failed or missing ({res['ran']} run now) in "
         f"{res['wall_s']:.0f} s; wrote {res['results']}, {res['cells_table']} and {res['report']}"

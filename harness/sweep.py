@@ -236,9 +236,11 @@ def _schedule(spec: SweepSpec, todo: list[Cell], execution: Execution, out: Path
         in_flight: dict = {}
         t_start = time.perf_counter()
         changed = True  # print a progress line once the free slots are filled again
+        code_versions = versions()  # recorded with every cell: a resumed sweep may run on newer code
 
         def record(cell: Cell, result: dict) -> None:
             result = {"cell": cell.keys(), "cell_id": cell.cell_id, "settings_key": spec.settings_key, **result}
+            result["versions"] = code_versions
             result["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
             _write_atomic(out / "cells" / f"{cell.cell_id}.json", result)
             if result["status"] == "ok":

@@ -78,10 +78,13 @@ def plot_robustness(family: str, by_task: dict, fig_dir: Path) -> Path:
             hi = np.array([p[1]["ci95_high"] for p in pts])
             err = np.array([np.nan if p[2] is None else p[2] for p in pts])
             c = COLOURS[i % len(COLOURS)]
+            x = x + 0.01 * (i - 0.5 * (len(by_task[task]) - 1)) * (np.ptp(x) or 1.0)  # keep the bars apart
             axes[0, k].errorbar(
                 x, 100 * rate, yerr=[100 * (rate - lo), 100 * (hi - rate)], marker="o", capsize=3, color=c, label=ctl
             )
             axes[1, k].plot(x, err, marker="o", color=c, label=ctl)
+        if all(ln.get_ydata().size and np.nanmin(ln.get_ydata()) > 0 for ln in axes[1, k].get_lines()):
+            axes[1, k].set_yscale("log")  # errors span decades when a controller breaks
         axes[0, k].axvline(f.nominal, color="0.6", ls=":", lw=1)
         axes[1, k].axvline(f.nominal, color="0.6", ls=":", lw=1)
         axes[0, k].set_ylim(-5, 105)

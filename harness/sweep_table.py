@@ -4,11 +4,11 @@ results.csv columns (`RESULT_COLUMNS`): the cell keys (seed, condition with its 
 unit, task, controller), the episode (name, index, seed, and `instance`, the id shared by every
 controller that ran the same instance: seed/condition/task/name), whether it met the task's bars
 (`success`, harness/metrics.py BARS), the metrics in px and mm, the task's primary error
-(`error`, see `PRIMARY_ERROR`), and the versions (settings key, package, git commit, numpy,
-torch, mujoco, ray; the self-model checkpoint's SHA-256). Rows follow the grid's order, episodes
-in instance order; floats are written with `repr` (exact round trip). Wall times are left out,
-so the table of a run equals that of the same sweep interrupted and resumed; they are in
-cells.csv with each cell's status, host and error.
+(`error`, see `PRIMARY_ERROR`), and the versions of the code the cell ran on (settings key,
+package, git commit, numpy, torch, mujoco, ray; the self-model checkpoint's SHA-256). Rows follow
+the grid's order, episodes in instance order; floats are written with `repr` (exact round trip).
+Wall times are left out, so the table of a run equals that of the same sweep interrupted and
+resumed; they are in cells.csv with each cell's status, host and error.
 """
 
 from __future__ import annotations
@@ -122,12 +122,13 @@ def result_rows(spec: SweepSpec, cells: list[Cell], records: dict, versions: dic
         r = records.get(cell.cell_id)
         if not r or r.get("status") != "ok" or r.get("settings_key") != spec.settings_key:
             continue
+        v = r.get("versions") or versions  # the code the cell ran on (older records: the table's)
         for ep in r["episodes"]:
             row = episode_row(cell, ep)
             row.update(
                 settings_key=spec.settings_key,
-                continuum_bench=versions.get("continuum-bench"),
-                **{k: versions.get(k) for k in ("git_commit", "numpy", "torch", "mujoco", "ray")},
+                continuum_bench=v.get("continuum-bench"),
+                **{k: v.get(k) for k in ("git_commit", "numpy", "torch", "mujoco", "ray")},
                 selfmodel_sha256=r.get("selfmodel_sha256"),
             )
             rows.append(row)
