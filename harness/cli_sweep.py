@@ -262,5 +262,8 @@ def cmd_bench_sweep(args: argparse.Namespace) -> int:
             f"{r['cells_per_hour']:.0f} cells/hour "
             f"(speed-up {r['speedup']:.2f}x over {res['runs'][0]['workers']}; mean cell {r['mean_cell_s']:.1f} s)"
         )
-    print(f"machine: {res['cpus']} CPUs; load average before: {res['load_before']}")
+    print(
+        f"machine: {res['cpus']} CPUs; load average (1, 5, 15 min) before {res['load_before']}, after "
+        f"{res['load_after']} (more than the workers' own: other jobs shared the cores)"
+    )
     return 0

@@ -27,7 +27,8 @@ def bench_sweep(
 
     Returns:
         {"runs": [{"workers", "cells", "wall_s", "cells_per_hour", "speedup", "mean_cell_s", "ok"}],
-         "cpus": os.cpu_count(), "load_before": os.getloadavg()}.
+         "cpus": os.cpu_count(), "load_before" and "load_after": os.getloadavg() (1, 5, 15 min)}: a
+        load above the workers' own says other jobs shared the cores and the speed-up is not the machine's.
     Raises:
         ValueError: no worker counts, or a count < 1; `out_dir/wN` holds something not from this benchmark.
     """
@@ -69,4 +70,5 @@ def bench_sweep(
         )
     for r in runs:
         r["speedup"] = r["cells_per_hour"] / runs[0]["cells_per_hour"]
-    return {"runs": runs, "cpus": os.cpu_count(), "load_before": load}
+    after = [round(x, 2) for x in os.getloadavg()]
+    return {"runs": runs, "cpus": os.cpu_count(), "load_before": load, "load_after": after}

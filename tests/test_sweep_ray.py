@@ -157,3 +157,14 @@ def test_interrupted_sweep_resumed_equals_an_uninterrupted_one(tmp_path):
     res = subprocess.run(_sweep_cmd(part, tmp_path), check=True, env=env, capture_output=True, text=True, timeout=900)
     assert f"{done} finished earlier" in res.stdout and f"{8 - done} to run" in res.stdout
     assert (part / "results.csv").read_text() == (whole / "results.csv").read_text()
+
+
+def test_bench_sweep_reports_cells_per_hour(tmp_path, capsys):
+    args = ["bench", "sweep", "--cells", "2", "--workers", "1", "--duration-s", "0.5", "--json"]
+    assert main([*args, "--out", str(tmp_path / "bench"), "--cache", str(tmp_path)]) == 0
+    printed = capsys.readouterr().out
+    res = json.loads(printed[printed.index("\n{\n") :])  # the log lines, then the JSON
+    (run,) = res["runs"]
+    assert run["workers"] == 1 and run["cells"] == run["ok"] == 2 and run["speedup"] == 1.0
+    assert run["cells_per_hour"] == pytest.approx(3600 * 2 / run["wall_s"])
+    assert len(res["load_before"]) == len(res["load_after"]) == 3
