@@ -42,6 +42,7 @@ from continuum_bench.envs.reconstruction import (
     triangulate_batch,
 )
 
+SEGMENT_SLACK_MM = 5.0  # epipolar_clearance: how much closer than its ends a view-2 segment can pass
 CONTACT_COST = 1e6  # per period of predicted contact (plus 1e6 per unit of overlap): a constraint, not a trade
 
 
@@ -185,33 +186,49 @@ def epipolar_clearance(
     radius_px = scene["radius_m"] * 1e3 * scale
     cps = bezier.split_shape_vector(shapes)  # (E, K, H, 2, 6, 2)
     x = [np.matmul(weights, _curve(cps, base_px, v)) for v in range(N_VIEWS)]  # (E, K, H, P, 2) per view
-    img = [np.linalg.norm(x[v] - centre_px[v], axis=-1) - radius_px[v] - half_width_px for v in range(N_VIEWS)]
+    img = [
+        np.hypot(x[v][..., 0] - centre_px[v, 0], x[v][..., 1] - centre_px[v, 1]) - radius_px[v] - half_width_px
+        for v in range(N_VIEWS)
+    ]
     image_mm = np.max([img[v].min(-1) / scale[v] for v in range(N_VIEWS)], axis=0)  # (E, K, H)
     view1_mm = img[0] / scale[0]  # (E, K, H, P)
-    near = view1_mm < near_mm  # view-1 points that may be near the obstacle
+    # view-1 points that may be near the obstacle, on curves that no view's image bound clears
+    near = (view1_mm < near_mm) & (image_mm < near_mm)[..., None]
     epi = np.where(near, np.inf, view1_mm).min(-1)  # the far points: their view-1 image bound
     p1, p2 = cams
     m1_inv = np.linalg.inv(p1[:, :3])
     c1 = -m1_inv @ p1[:, 3]  # camera-1 centre (3,)
     e2 = p2 @ np.append(c1, 1.0)  # its image in view 2 (homogeneous)
-    ie, ik, ih, ip = np.nonzero(near)
-    if len(ie):
-        rays = x[0][ie, ik, ih, ip] @ m1_inv[:, :2].T + m1_inv[:, 2]  # (N, 3) view-1 viewing rays
-        b = rays @ p2[:, :3].T  # (N, 3) each ray's direction imaged in view 2 (homogeneous)
-        lines = np.cross(e2, b)  # the epipolar lines
+    # only pairs (view-1 point, view-2 segment) that can both be near count: a crossing on a far
+    # view-2 segment is a 3D point at least that far (the slack covers a segment's bulge)
+    seg_near = np.minimum(img[1][..., :-1], img[1][..., 1:]) / scale[1] < near_mm + SEGMENT_SLACK_MM
+    n_curves, n_pts = int(np.prod(near.shape[:3])), near.shape[-1]
+    points = np.flatnonzero(near)  # the near view-1 points, flat over (E, K, H, P)
+    if len(points):
+        x1 = x[0].reshape(-1, 2)[points]
+        rays = x1 @ m1_inv[:, :2].T + m1_inv[:, 2]  # (M, 3) their viewing rays
+        b = rays @ p2[:, :3].T  # (M, 3) each ray's direction imaged in view 2 (homogeneous)
+        lines = np.cross(e2, b)  # their epipolar lines in view 2
         lines /= np.maximum(np.linalg.norm(lines[:, :2], axis=-1, keepdims=True), 1e-12)
-        poly = x[1][ie, ik, ih]  # (N, P, 2) the same curve's view-2 polyline
-        signed = np.einsum("nc,nqc->nq", lines[:, :2], poly) + lines[:, 2:]  # px from the line
-        s0, s1 = signed[:, :-1], signed[:, 1:]
-        cross = (s0 * s1) <= 0.0
-        frac = np.where(cross, s0 / np.where(s0 != s1, s0 - s1, 1.0), 0.0)[..., None]
-        x2 = poly[:, :-1] + frac * (poly[:, 1:] - poly[:, :-1])  # (N, P-1, 2) the crossings
-        a = b[:, None, :2] - x2 * b[:, None, 2:3]  # depth λ on ray 1: x₂ ≃ e₂ + λ b (least squares)
-        lam = (a * (x2 * e2[2] - e2[:2])).sum(-1) / np.maximum((a * a).sum(-1), 1e-18)
-        pts = c1 + lam[..., None] * rays[:, None, :]  # (N, P-1, 3)
-        dist = np.where(cross & (lam > 0), np.linalg.norm(pts - centre_m, axis=-1), np.inf).min(-1)
-        d_mm = (dist - scene["radius_m"] - robot_radius_m) * 1e3  # inf where the line misses the curve
-        np.minimum.at(epi, (ie, ik, ih), d_mm)
+        curve = points // n_pts  # (M,) flat (E, K, H) index of each point's curve
+        cand = seg_near.reshape(n_curves, -1)[curve]  # (M, P-1) the near segments of the same curve
+        m, q = np.nonzero(cand)
+        poly = x[1].reshape(n_curves, n_pts, 2)
+        q0, q1 = poly[curve[m], q], poly[curve[m], q + 1]  # the view-2 segments
+        s0 = (lines[m, :2] * q0).sum(-1) + lines[m, 2]  # px from the line at both ends
+        s1 = (lines[m, :2] * q1).sum(-1) + lines[m, 2]
+        hit = np.flatnonzero((s0 * s1) <= 0.0)  # the line crosses the segment
+        if len(hit):
+            m, s0, s1, q0, q1 = m[hit], s0[hit], s1[hit], q0[hit], q1[hit]
+            frac = (s0 / np.where(s0 != s1, s0 - s1, 1.0))[:, None]
+            x2 = q0 + frac * (q1 - q0)  # the crossings
+            a = b[m, :2] - x2 * b[m, 2:3]  # depth λ on ray 1: x₂ ≃ e₂ + λ b (least squares)
+            lam = (a * (x2 * e2[2] - e2[:2])).sum(-1) / np.maximum((a * a).sum(-1), 1e-18)
+            dist = np.linalg.norm(c1 + lam[:, None] * rays[m] - centre_m, axis=-1)
+            d_mm = np.where(lam > 0, (dist - scene["radius_m"] - robot_radius_m) * 1e3, np.inf)
+            flat = epi.reshape(-1)
+            np.minimum.at(flat, curve[m], d_mm)
+            epi = flat.reshape(epi.shape)
     tips = triangulate_batch(x[0][..., -1, :], x[1][..., -1, :], cams)  # (E, K, H, 3)
     tip_mm = (np.linalg.norm(tips - centre_m, axis=-1) - scene["radius_m"] - robot_radius_m) * 1e3
     epi = np.minimum(epi, tip_mm)
