@@ -162,7 +162,8 @@ class _Progress:
         self.t0 = time.perf_counter()
         self.last = 0.0
 
-    def line(self, preparing: int = 0) -> str:
+    def line(self, preparing: int = 0, queued_preps: int = 0) -> str:
+        """The progress line; the ETA is from the mean cell time and leaves out preparations to come."""
         elapsed = time.perf_counter() - self.t0
         left = self.total - self.done - self.failed
         if self.walls and left:
@@ -170,15 +171,17 @@ class _Progress:
         else:
             eta = "ETA after the first cell" if left else "finished"
         prep = f", preparing {preparing} model(s)" if preparing else ""
+        if queued_preps:
+            eta += f" + {queued_preps} model preparation(s) to come (a new seed's collect + train takes minutes)"
         return (
             f"sweep: {self.done}/{self.total} cells done, {self.running} running, {self.failed} failed, "
             f"{left - self.running} pending{prep}; {_fmt_s(elapsed)} elapsed, {eta}"
         )
 
-    def maybe_print(self, force: bool, interval_s: float, preparing: int = 0) -> None:
+    def maybe_print(self, force: bool, interval_s: float, preparing: int = 0, queued_preps: int = 0) -> None:
         now = time.perf_counter()
         if force or now - self.last >= interval_s:
-            self.log(self.line(preparing))
+            self.log(self.line(preparing, queued_preps))
             self.last = now
 
 
@@ -259,7 +262,9 @@ def _schedule(spec: SweepSpec, todo: list[Cell], execution: Execution, out: Path
                 if kind == "prep":
                     seed, need = item
                     payload = cell_payload(spec, Cell(seed, "nominal", "regulation", _controller_for(spec, need)))
-                    log(f"seed {seed}: building the cached {need} (collect + train on the nominal robot, once) ...")
+                    log(
+                        f"seed {seed}: {need} from the cache, or collected and trained on the nominal robot into it ..."
+                    )
                     in_flight[remote_prep.remote({**payload, "need": need})] = job
                 elif kind == "cell-failed":
                     record(item[0], {"status": "failed", "error": item[1], "wall_s": 0.0})
@@ -267,7 +272,10 @@ def _schedule(spec: SweepSpec, todo: list[Cell], execution: Execution, out: Path
                     in_flight[remote_cell.remote(cell_payload(spec, item))] = job
                     progress.running += 1
             progress.maybe_print(
-                changed, execution.progress_interval_s, sum(k == "prep" for k, _ in in_flight.values())
+                changed,
+                execution.progress_interval_s,
+                sum(k == "prep" for k, _ in in_flight.values()),
+                sum(k == "prep" for k, _ in queue),
             )
             changed = False
             if not in_flight:
