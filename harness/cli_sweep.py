@@ -260,7 +260,8 @@ def cmd_bench_sweep(args: argparse.Namespace) -> int:
         print(
             f"{r['workers']} worker(s): {r['cells']} cells in {r['wall_s']:.1f} s = "
             f"{r['cells_per_hour']:.0f} cells/hour "
-            f"(speed-up {r['speedup']:.2f}x over {res['runs'][0]['workers']}; mean cell {r['mean_cell_s']:.1f} s)"
+            f"(speed-up {r['speedup']:.2f}x over {res['runs'][0]['workers']}; mean cell {r['mean_cell_s']:.1f} s wall, "
+            f"{r['mean_cell_cpu_s']:.1f} s CPU)"
         )
     print(
         f"machine: {res['cpus']} CPUs; load average (1, 5, 15 min) before {res['load_before']}, after "

@@ -26,7 +26,8 @@ def bench_sweep(
     `schedule_wall_s`): worker start-up (imports, GL contexts) is in it, Ray's own start-up is not.
 
     Returns:
-        {"runs": [{"workers", "cells", "wall_s", "cells_per_hour", "speedup", "mean_cell_s", "ok"}],
+        {"runs": [{"workers", "cells", "wall_s", "cells_per_hour", "speedup", "mean_cell_s", "mean_cell_cpu_s",
+         "ok"}] (a mean cell wall time well above its CPU time: the cells waited for a core),
          "cpus": os.cpu_count(), "load_before" and "load_after": os.getloadavg() (1, 5, 15 min)}: a
         load above the workers' own says other jobs shared the cores and the speed-up is not the machine's.
     Raises:
@@ -58,6 +59,7 @@ def bench_sweep(
         res = run_sweep(spec, Execution(workers=w, progress_interval_s=60.0), log=log)
         cells = [json.loads(p.read_text()) for p in sorted((out / "cells").glob("*.json"))]
         walls = [c.get("wall_s", 0.0) for c in cells if c.get("status") == "ok"]
+        cpus = [c.get("cpu_s", 0.0) for c in cells if c.get("status") == "ok"]
         runs.append(
             {
                 "workers": w,
@@ -66,6 +68,7 @@ def bench_sweep(
                 "wall_s": res["schedule_wall_s"],
                 "cells_per_hour": 3600.0 * res["ok"] / res["schedule_wall_s"],
                 "mean_cell_s": sum(walls) / len(walls) if walls else float("nan"),
+                "mean_cell_cpu_s": sum(cpus) / len(cpus) if cpus else float("nan"),
             }
         )
     for r in runs:

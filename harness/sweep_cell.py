@@ -98,8 +98,12 @@ def prepare(payload: dict) -> dict:
 
 
 def run_cell(payload: dict) -> dict:
-    """Evaluate one cell; {"status": "ok", "episodes": [metrics per episode], "skipped": [...], ...}."""
-    t0 = time.perf_counter()
+    """Evaluate one cell; {"status": "ok", "episodes": [metrics per episode], "skipped": [...], ...}.
+
+    `wall_s` and `cpu_s` (this process's CPU time in the cell, all threads): a cell that waited for
+    a core has wall_s well above cpu_s.
+    """
+    t0, c0 = time.perf_counter(), time.process_time()
     lines: list[str] = []
     env = planner = None
     try:
@@ -146,6 +150,7 @@ def run_cell(payload: dict) -> dict:
             "selfmodel_sha256": None if models is None else models.meta.get("sha256"),
             "selfmodel_checkpoint": None if ckpt is None else str(ckpt),
             "wall_s": time.perf_counter() - t0,
+            "cpu_s": time.process_time() - c0,
             "log": lines[-20:],
             "host": socket.gethostname(),
             "pid": os.getpid(),

@@ -68,6 +68,7 @@ CELL_COLUMNS = [
     "episodes",
     "skipped",
     "wall_s",
+    "cpu_s",
     "host",
     "error",
 ]
@@ -190,6 +191,7 @@ def write_tables(out: Path, spec: SweepSpec, cells: list[Cell], records: dict, v
                 "episodes": len(r.get("episodes") or []),
                 "skipped": len(r.get("skipped") or []),
                 "wall_s": r.get("wall_s"),
+                "cpu_s": r.get("cpu_s"),
                 "host": r.get("host"),
                 "error": r.get("error"),
             }

@@ -167,4 +167,5 @@ def test_bench_sweep_reports_cells_per_hour(tmp_path, capsys):
     (run,) = res["runs"]
     assert run["workers"] == 1 and run["cells"] == run["ok"] == 2 and run["speedup"] == 1.0
     assert run["cells_per_hour"] == pytest.approx(3600 * 2 / run["wall_s"])
+    assert 0 < run["mean_cell_cpu_s"] < 1.5 * run["mean_cell_s"]  # one core per cell
     assert len(res["load_before"]) == len(res["load_after"]) == 3
