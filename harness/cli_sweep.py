@@ -265,6 +265,6 @@ def cmd_bench_sweep(args: argparse.Namespace) -> int:
         )
     print(
         f"machine: {res['cpus']} CPUs; load average (1, 5, 15 min) before {res['load_before']}, after "
-        f"{res['load_after']} (more than the workers' own: other jobs shared the cores)"
+        f"{res['load_after']} (well above the worker count: other jobs shared the cores)"
     )
     return 0
