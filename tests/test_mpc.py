@@ -183,16 +183,22 @@ def test_oracle_mpc_is_a_controller_with_its_own_name():
         env.close()
 
 
-def test_three_d_clearances_match_the_simulators_static_epipolar_then_moving_3d():
-    from continuum_bench.envs.env import TendonRobotEnv
+def _one_step_instance(task: str):
+    """A task instance of one period with zero references: what controller_observation needs."""
     from continuum_bench.envs.tasks import TaskInstance
-    from continuum_bench.harness.runner import controller_observation
 
     z = np.zeros
-    inst = TaskInstance(
-        task="self_motion", name="t", n_steps=1, shape_ref=z((1, 24)), shape_ref_rate=z((1, 24)),
+    return TaskInstance(
+        task=task, name="t", n_steps=1, shape_ref=z((1, 24)), shape_ref_rate=z((1, 24)),
         tip_ref=z((1, 3)), tip_ref_rate=z((1, 3)), backbone_ref=z((1, 3)), initial_u=None,
     )  # fmt: skip
+
+
+def test_three_d_clearances_match_the_simulators_static_epipolar_then_moving_3d():
+    from continuum_bench.envs.env import TendonRobotEnv
+    from continuum_bench.harness.runner import controller_observation
+
+    inst = _one_step_instance("self_motion")
     u = np.array([0.6, -0.3, 0.2, 0.4, -0.5, 0.1])
     env = TendonRobotEnv(obs_mode="image")
     try:
@@ -232,14 +238,9 @@ def test_overlap_in_both_views_is_not_contact_for_the_epipolar_clearance():
     """An obstacle off the body diagonally to both cameras overlaps it in both images while the
     3D gap is 4 mm: the image measure says contact, the epipolar one measures the gap."""
     from continuum_bench.envs.env import TendonRobotEnv
-    from continuum_bench.envs.tasks import TaskInstance
     from continuum_bench.harness.runner import controller_observation
 
-    z = np.zeros
-    inst = TaskInstance(
-        task="obstacle", name="t", n_steps=1, shape_ref=z((1, 24)), shape_ref_rate=z((1, 24)),
-        tip_ref=z((1, 3)), tip_ref_rate=z((1, 3)), backbone_ref=z((1, 3)), initial_u=None,
-    )  # fmt: skip
+    inst = _one_step_instance("obstacle")
     u = np.array([0.3, -0.2, 0.2, 0.1, -0.2, 0.1])
     env = TendonRobotEnv(obs_mode="image")
     try:

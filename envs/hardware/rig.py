@@ -104,6 +104,45 @@ def rig_calibration(sim, **overrides) -> Calibration:
     )
 
 
+class RigSensors:
+    """What a rig's backend reads, published from the simulator: one `RigCameraSource` per view
+    (`sources`) and the tip over UDP to a `UdpTipTracker` on localhost (`tracker`)."""
+
+    def __init__(self, who: str = "rig"):
+        self.who = who  # names the rig in errors
+        self.sources = {v: RigCameraSource() for v in VIEWS}
+        self.tracker = UdpTipTracker(host="127.0.0.1", port=0, units="m", stale_after_s=3600.0, fresh_timeout_s=1.0)
+        self._udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._tips_sent = 0
+
+    def publish(self, sim) -> float:
+        """Render both views of `sim` (a MujocoBackend) and send its tip; returns the wall time
+        (time.monotonic, s) the frame was taken at.
+
+        Raises:
+            RuntimeError: the tracker has not received the previous tip within 1 s.
+        """
+        # a tip datagram still in flight would look fresh: wait until the tracker has read them all
+        deadline = time.monotonic() + 1.0
+        while self.tracker.counts["samples"] + self.tracker.counts["malformed"] < self._tips_sent:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{self.who}: the UDP tip tracker did not receive the previous sample")
+            time.sleep(0.0005)
+        t0 = time.monotonic()
+        images = sim.capture()
+        t_frame = time.monotonic()
+        for v in VIEWS:
+            self.sources[v].publish(images[v], t_frame)
+        send_tip(self._udp, ("127.0.0.1", self.tracker.port), sim.tip_position_m())
+        self._tips_sent += 1
+        return t0
+
+    def close(self) -> None:
+        """Close the tip socket and the tracker (a second close does nothing)."""
+        self.tracker.close()
+        self._udp.close()
+
+
 class SimRig:
     """Fake board + fake cameras + UDP tip bridge around one MujocoBackend. Use as a context manager."""
 
@@ -114,10 +153,8 @@ class SimRig:
         self.sim = MujocoBackend(cfg)
         self.calibration = calibration or rig_calibration(self.sim)
         self.board = FakeBoard()
-        self.sources = {v: RigCameraSource() for v in VIEWS}
-        self.tracker = UdpTipTracker(host="127.0.0.1", port=0, units="m", stale_after_s=3600.0, fresh_timeout_s=1.0)
-        self._udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._tips_sent = 0
+        self.sensors = RigSensors("rig")
+        self.sources, self.tracker = self.sensors.sources, self.sensors.tracker
         self.backend_obj: HardwareBackend | None = None
 
     # -- the rig as the backend's Timebase -------------------------------------------------------
@@ -127,20 +164,7 @@ class SimRig:
         return self.calibration.deg_to_u(deg)
 
     def _publish(self) -> float:
-        # a tip datagram still in flight would look fresh: wait until the tracker has read them all
-        deadline = time.monotonic() + 1.0
-        while self.tracker.counts["samples"] + self.tracker.counts["malformed"] < self._tips_sent:
-            if time.monotonic() > deadline:
-                raise RuntimeError("rig: the UDP tip tracker did not receive the previous sample")
-            time.sleep(0.0005)
-        t0 = time.monotonic()
-        images = self.sim.capture()
-        t_frame = time.monotonic()
-        for v in VIEWS:
-            self.sources[v].publish(images[v], t_frame)
-        send_tip(self._udp, ("127.0.0.1", self.tracker.port), self.sim.tip_position_m())
-        self._tips_sent += 1
-        return t0
+        return self.sensors.publish(self.sim)
 
     def wait_period(self, dt_s: float) -> float:
         self.sim.apply(self.board_u())
@@ -173,7 +197,7 @@ class SimRig:
         if self.backend_obj is not None:
             self.backend_obj.close()
         self.board.close()
-        self._udp.close()
+        self.sensors.close()
         self.sim.close()
 
     def __enter__(self):

@@ -49,21 +49,18 @@ comparable).
 
 from __future__ import annotations
 
-import socket
-import time
 from dataclasses import replace
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
-from continuum_bench.contracts import N_INPUTS, VIEWS
+from continuum_bench.contracts import N_INPUTS
 from continuum_bench.envs.hardware import protocol
 from continuum_bench.envs.hardware.backend import HardwareBackend, HardwareConfig
 from continuum_bench.envs.hardware.calibration import Calibration
 from continuum_bench.envs.hardware.cameras import CameraConfig
-from continuum_bench.envs.hardware.rig import RigCameraSource, rig_calibration
-from continuum_bench.envs.hardware.tip import UdpTipTracker, send_tip
+from continuum_bench.envs.hardware.rig import RigSensors, rig_calibration
 
 from .simboard import PWM_PERIOD_S, SERVO_MAX_US, SERVO_MIN_US, SimBoard, cdeg_to_us
 
@@ -139,11 +136,9 @@ class FirmwareRig:
         self.sim = MujocoBackend(replace(cfg, control_dt_s=timestep))
         self.timestep_s = timestep
         self.calibration = calibration or firmware_rig_calibration(self.sim)
-        self.sources = {v: RigCameraSource() for v in VIEWS}
-        self.tracker = UdpTipTracker(host="127.0.0.1", port=0, units="m", stale_after_s=3600.0, fresh_timeout_s=1.0)
+        self.sensors = RigSensors("firmware rig")
+        self.sources, self.tracker = self.sensors.sources, self.sensors.tracker
         self.tracker.start()  # listening before any period publishes a tip (the backend's start() is a no-op then)
-        self._udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._tips_sent = 0
         self.backend_obj: HardwareBackend | None = None
         self.periods: list[dict] = []
         self._fall_s: list[list[float]] = [[] for _ in range(protocol.N_SERVOS)]  # per channel
@@ -204,20 +199,7 @@ class FirmwareRig:
 
     # -- the rig as the backend's Timebase -------------------------------------------------------
     def _publish(self) -> float:
-        # a tip datagram still in flight would look fresh: wait until the tracker has read them all
-        deadline = time.monotonic() + 1.0
-        while self.tracker.counts["samples"] + self.tracker.counts["malformed"] < self._tips_sent:
-            if time.monotonic() > deadline:
-                raise RuntimeError("firmware rig: the UDP tip tracker did not receive the previous sample")
-            time.sleep(0.0005)
-        t0 = time.monotonic()
-        images = self.sim.capture()
-        t_frame = time.monotonic()
-        for v in VIEWS:
-            self.sources[v].publish(images[v], t_frame)
-        send_tip(self._udp, ("127.0.0.1", self.tracker.port), self.sim.tip_position_m())
-        self._tips_sent += 1
-        return t0
+        return self.sensors.publish(self.sim)
 
     def _advance(self, dt_s: float) -> tuple[float, float]:
         """Let the board's clock run from t_phys to t_phys + dt_s; returns (start, end) AVR s.
@@ -335,8 +317,7 @@ class FirmwareRig:
         board = getattr(self, "board", None)
         if board is not None:
             board.close()
-        self.tracker.close()  # the backend closes it too; a second close does nothing
-        self._udp.close()
+        self.sensors.close()  # the backend closes the tracker too; a second close does nothing
         self.sim.close()
 
     def __enter__(self):
