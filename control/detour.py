@@ -17,9 +17,9 @@ time. `DetourPlanner` searches such paths on the learned self-models once the pl
 3. Every candidate is rolled out on the models in one batch; one whose pessimistic clearance stays
    above the hard margin over the whole path and whose predicted final shape error is the smallest
    (and below the current one) is followed.
-4. Following: every period the rest of the path is checked again from the measured state over the
-   controller's horizon; the path is dropped when that check fails or when it ends, and the
-   planner takes over again.
+4. Following (`follow`): every period the rest of the path is checked again from the measured
+   state over the controller's horizon; the path is dropped when that check fails or when it
+   ends, and the planner takes over again.
 """
 
 from __future__ import annotations
@@ -30,7 +30,8 @@ import numpy as np
 
 from continuum_bench.contracts import N_INPUTS, N_SEGMENTS
 from continuum_bench.control import mpc_candidates
-from continuum_bench.control.mpc_candidates import SEGMENT_SUBSETS
+from continuum_bench.control.mpc_candidates import HOLD, SEGMENT_SUBSETS
+from continuum_bench.envs import bezier
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -103,3 +104,68 @@ def goal_command(ctrl, obs: dict, iterations: int) -> np.ndarray:
         ys, yp = ctrl._predict_plans(o, nxt[None, None])
         x_s, x_p, u = ys.mean(0)[0, 0], yp.mean(0)[0, 0], nxt
     return u
+
+
+def follow(ctrl, obs: dict, obstacle, scene: dict) -> np.ndarray | None:
+    """node_mpc's (`ctrl`, a PredictiveController) detour step: the next command of the detour it
+    follows while the rest of it stays predicted clear (over its horizon, above the hard margin);
+    searches one (`search`) once the planner has been stuck `DetourConfig.stuck_periods`; None:
+    the planner decides this period. Keeps the detour and the retry wait on `ctrl`."""
+    d, c = ctrl.detours, ctrl.mpc
+    _, _, u = ctrl._state(obs)
+    if ctrl._detour is None:
+        ctrl._detour_wait = max(0, ctrl._detour_wait - 1)
+        if ctrl._stuck < d.stuck_periods or ctrl._detour_wait > 0:
+            return None
+        ctrl._detour = search(ctrl, obs, obstacle, scene)
+        if ctrl._detour is None:
+            ctrl._detour_wait = d.retry_periods
+            return None
+    window = ctrl._detour[: c.horizon]
+    if len(window) < c.horizon:
+        window = np.concatenate([window, np.repeat(window[-1:], c.horizon - len(window), axis=0)])
+    hold = np.repeat(u[None], c.horizon, axis=0)
+    ys, _ = ctrl._rollout(obs, np.stack([window, hold]))
+    s = ctrl._safety(ys, obstacle, scene)[0]
+    if s.min() < ctrl._margins(scene)[1]:
+        ctrl._detour, ctrl._detour_wait = None, d.retry_periods
+        return None
+    action, ctrl._detour = ctrl._detour[0], (ctrl._detour[1:] if len(ctrl._detour) > 1 else None)
+    ctrl.last_terms = {
+        **ctrl.last_terms,
+        "avoid": True,
+        "mpc": True,
+        "detour": True,
+        "clearance": float(s.min()),
+        "clearance_space": ctrl._space(scene),
+        "plan_shape_px": ys[:, 0].mean(0),
+    }
+    return action
+
+
+def rms_px(diff: np.ndarray) -> np.ndarray:
+    """Root-mean-square control-point distance (px) of shape-vector differences (..., 24) -> (...)."""
+    return np.sqrt((bezier.split_shape_vector(diff) ** 2).sum(-1).mean((-1, -2)))
+
+
+def search(ctrl, obs: dict, obstacle, scene: dict) -> np.ndarray | None:
+    """(T, 6) the candidate detour (module docstring) predicted clear over its whole length with
+    the smallest predicted final shape error, if that is at least 1 px below the current one; None
+    otherwise or without a shape reference."""
+    d = ctrl.detours
+    shape, _, u = ctrl._state(obs)
+    ref = obs.get("shape_ref")
+    if ref is None:
+        return None
+    goal = goal_command(ctrl, obs, d.goal_iterations)
+    paths = candidate_paths(u, goal, waypoints(u, goal, d, ctrl._rng), d, ctrl.mpc.max_du_per_step)
+    hold = np.repeat(u[None, None], paths.shape[1], axis=1)
+    plans = np.concatenate([paths[:1], hold, paths[1:]])  # HOLD in row 1, as `_rollout` expects
+    ys, _ = ctrl._rollout(obs, plans)
+    s = ctrl._safety(ys, obstacle, scene)
+    err = rms_px(ys.mean(0)[:, -1] - ref)  # (K,) px
+    ok = (s.min(-1) >= ctrl._margins(scene)[1]) & (err < float(rms_px(shape - ref)) - 1.0)
+    ok[HOLD] = False
+    if not ok.any():
+        return None
+    return plans[int(np.argmin(np.where(ok, err, np.inf)))]

@@ -360,63 +360,6 @@ class PredictiveController(HybridController):
         self._note_progress(obs)
         return action.astype(np.float32), state
 
-    # -- detours (control/detour.py) ---------------------------------------------------------
-    def _follow_detour(self, obs: ControllerInput, obstacle, scene: dict) -> np.ndarray | None:
-        """The detour's next command while the rest of it stays predicted clear; searches one
-        once the planner is stuck; None: the planner decides this period."""
-        d, c = self.detours, self.mpc
-        _, _, u = self._state(obs)
-        if self._detour is None:
-            self._detour_wait = max(0, self._detour_wait - 1)
-            if self._stuck < d.stuck_periods or self._detour_wait > 0:
-                return None
-            self._detour = self._search_detour(obs, obstacle, scene)
-            if self._detour is None:
-                self._detour_wait = d.retry_periods
-                return None
-        window = self._detour[: c.horizon]
-        if len(window) < c.horizon:
-            window = np.concatenate([window, np.repeat(window[-1:], c.horizon - len(window), axis=0)])
-        hold = np.repeat(u[None], c.horizon, axis=0)
-        ys, _ = self._rollout(obs, np.stack([window, hold]))
-        s = self._safety(ys, obstacle, scene)[0]
-        if s.min() < self._margins(scene)[1]:
-            self._detour, self._detour_wait = None, d.retry_periods
-            return None
-        action, self._detour = self._detour[0], (self._detour[1:] if len(self._detour) > 1 else None)
-        self.last_terms = {
-            **self.last_terms,
-            "avoid": True,
-            "mpc": True,
-            "detour": True,
-            "clearance": float(s.min()),
-            "clearance_space": self._space(scene),
-            "plan_shape_px": ys[:, 0].mean(0),
-        }
-        return action
-
-    def _search_detour(self, obs: ControllerInput, obstacle, scene: dict) -> np.ndarray | None:
-        """(T, 6) the feasible candidate detour with the smallest predicted final shape error, or None."""
-        d = self.detours
-        shape, _, u = self._state(obs)
-        ref = obs.get("shape_ref")
-        if ref is None:
-            return None
-        goal = detour.goal_command(self, obs, d.goal_iterations)
-        paths = detour.candidate_paths(u, goal, detour.waypoints(u, goal, d, self._rng), d, self.mpc.max_du_per_step)
-        hold = np.repeat(u[None, None], paths.shape[1], axis=1)
-        plans = np.concatenate([paths[:1], hold, paths[1:]])  # HOLD in row 1, as `_rollout` expects
-        ys, _ = self._rollout(obs, plans)
-        s = self._safety(ys, obstacle, scene)
-        final = bezier.split_shape_vector(ys.mean(0)[:, -1] - ref)  # (K, 2, 6, 2)
-        err = np.sqrt((final**2).sum(-1).mean((-1, -2)))  # (K,) RMS control-point error, px
-        now = float(np.sqrt((bezier.split_shape_vector(shape - ref) ** 2).sum(-1).mean()))
-        ok = (s.min(-1) >= self._margins(scene)[1]) & (err < now - 1.0)
-        ok[HOLD] = False
-        if not ok.any():
-            return None
-        return plans[int(np.argmin(np.where(ok, err, np.inf)))]
-
     def _note_progress(self, obs: ControllerInput) -> None:
         """Count the periods the planner has held the command with the shape off its reference."""
         c = self.mpc
@@ -454,7 +397,7 @@ class PredictiveController(HybridController):
         warm = hybrid_plan if self._best is None else shift(self._best)
         scene = self._scene_3d(obs, obstacle)
         if self.detours.enabled and scene is not None and scene.get("kind") == "static":
-            action = self._follow_detour(obs, obstacle, scene)
+            action = detour.follow(self, obs, obstacle, scene)
             if action is not None:
                 return action
         if c.hybrid_when_clear:  # the hybrid law's plan alone first: far from the obstacle nothing else is needed
