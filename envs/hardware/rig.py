@@ -143,6 +143,21 @@ class RigSensors:
         self._udp.close()
 
 
+def rig_backend(rig, config: HardwareConfig) -> HardwareBackend:
+    """The real HardwareBackend on a rig: its calibration, its board's port, its sensors' cameras
+    and tip tracker, the rig as timebase and world, the simulator's ground truth."""
+    return HardwareBackend(
+        rig.calibration,
+        port=rig.board.port,
+        camera_sources=rig.sensors.sources,
+        tip_tracker=rig.sensors.tracker,
+        timebase=rig,
+        config=config,
+        world=rig,
+        ground_truth_source=rig.sim.ground_truth,
+    )
+
+
 class SimRig:
     """Fake board + fake cameras + UDP tip bridge around one MujocoBackend. Use as a context manager."""
 
@@ -181,16 +196,7 @@ class SimRig:
     # -- construction ----------------------------------------------------------------------------
     def make_backend(self, config: HardwareConfig | None = None) -> HardwareBackend:
         cfg = config or HardwareConfig(camera=CameraConfig(frozen_after_frames=0, fresh_timeout_s=2.0))
-        self.backend_obj = HardwareBackend(
-            self.calibration,
-            port=self.board.port,
-            camera_sources=self.sources,
-            tip_tracker=self.tracker,
-            timebase=self,
-            config=cfg,
-            world=self,
-            ground_truth_source=self.sim.ground_truth,
-        )
+        self.backend_obj = rig_backend(self, cfg)
         return self.backend_obj
 
     def close(self) -> None:

@@ -60,7 +60,7 @@ from continuum_bench.envs.hardware import protocol
 from continuum_bench.envs.hardware.backend import HardwareBackend, HardwareConfig
 from continuum_bench.envs.hardware.calibration import Calibration
 from continuum_bench.envs.hardware.cameras import CameraConfig
-from continuum_bench.envs.hardware.rig import RigSensors, rig_calibration
+from continuum_bench.envs.hardware.rig import RigSensors, rig_backend, rig_calibration
 
 from .simboard import PWM_PERIOD_S, SERVO_MAX_US, SERVO_MIN_US, SimBoard, cdeg_to_us
 
@@ -299,16 +299,7 @@ class FirmwareRig:
             handshake_timeout_s=10.0,
             camera=CameraConfig(frozen_after_frames=0, fresh_timeout_s=5.0),
         )
-        self.backend_obj = HardwareBackend(
-            self.calibration,
-            port=self.board.port,
-            camera_sources=self.sources,
-            tip_tracker=self.tracker,
-            timebase=self,
-            config=cfg,
-            world=self,
-            ground_truth_source=self.sim.ground_truth,
-        )
+        self.backend_obj = rig_backend(self, cfg)
         return self.backend_obj
 
     def close(self) -> None:
