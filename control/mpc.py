@@ -35,10 +35,14 @@ ensemble member integrating its own trajectory, and scored:
   * the clearance is measured in 3D (the predicted curves and the obstacle triangulated), less
     `robot_radius_m`, with `clearance_margin_mm` and `hard_margin_mm`: two overlapping views do not
     mean contact (docs/decisions.md §10a), and a 20 mm margin starts the body moving early and slowly;
-  * the command sent is the tip law's (position controller's) step plus the best plan's first step
-    projected onto the tip Jacobian's null space and capped at `body_step_cap` per period: the body
-    gives way at most this fast, and the tip is held by feedback every period, as the paper's
-    self-motion task intends.
+  * the command sent (`moving_body="descent"`, control/null_space.py) is the tip law's step on a
+    tip Jacobian corrected online from the measured response (Broyden), plus a body step in that
+    Jacobian's null space down the predicted cost (central differences of ramped plans, with the
+    last direction's memory), at most `body_step_cap` per period; the MPPI below is not run. The
+    hybrid law is not sent even when predicted clear: its shape term would pull the body back at
+    the rate limit. The tip is held by feedback every period, as the paper's self-motion task
+    intends. (`moving_body="plan"`: the best MPPI plan's first step projected onto the null space
+    and capped, the tip law's step added.)
 
 Candidates (control/mpc_candidates.py), feasible by construction (|Δu| ≤ `max_du_per_step`, |u| ≤ 1):
 the hybrid law's plan, the held command, the warm start, the `detour_candidates`, the
@@ -64,7 +68,7 @@ import numpy as np
 import torch
 
 from continuum_bench.contracts import N_INPUTS, N_VIEWS, SHAPE_DIM, TIP_DIM, ControllerInput, input_array
-from continuum_bench.control import clearance, detour, mpc_candidates
+from continuum_bench.control import clearance, detour, mpc_candidates, null_space
 from continuum_bench.control.clearance import CONTACT_COST
 from continuum_bench.control.hybrid import HybridConfig, HybridController
 from continuum_bench.control.jacobians import damped_pinv
@@ -78,6 +82,7 @@ from continuum_bench.selfmodel.node import SelfModels
 PREDICTIONS = ("delta", "absolute")  # MpcConfig.prediction: see the module docstring
 CLEARANCE_SPACES = ("image", "3d")  # MpcConfig.clearance_space: see the module docstring
 STATIC_CLEARANCES = ("epipolar", "image")  # MpcConfig.static_clearance: see the module docstring
+MOVING_BODIES = ("descent", "plan")  # MpcConfig.moving_body: see the module docstring
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -122,7 +127,8 @@ class MpcConfig:
     stuck_margin_mm: float = 6.0  # ... down to this
     stuck_du: float = 0.01  # a period counts as stuck below this largest command change
     stuck_shape_px: float = 3.0  # ... while the shape error (largest control-point error) is above this
-    body_step_cap: float | None = 0.05  # the plan's tip-null-space step, capped per period; None: the plan's step
+    body_step_cap: float | None = 0.05  # the tip-null-space body step's cap per period; None: the rate limit
+    moving_body: str = "descent"  # moving obstacle: "descent" (control/null_space.py) or "plan" (module docstring)
     seed: int = 0
 
     def __post_init__(self):
@@ -133,6 +139,8 @@ class MpcConfig:
             raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
         if self.static_clearance not in STATIC_CLEARANCES:
             raise ValueError(f"static_clearance must be one of {STATIC_CLEARANCES}, got {self.static_clearance!r}")
+        if self.moving_body not in MOVING_BODIES:
+            raise ValueError(f"moving_body must be one of {MOVING_BODIES}, got {self.moving_body!r}")
         if self.clearance_space not in CLEARANCE_SPACES:
             raise ValueError(f"clearance_space must be one of {CLEARANCE_SPACES}, got {self.clearance_space!r}")
         fixed = 3 + (2 * N_INPUTS if self.detour_candidates else 0)
@@ -178,6 +186,7 @@ class PredictiveController(HybridController):
         mpc: MpcConfig = MpcConfig(),
         control_dt_s: float | None = None,
         detours: detour.DetourConfig = detour.DetourConfig(),
+        null_space_config: null_space.NullSpaceConfig = null_space.NullSpaceConfig(),
     ):
         super().__init__(models, config, control_dt_s)
         if models is not None and models.pair() is None:
@@ -185,6 +194,8 @@ class PredictiveController(HybridController):
         self.base_px = np.asarray(base_px, dtype=np.float64).reshape(N_VIEWS, 2)
         self.mpc = mpc
         self.detours = detours
+        self.null_space = null_space_config
+        self._tip_jacobian = null_space.TipJacobianCorrection(null_space_config)
         self._weights = curve_weights(mpc.curve_points)  # (P, 7)
         self._track = ObstacleTrack()  # the obstacle's image centre, velocity, radius and motion latch
         self.reset()
@@ -198,6 +209,8 @@ class PredictiveController(HybridController):
         self._detour: np.ndarray | None = None  # (T, 6) the detour being followed (control/detour.py)
         self._detour_wait = 0  # periods before the next detour search
         self._stuck = 0  # consecutive periods of planning without command motion while the shape is off
+        self._body_direction: np.ndarray | None = None  # (6,) last body direction (control/null_space.py)
+        self._tip_jacobian.reset()
         self._track.reset()
 
     def _obstacle(self, obs: ControllerInput) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -400,6 +413,8 @@ class PredictiveController(HybridController):
             action = detour.follow(self, obs, obstacle, scene)
             if action is not None:
                 return action
+        if scene is not None and scene.get("kind") != "static" and c.moving_body == "descent":
+            return null_space.descend(self, obs, u, hold, jp, obstacle, scene)
         if c.hybrid_when_clear:  # the hybrid law's plan alone first: far from the obstacle nothing else is needed
             ys, _ = self._rollout(obs, np.stack([hybrid_plan, hold]))
             s = self._safety(ys, obstacle, scene)

@@ -1,0 +1,147 @@
+"""node_mpc around a moving obstacle: the tip held by its law, the body moved down the predicted cost.
+
+Once the obstacle moves (self-motion), node_mpc sends the tip law's command plus a body step in
+the null space of the tip Jacobian (`descend`):
+
+1. Tip Jacobian, corrected online (`TipJacobianCorrection`): the learned models' Jacobian J plus a
+   correction B fitted to the measured response, Broyden's rank-one update
+   B ← B + γ (Δx − (J + B) Δu) Δuᵀ / ‖Δu‖² after every sent step whose largest change is at least
+   `min_du`, and B ← `decay` · B every period, so it corrects the model where the robot is now and
+   forgets poses it has left. Where the learned Jacobian is several times too small (a tip law that
+   overshoots every period), the corrected one stops the swing within a few periods.
+2. The tip law (control/hybrid.py's position controller) on the corrected Jacobian: u_tip.
+3. Body direction: plans that ramp the command along each basis vector b_i of the corrected
+   Jacobian's null space at ± `body_step_cap` per period on top of the tip law's plan (the tip
+   law's step continued) are rolled out on the models and scored with node_mpc's cost (tracking,
+   command change, barrier on the predicted 3D clearance); the central differences
+   g_i = (J(+b_i) − J(−b_i)) / 2 give the descent direction d = −Σ g_i b_i, to which
+   `direction_memory` times the last direction (projected onto the current null space) is added,
+   so the body keeps moving one way instead of following each period's noise.
+4. Step length: the minimizer over [0, 1] of the parabola through the costs of 0, ½ and 1 times
+   the normalized direction (as ramps again), times the cap.
+
+Why these readings, with measurements: docs/decisions.md §10c.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from continuum_bench.contracts import N_INPUTS, TIP_DIM, ControllerInput
+from continuum_bench.control import mpc_candidates
+from continuum_bench.control.jacobians import damped_pinv
+from continuum_bench.control.mpc_candidates import HYBRID
+
+
+@dataclass(frozen=True, kw_only=True)
+class NullSpaceConfig:
+    """The moving-obstacle command of node_mpc (module docstring)."""
+
+    jacobian_gain: float = 0.3  # γ of the Broyden update of the tip Jacobian's correction; 0: none
+    decay: float = 0.95  # per period: the correction fades away from where it was measured
+    min_du: float = 0.01  # steps below this (largest |Δu|) carry no information about the Jacobian
+    direction_memory: float = 1.0  # weight of last period's body direction against this period's descent
+
+    def __post_init__(self):
+        if not 0.0 <= self.jacobian_gain <= 1.0:
+            raise ValueError(f"jacobian_gain must be in [0, 1], got {self.jacobian_gain}")
+        if not 0.0 <= self.decay <= 1.0:
+            raise ValueError(f"decay must be in [0, 1], got {self.decay}")
+        if not (self.min_du > 0 and self.direction_memory >= 0):
+            raise ValueError(
+                f"min_du must be > 0 and direction_memory >= 0, got {self.min_du}, {self.direction_memory}"
+            )
+
+
+class TipJacobianCorrection:
+    """B (3, 6) m per command unit: what the measured tip response adds to the learned Jacobian."""
+
+    def __init__(self, config: NullSpaceConfig):
+        self.config = config
+        self.reset()
+
+    def reset(self) -> None:
+        self.correction = np.zeros((TIP_DIM, N_INPUTS))
+        self._sent: tuple[np.ndarray, np.ndarray] | None = None  # (tip m, Δu) of the last step sent
+
+    def corrected(self, jp: np.ndarray, tip: np.ndarray | None) -> np.ndarray:
+        """J + B after the update with the response to the last step (tip (3,) m measured now)."""
+        c = self.config
+        if self._sent is not None and tip is not None and c.jacobian_gain > 0:
+            tip_then, du = self._sent
+            nn = float(du @ du)
+            if float(np.abs(du).max()) >= c.min_du:
+                residual = (tip - tip_then) - (jp + self.correction) @ du
+                self.correction = self.correction + c.jacobian_gain * np.outer(residual, du) / nn
+        self.correction = self.correction * c.decay
+        self._sent = None
+        return jp + self.correction
+
+    def sent(self, tip: np.ndarray | None, du: np.ndarray) -> None:
+        """Record the step sent from the measured tip (None: no tip, no update next period)."""
+        self._sent = None if tip is None else (np.asarray(tip, dtype=np.float64), np.asarray(du, dtype=np.float64))
+
+
+def _parabola_argmin(j0: float, jh: float, j1: float) -> float:
+    """Minimizer over [0, 1] of the parabola through (0, j0), (½, jh), (1, j1)."""
+    curvature = j1 - 2.0 * jh + j0
+    if curvature <= 0:
+        return float(j1 < j0)
+    return float(np.clip((3.0 * j0 + j1 - 4.0 * jh) / (4.0 * curvature), 0.0, 1.0))
+
+
+def descend(
+    ctrl, obs: ControllerInput, u: np.ndarray, hold: np.ndarray, jp: np.ndarray, obstacle, scene: dict
+) -> np.ndarray:
+    """node_mpc's command around a moving obstacle (module docstring); `ctrl` is the PredictiveController."""
+    c, ns = ctrl.mpc, ctrl.null_space
+    cap = c.body_step_cap if c.body_step_cap is not None else c.max_du_per_step
+    lim = c.max_du_per_step
+    tip = ctrl._state(obs)[1]
+    jp = ctrl._tip_jacobian.corrected(jp, tip)
+    _, v_p = ctrl.task_velocities(obs)
+    u_tip = u if v_p is None else ctrl.integrate(u, damped_pinv(jp, ctrl.config.pinv_damping_tip_m) @ v_p)
+    steps = np.arange(1, c.horizon + 1)[:, None]
+    tip_plan = mpc_candidates.feasible(u, (u + steps * (u_tip - u))[None], lim)[0]
+    basis = np.linalg.svd(jp)[2][TIP_DIM:]  # (3, 6) orthonormal rows spanning the null space
+    ramp = steps * cap  # (H, 1)
+
+    def costs(directions: np.ndarray):
+        """Costs (K,), mean predicted shapes (K, H, 24) and clearances (K, H) of [tip plan, hold, ramps]."""
+        ramps = tip_plan[None] + ramp[None] * directions[:, None, :]
+        plans = mpc_candidates.feasible(u, np.concatenate([np.stack([tip_plan, hold]), ramps]), lim)
+        ys, yp = ctrl._rollout(obs, plans)  # rows HYBRID (the tip plan here) and HOLD first
+        s = ctrl._safety(ys, obstacle, scene)
+        shape_term, other = ctrl._tracking_costs(obs, plans, ys, yp)
+        return c.shape_weight_near_obstacle * shape_term + other + ctrl._barrier(s, scene).sum(-1), ys.mean(0), s
+
+    j, ys, s = costs(np.concatenate([basis, -basis]))
+    g = (j[2 : 2 + TIP_DIM] - j[2 + TIP_DIM :]) / 2.0
+    d = -(g @ basis)
+    if ctrl._body_direction is not None and float(np.abs(d).max()) > 0:
+        d = d / float(np.abs(d).max()) + ns.direction_memory * (basis.T @ (basis @ ctrl._body_direction))
+    norm = float(np.abs(d).max())
+    alpha, plan_shape, clear = 0.0, ys[HYBRID], s[HYBRID]
+    if norm > 0:
+        d = d / norm
+        jl, ys_l, s_l = costs(np.stack([0.5 * d, d]))
+        alpha = _parabola_argmin(jl[HYBRID], jl[2], jl[3])
+        k = HYBRID if alpha < 0.25 else (2 if alpha < 0.75 else 3)  # the probed plan nearest the step sent
+        plan_shape, clear = ys_l[k], s_l[k]
+    ctrl._body_direction = d if norm > 0 else None
+    ctrl._plan = ctrl._best = tip_plan
+    action = np.clip(u_tip + alpha * cap * d, -1.0, 1.0) if norm > 0 else u_tip
+    ctrl._tip_jacobian.sent(tip, action - u)
+    ctrl.last_terms = {
+        **ctrl.last_terms,
+        "avoid": True,
+        "mpc": True,
+        "cost": float(j[HYBRID]),
+        "clearance": float(clear.min()),  # mm (3D)
+        "clearance_space": ctrl._space(scene),
+        "body_step": alpha * cap,
+        "plan_shape_px": plan_shape,  # (H, 24) the predicted shapes of the plan nearest the step sent
+    }
+    return action

@@ -1,0 +1,55 @@
+"""node_mpc's moving-obstacle command (control/null_space.py): the online tip-Jacobian correction
+and the step length, on a linear robot whose tip response is known."""
+
+import numpy as np
+import pytest
+
+from continuum_bench.control.jacobians import damped_pinv
+from continuum_bench.control.null_space import NullSpaceConfig, TipJacobianCorrection, _parabola_argmin
+
+
+def _tip_law_errors(j_true: np.ndarray, j_model: np.ndarray, correct: bool, periods: int = 40) -> np.ndarray:
+    """|e| per period of the position law Δu = 0.4 pinv(J) e on the robot x_{k+1} = x_k + J_true Δu."""
+    fix = TipJacobianCorrection(NullSpaceConfig(jacobian_gain=0.3 if correct else 0.0))
+    x, ref = np.zeros(3), np.array([4e-3, -3e-3, 2e-3])
+    errors = []
+    for _ in range(periods):
+        j = fix.corrected(j_model, x)
+        du = np.clip(0.4 * damped_pinv(j, 1e-4) @ (ref - x), -0.15, 0.15)
+        fix.sent(x, du)
+        x = x + j_true @ du
+        errors.append(np.linalg.norm(ref - x))
+    return np.array(errors)
+
+
+def test_the_corrected_jacobian_stops_a_tip_law_that_overshoots_on_a_too_small_learned_jacobian():
+    rng = np.random.default_rng(0)
+    j_true = rng.normal(0.0, 0.05, (3, 6))  # m per command unit
+    j_model = j_true / 6.0  # learned sensitivity six times too small: the plain law overshoots 2.4x per period
+    plain = _tip_law_errors(j_true, j_model, correct=False)
+    fixed = _tip_law_errors(j_true, j_model, correct=True)
+    assert plain[-1] > plain[0]  # the plain law's swing grows (to 13 mm here)
+    # the corrected law stays near the reference (within 1.3 mm here: below `min_du` it stops learning
+    # and the correction fades, so the swing regrows until a step is large enough to correct it again)
+    assert fixed[10:].max() < 0.2 * fixed[0] < 0.2 * plain[-1]
+
+
+def test_an_exact_jacobian_is_left_as_it_is():
+    rng = np.random.default_rng(1)
+    j_true = rng.normal(0.0, 0.05, (3, 6))
+    errors = _tip_law_errors(j_true, j_true, correct=True, periods=20)
+    assert errors[-1] < 1e-3 * errors[0]
+
+
+@pytest.mark.parametrize("best", [0.0, 0.3, 0.5, 1.0])
+def test_the_step_length_is_the_parabolas_minimizer_within_the_cap(best):
+    cost = [(a - best) ** 2 for a in (0.0, 0.5, 1.0)]
+    assert _parabola_argmin(*cost) == pytest.approx(best)
+    assert _parabola_argmin(0.0, 1.0, 3.0) == 0.0  # every step costs more: none
+    assert _parabola_argmin(3.0, 1.0, 0.0) == 1.0  # descending all the way: the full cap
+
+
+def test_null_space_config_refuses_bad_values():
+    for bad in ({"jacobian_gain": 1.5}, {"decay": 1.5}, {"min_du": 0.0}, {"direction_memory": -1.0}):
+        with pytest.raises(ValueError):
+            NullSpaceConfig(**bad)
