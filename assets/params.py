@@ -7,6 +7,7 @@ in one place. assets/generate.py writes them into robot.xml and scene.xml.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -19,6 +20,22 @@ ASSET_DIR = Path(__file__).resolve().parent
 CABLE_NAMES = ("a", "b", "c", "d")
 CABLE_ANGLES_DEG = (0.0, 90.0, 180.0, 270.0)
 
+# Where the backbone chain's joints sit (RobotParams.joint_placement); the nodes are the arc
+# lengths 0, l, 2l, ..., L (l = link length), the spacer disks sit at nodes:
+#   "link_start"    the benchmark's chain: a joint at the start of every link (arc lengths 0, l,
+#                   ..., L - l, the first one at the clamp), each with stiffness E·I/l; a spacer disk
+#                   on the link ending at it, so the disk turns with the link proximal of it;
+#   "node_centred"  links centred on the nodes l, 2l, ..., L with a joint between every two nodes:
+#                   at the midpoint (the midpoint rule of the rod's curvature), except next to a
+#                   node with cable holes (the base, a disk), where it sits `disk_joint_offset_links`
+#                   links from that node; each joint has stiffness E·I over its Voronoi length (half
+#                   the distance between its neighbours; at the clamp from 0, at the tip up to L).
+#                   The part from the base to the first joint is rigid with the clamp, the last link
+#                   ends at the tip, every disk sits at the centre of a link (it turns with the mean
+#                   of the rod's tangent around it). A plain rod has no holes: every joint at a
+#                   midpoint.
+JOINT_PLACEMENTS = ("link_start", "node_centred")
+
 
 @dataclass(frozen=True, kw_only=True)
 class RobotParams:
@@ -30,6 +47,10 @@ class RobotParams:
     disks_per_segment: int = 4  # evenly spaced; the last one sits at the segment's end
     # A torsion joint at every n-th link (stiffness G·J / (n·l)); bending joints at every link.
     torsion_every_n_links: int = 2
+    joint_placement: str = "link_start"  # JOINT_PLACEMENTS; "link_start" is the benchmark's robot
+    # "node_centred" only: distance (links) from a node with cable holes to each joint next to it;
+    # 0.5 puts every joint at a midpoint (docs/decisions.md §20: how it was chosen).
+    disk_joint_offset_links: float = 0.3625
     base_height_m: float = 0.42  # world z of the backbone's fixed base (robot hangs down, -z)
 
     # Backbone: superelastic NiTi rod (the elastic element) inside a dark silicone sleeve.
@@ -135,6 +156,49 @@ class RobotParams:
     def max_cable_speed_m_s(self) -> float:
         return self.servo_horn_radius_m * math.radians(self.servo_speed_deg_s)
 
+    @property
+    def node_centred(self) -> bool:
+        return self.joint_placement == "node_centred"
+
+    def hole_nodes(self, plain_rod: bool = False) -> frozenset[int]:
+        """Node indices k (arc length k·l) with cable holes: the base and every disk (none on a plain rod)."""
+        if plain_rod:
+            return frozenset()
+        return frozenset({0, *(i + 1 for i in self.disk_link_indices())})
+
+    def joint_arc_lengths_m(self, plain_rod: bool = False) -> list[float]:
+        """Arc length (m) of the joints of every link, base to tip (JOINT_PLACEMENTS)."""
+        L = self.link_length_m
+        if not self.node_centred:
+            return [i * L for i in range(self.n_links)]
+        holes, c = self.hole_nodes(plain_rod), self.disk_joint_offset_links
+        out = []
+        for j in range(self.n_links):  # the joint between nodes j and j + 1
+            if j in holes and j + 1 not in holes:
+                out.append((j + c) * L)
+            elif j + 1 in holes and j not in holes:
+                out.append((j + 1 - c) * L)
+            else:
+                out.append((j + 0.5) * L)
+        return out
+
+    def joint_voronoi_lengths_m(self, plain_rod: bool = False) -> list[float]:
+        """Length of rod (m) each joint stands for: from the midpoint to its proximal neighbour
+        (the clamp for the first) to the midpoint to its distal one (the tip for the last)."""
+        s = self.joint_arc_lengths_m(plain_rod)
+        bounds = [0.0, *((a + b) / 2 for a, b in zip(s[:-1], s[1:])), self.total_length_m]
+        return [b - a for a, b in zip(bounds[:-1], bounds[1:])]
+
+    def link_origin_arc_length_m(self, index: int) -> float:
+        """Arc length (m) of the body frame origin of link `index`: its joints ("link_start") or
+        the node at its centre ("node_centred"; the tip for the last link)."""
+        return (index + (1 if self.node_centred else 0)) * self.link_length_m
+
+    def link_at(self, arc_length_m: float, plain_rod: bool = False) -> int:
+        """0-based index of the link that holds the backbone point at `arc_length_m` (-1: the part
+        rigid with the base, proximal of a "node_centred" chain's first joint)."""
+        return min(bisect.bisect_right(self.joint_arc_lengths_m(plain_rod), arc_length_m), self.n_links) - 1
+
     def link_body_name(self, index: int) -> str:
         """MJCF body name of the link with 0-based chain index `index` (`segS_linkK`)."""
         return f"seg{index // self.links_per_segment + 1}_link{index % self.links_per_segment + 1}"
@@ -174,6 +238,10 @@ class RobotParams:
                 or (v == 0 and not zero_ok)
             ):
                 raise ValueError(f"{f.name} must be a finite number {'>= 0' if zero_ok else '> 0'}, got {v!r}")
+        if self.joint_placement not in JOINT_PLACEMENTS:
+            raise ValueError(f"joint_placement must be one of {JOINT_PLACEMENTS}, got {self.joint_placement!r}")
+        if not 0 < self.disk_joint_offset_links < 1:
+            raise ValueError(f"disk_joint_offset_links must lie in (0, 1), got {self.disk_joint_offset_links!r}")
         if self.rod_poisson_ratio >= 0.5:
             raise ValueError(f"rod_poisson_ratio must be < 0.5, got {self.rod_poisson_ratio!r}")
         if self.sleeve_inner_diameter_m >= self.sleeve_outer_diameter_m:

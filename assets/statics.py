@@ -87,10 +87,11 @@ class PointWrench:
 
 @dataclass(frozen=True)
 class StaticResult:
-    """Equilibrium backbone at the joints and the tip.
+    """Equilibrium backbone at the nodes of the chain (arc lengths k·l).
 
-    arc_length_m (n+1,): 0, l, 2l, ..., L; positions_m (n+1, 3) world; rotations (n+1, 3, 3): the
-    MuJoCo frame of the link starting there (the tip: the last link's), columns = body axes, whose
+    arc_length_m (n+1,): the nodes 0, l, 2l, ..., L; positions_m (n+1, 3) world; rotations (n+1,
+    3, 3): the MuJoCo frame of the link starting there (the tip: the last link's) for joint
+    placement "link_start", of the link centred there (0: the base) for "node_centred", columns = body axes, whose
     z points back toward the base (the Cosserat frame [d1 d2 d3] of validation/ is this times
     diag(1, −1, −1)); settle_time_s: simulated time to rest; max_speed_rad_s: largest joint speed
     at the end.
@@ -148,6 +149,9 @@ def solve_static(
         for i in range(n)
     ]
     tip = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "tip")
+    # link index (-1: the base) -> (body id, arc length of its frame origin)
+    holder = {i: (links[i], params.link_origin_arc_length_m(i)) for i in range(n)}
+    holder[-1] = (mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "base"), 0.0)
     for w in wrenches:
         if not 0 < w.arc_length_m <= params.total_length_m + 1e-12:
             raise ValueError(f"wrench at s = {w.arc_length_m} m is outside (0, {params.total_length_m}] m")
@@ -172,9 +176,8 @@ def solve_static(
     for step in range(1, math.ceil(max_time_s / dt) + 1):
         data.xfrc_applied[:] = 0.0
         for w in wrenches:
-            k = min(int(w.arc_length_m / l_m), n - 1)
-            body = links[k]
-            point = data.xpos[body] + data.xmat[body].reshape(3, 3) @ np.array([0.0, 0.0, -(w.arc_length_m - k * l_m)])
+            body, origin_m = holder[params.link_at(w.arc_length_m, plain_rod)]
+            point = data.xpos[body] + data.xmat[body].reshape(3, 3) @ np.array([0.0, 0.0, -(w.arc_length_m - origin_m)])
             force = np.asarray(w.force_n, dtype=float)
             data.xfrc_applied[body, :3] += force
             data.xfrc_applied[body, 3:] += np.asarray(w.moment_nm) + np.cross(point - data.xipos[body], force)
@@ -191,8 +194,15 @@ def solve_static(
             f" in {rest_window_s} s); raise max_time_s or the joint damping"
         )
     mujoco.mj_forward(model, data)
-    positions = np.vstack([data.xpos[links], data.site_xpos[tip][None]])
-    rotations = np.concatenate([data.xmat[links].reshape(n, 3, 3), data.xmat[links[-1]].reshape(1, 3, 3)])
+    if params.node_centred:  # link frames at the nodes l, 2l, ..., L
+        stations = [holder[-1][0], *links]
+    else:  # link frames at the joints 0, l, ..., L - l; the tip at the last link's end
+        stations = links
+    positions = data.xpos[stations]
+    rotations = data.xmat[stations].reshape(-1, 3, 3)
+    if not params.node_centred:
+        positions = np.vstack([positions, data.site_xpos[tip][None]])
+        rotations = np.concatenate([rotations, data.xmat[links[-1]].reshape(1, 3, 3)])
     return StaticResult(
         arc_length_m=np.arange(n + 1) * l_m,
         positions_m=positions,

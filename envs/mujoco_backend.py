@@ -238,6 +238,13 @@ class MujocoBackend:
             ]
         )
         self._robot_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in set(self._link_bodies.tolist())])
+        # A chain with its links centred on the nodes (RobotParams.joint_placement "node_centred")
+        # has its tip at the last link's frame origin and the rod's first piece rigid with the base
+        # (geom base_stub): its backbone points are the base and the link origins.
+        self._base_body = m.body("base").id
+        self._nodes_from_base = not np.any(m.site_pos[self._tip_site])
+        if self._nodes_from_base and mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "base_stub") >= 0:
+            self._robot_geoms = np.append(self._robot_geoms, m.geom("base_stub").id)
         # Actuator k drives cable (segment s, name n); servo j = 2*(s-1) + (0 for a/c, 1 for b/d).
         self._cable_servo = np.zeros(m.nu, dtype=int)
         self._cable_sign = np.zeros(m.nu)
@@ -395,8 +402,11 @@ class MujocoBackend:
 
     # -- ground truth ----------------------------------------------------------------------
     def backbone_m(self) -> np.ndarray:
-        """(n_links + 1, 3) backbone centre-line points, base to tip (joint centres and tip)."""
+        """(n_links + 1, 3) backbone centre-line points at the nodes, base to tip (the joint centres
+        and the tip; for a "node_centred" chain the base and the link centres, the last one the tip)."""
         pts = self.data.xpos[self._link_bodies]
+        if self._nodes_from_base:
+            return np.concatenate([self.data.xpos[self._base_body][None], pts], axis=0)
         return np.concatenate([pts, self.data.site_xpos[self._tip_site][None]], axis=0)
 
     def contact(self) -> bool:

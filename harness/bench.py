@@ -9,12 +9,15 @@ import numpy as np
 from continuum_bench.envs.env import TendonRobotEnv
 
 
-def bench_env(n_steps: int = 200, seed: int = 0, repeats: int = 5, warmup_s: float = 2.0) -> dict:
-    """Median over `repeats` runs of `n_steps` random-command control steps, per obs mode."""
+def bench_env(
+    n_steps: int = 200, seed: int = 0, repeats: int = 5, warmup_s: float = 2.0, scene_path: str | None = None
+) -> dict:
+    """Median over `repeats` runs of `n_steps` random-command control steps, per obs mode (on the
+    scene at `scene_path`; None = the benchmark's)."""
     rng = np.random.default_rng(seed)
     results = {}
     for mode in ("image", "projected"):
-        env = TendonRobotEnv(obs_mode=mode)
+        env = TendonRobotEnv(obs_mode=mode, **({"scene_path": str(scene_path)} if scene_path else {}))
         env.reset(seed=seed)
         t_warm = time.perf_counter()
         while time.perf_counter() - t_warm < warmup_s:  # warm-up: GL context, caches, CPU clock

@@ -282,6 +282,12 @@ def _add_bench(sub) -> None:
     b.add_argument("--steps", type=COUNT, default=200, help="timed control steps per mode (default 200)")
     b.add_argument("--seed", type=NON_NEGATIVE, default=0)
     b.add_argument("--repeats", type=COUNT, default=5, help="timed runs per mode; the median is reported (default 5)")
+    b.add_argument(
+        "--scene",
+        default=None,
+        help="scene.xml to load instead of the benchmark's (e.g. one written by `python -m "
+        "continuum_bench.assets.generate --out DIR --joint-placement node_centred`)",
+    )
     b.add_argument("--json", action="store_true", help="print the results as JSON")
     b.set_defaults(func=commands.cmd_bench_env)
     b = bsub.add_parser(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from continuum_bench.assets.params import JOINT_PLACEMENTS, RobotParams
 from continuum_bench.envs.env import OBS_MODES
 from continuum_bench.harness import commands
 from continuum_bench.harness.cli_types import COUNT, NON_NEGATIVE
@@ -55,6 +56,21 @@ def add_validate_parser(sub) -> None:
         "--study-cases", type=COUNT, default=8, help="robot and rod cases per link count of the study (default 8)"
     )
     v.add_argument("--seed", type=NON_NEGATIVE, default=0)
+    v.add_argument(
+        "--joint-placement",
+        choices=JOINT_PLACEMENTS,
+        default=RobotParams().joint_placement,
+        help="where the chain's joints sit (assets/params.py JOINT_PLACEMENTS): link_start, the benchmark's robot "
+        "(default), or node_centred (links centred on the nodes, disks at link centres); the load cases stay "
+        "those of the benchmark's robot",
+    )
+    v.add_argument(
+        "--disk-joint-offset",
+        type=float,
+        default=RobotParams().disk_joint_offset_links,
+        help="node_centred only: distance of the joints next to a disk from it, in links "
+        f"(default {RobotParams().disk_joint_offset_links}; 0.5: every joint at its element's midpoint)",
+    )
     v.add_argument(
         "--out", default="results/validate/physics", help="results folder (default results/validate/physics)"
     )

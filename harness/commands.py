@@ -29,7 +29,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def cmd_bench_env(args: argparse.Namespace) -> int:
     from continuum_bench.harness.bench import bench_env
 
-    res = bench_env(n_steps=args.steps, seed=args.seed, repeats=args.repeats)
+    res = bench_env(n_steps=args.steps, seed=args.seed, repeats=args.repeats, scene_path=args.scene)
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
@@ -313,12 +313,17 @@ def cmd_validate_physics(args: argparse.Namespace) -> int:
     disks = RobotParams().disks_per_segment
     if any(n % disks for n in args.links):
         raise ValueError(f"--links must be multiples of the {disks} spacer disks per segment, got {args.links}")
+    chain = {}
+    if args.joint_placement != RobotParams().joint_placement:
+        chain = {"joint_placement": args.joint_placement, "disk_joint_offset_links": args.disk_joint_offset}
+    RobotParams(**chain)  # ValueError naming a bad option before the long run
     res = validate_physics(
         robot_cases=args.robot_cases,
         rod_cases=args.rod_cases,
         seed=args.seed,
         links=tuple(args.links),
         study_cases=args.study_cases,
+        chain=chain,
     )
     out = write_physics_validation(res, args.out)
     print(dumps(res) if args.json else format_physics_validation(res))

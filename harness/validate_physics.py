@@ -61,6 +61,11 @@ RODS = {
 }
 
 
+def chain_params(chain: dict | None = None, **fields) -> RobotParams:
+    """The robot's RobotParams with the chain options of `chain` (e.g. joint_placement) and `fields`."""
+    return RobotParams(**(chain or {}), **fields)
+
+
 def _timestep_s(links_per_segment: int) -> float:
     """The study's physics step (s): the default step, scaled down for finer chains than the default."""
     default = RobotParams()
@@ -175,10 +180,15 @@ def random_rod_case(rng: np.random.Generator, index: int) -> dict:
     return {"rod": name, "gravity_m_s2": tuple(direction() * 9.81), "wrenches": wrenches}
 
 
-def rod_case(case: dict, links_per_segment: int) -> tuple[np.ndarray, object, object]:
-    """MuJoCo vs reference for a plain-rod case: (error % of L at the stations, StaticResult, reference)."""
+def rod_case(case: dict, links_per_segment: int, chain: dict | None = None) -> tuple[np.ndarray, object, object]:
+    """MuJoCo vs reference for a plain-rod case: (error % of L at the stations, StaticResult, reference).
+
+    `chain`: RobotParams chain options (joint_placement, ...); None = the benchmark's chain."""
     p = rod_params(
-        **RODS[case["rod"]], links_per_segment=links_per_segment, physics_timestep_s=_timestep_s(links_per_segment)
+        **RODS[case["rod"]],
+        links_per_segment=links_per_segment,
+        physics_timestep_s=_timestep_s(links_per_segment),
+        **(chain or {}),
     )
     sim = solve_static(p, plain_rod=True, gravity_m_s2=case["gravity_m_s2"], wrenches=case["wrenches"])
     rod = hanging_rod(p, p.rod_line_density_kg_m)
@@ -233,9 +243,10 @@ def first_bending_frequency(p: RobotParams, duration_s: float = 3.0, amplitude: 
     model = build_model(p, plain_rod=True, gravity_m_s2=(0.0, 0.0, 0.0))
     data = mujoco.MjData(model)
     n, l_m = p.n_links, p.link_length_m
+    s_joint = p.joint_arc_lengths_m(plain_rod=True)
     for i in range(n):
         joint = model.joint(f"{p.link_body_name(i)}_by")
-        moment_share = (p.total_length_m - i * l_m) / p.total_length_m
+        moment_share = (p.total_length_m - s_joint[i]) / p.total_length_m
         data.qpos[model.jnt_qposadr[joint.id]] = 3 * amplitude * moment_share * l_m / p.total_length_m
     tip = model.site("tip").id
     xs = []
@@ -250,12 +261,18 @@ def first_bending_frequency(p: RobotParams, duration_s: float = 3.0, amplitude: 
     return (len(t) - 1) / (t[-1] - t[0])
 
 
-def check_frequencies() -> list[dict]:
+def check_frequencies(chain: dict | None = None) -> list[dict]:
     """MuJoCo vs Euler-Bernoulli for each plain rod, undamped, without and with the robot's armature."""
     rows = []
     for name, spec in RODS.items():
         for armature in (0.0, RobotParams().joint_armature_kgm2):
-            p = rod_params(**spec, joint_damping_nms_rad=0.0, joint_armature_kgm2=armature, physics_timestep_s=5e-5)
+            p = rod_params(
+                **spec,
+                joint_damping_nms_rad=0.0,
+                joint_armature_kgm2=armature,
+                physics_timestep_s=5e-5,
+                **(chain or {}),
+            )
             theory = closed_forms.first_bending_frequency_hz(
                 p.total_length_m, p.bending_stiffness_nm2, p.rod_line_density_kg_m
             )
@@ -274,9 +291,9 @@ def check_frequencies() -> list[dict]:
     return rows
 
 
-def physics_real_time_factor(links_per_segment: int, duration_s: float = 2.0) -> float:
+def physics_real_time_factor(links_per_segment: int, duration_s: float = 2.0, chain: dict | None = None) -> float:
     """Simulated / wall time of `mj_step` for the robot at this link count (servo cables at rest)."""
-    p = RobotParams(links_per_segment=links_per_segment, physics_timestep_s=_timestep_s(links_per_segment))
+    p = chain_params(chain, links_per_segment=links_per_segment, physics_timestep_s=_timestep_s(links_per_segment))
     model = build_model(p, plain_rod=False)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
@@ -323,12 +340,18 @@ def validate_physics(
     links: tuple[int, ...] = (4, 8, 16, 32),
     study_cases: int = 8,
     progress: bool = True,
+    chain: dict | None = None,
 ) -> dict:
-    """Run every check (module docstring); returns the results as plain data (JSON-ready)."""
+    """Run every check (module docstring); returns the results as plain data (JSON-ready).
+
+    `chain`: RobotParams chain options of the simulated chain (e.g. {"joint_placement":
+    "node_centred"}) for the robot, the rods, the frequencies and the study; None = the benchmark's
+    robot. The robot's load cases are drawn on the benchmark's robot either way."""
     rng = np.random.default_rng(seed)
     t_start = time.perf_counter()
-    res: dict = {"seed": seed, "bars": BARS, "closed_forms": check_closed_forms(), "frequency": check_frequencies()}
-    p = RobotParams()
+    res: dict = {"seed": seed, "bars": BARS, "chain": dict(chain or {})}
+    res |= {"closed_forms": check_closed_forms(), "frequency": check_frequencies(chain)}
+    p = chain_params(chain)
     names = list(TENSION_FAMILIES)
     family_of = [names[i % len(names)] for i in range(robot_cases)]
     drawn = {name: iter(TENSION_FAMILIES[name](family_of.count(name), rng)) for name in names}
@@ -382,12 +405,12 @@ def validate_physics(
     rod_specs = [random_rod_case(rng, i) for i in range(rod_cases)]
     rod_errors: dict[str, list] = {name: [] for name in RODS}
     for case in tqdm(rod_specs, desc="validate physics: rods", unit="case", disable=not progress):
-        rod_errors[case["rod"]].append(rod_case(case, p.links_per_segment)[0])
+        rod_errors[case["rod"]].append(rod_case(case, p.links_per_segment, chain)[0])
     res["rod"] = {name: _summary(e) for name, e in rod_errors.items() if e}
     res["rod_meets_bars"] = bool(all(v["tip_mean_pct"] <= BARS["rod_tip_mean_pct"] for v in res["rod"].values()))
     study = []
     for n in tqdm(links, desc="validate physics: convergence", unit="count", disable=not progress):
-        pn = RobotParams(links_per_segment=n, physics_timestep_s=_timestep_s(n))
+        pn = chain_params(chain, links_per_segment=n, physics_timestep_s=_timestep_s(n))
         robot_e, robot_unsettled = _settled(
             lambda t, pn=pn: robot_case(pn, t, routings=("disks",))["disks"][1], tensions[:study_cases]
         )
@@ -396,10 +419,10 @@ def validate_physics(
             "timestep_s": pn.physics_timestep_s,
             "robot": _summary(robot_e) if robot_e else None,
             "robot_not_at_rest": robot_unsettled,
-            "physics_real_time_factor": physics_real_time_factor(n),
+            "physics_real_time_factor": physics_real_time_factor(n, chain=chain),
         }
         if n <= ROD_STUDY_MAX_LINKS:
-            rod_e, rod_unsettled = _settled(lambda c, n=n: rod_case(c, n)[0], rod_specs[:study_cases])
+            rod_e, rod_unsettled = _settled(lambda c, n=n: rod_case(c, n, chain)[0], rod_specs[:study_cases])
             row |= {"rod": _summary(rod_e) if rod_e else None, "rod_not_at_rest": rod_unsettled}
         study.append(row)
     res["convergence"] = study

@@ -14,6 +14,9 @@ def format_physics_validation(res: dict) -> str:
     """Plain-text tables of every check."""
     bars = res["bars"]
     lines = [f"Cosserat reference vs closed forms (tip error, % of length; bar <= {bars['closed_form_pct']} %)"]
+    if res.get("chain"):  # a chain option other than the benchmark's robot (RobotParams fields)
+        options = ", ".join(f"{k}={v}" for k, v in res["chain"].items())
+        lines.insert(0, f"chain: {options} (not the benchmark's; the load cases are drawn on the benchmark's robot)")
     lines += [f"  {r['case']:42s} {r['error_pct']:.2e} %" for r in res["closed_forms"]]
     lines.append(
         f"first bending frequency, MuJoCo vs Euler-Bernoulli (default links; bar within {bars['frequency_pct']} %)"
