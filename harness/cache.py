@@ -7,7 +7,12 @@ Files under `cache_dir` (default results/cache):
     rl_{algo}_seed{seed}_{key}/                           model.json + policy.pt (+ SB3's model.zip)
 {key} (`entry_key`) is 10 hex digits of the SHA-256 of every input that changes the entry: all
 training settings (NodeConfig, DvikConfig, RlConfig), the checkpoint schema version and, for
-models trained on the exploration data, the dataset's file name and CollectConfig. Models also
+models trained on the exploration data, the dataset's file name and CollectConfig.
+Every entry depends on the simulated robot: `robot_sha256` hashes the MJCF the env loads
+(scene.xml and the files it includes, as text). For the robot the cache was first built on
+(`LEGACY_ROBOT_SHA256`, the committed assets) names and keys stay as above; for any other robot
+the dataset's name ends in `_mjcf{10 hex digits of the hash}` and every {key} includes the hash, so
+a regenerated robot.xml never reuses another robot's data or models. Models also
 record the SHA-256 of the dataset file they were trained on (`dataset_sha256` in their metadata):
 a cached model whose dataset file has since changed is trained again. Every hit is logged with
 its key. A cached file that cannot be used (`CheckpointError`, `DatasetError`: older schema,
@@ -20,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict
@@ -59,12 +65,47 @@ def cache_lock(entry: Path, log=print) -> Iterator[None]:
         lock.release()
 
 
+# SHA-256 (`robot_sha256`) of the MJCF every cache entry without a robot hash in its name or key was
+# built on: the benchmark's robot.xml and scene.xml as committed with 8 link_start links per segment.
+# Keep it when the assets change: it is what keeps the older entries apart from the new robot's.
+LEGACY_ROBOT_SHA256 = "00effd0807374e55ab2666b8baa0e4b30f3258596e3a02860e243347d91a51be"
+_INCLUDE = re.compile(r"<include\s+file\s*=\s*['\"]([^'\"]+)['\"]")
+
+
+def robot_sha256(scene_path: str | Path | None = None) -> str:
+    """SHA-256 hex digest of the MJCF the env loads (default: SimConfig's scene.xml): each file's
+    name and bytes, the scene first, then the files it includes in order (recursively)."""
+    if scene_path is None:
+        from continuum_bench.envs.mujoco_backend import SimConfig
+
+        scene_path = SimConfig().scene_path
+    h, seen = hashlib.sha256(), set()
+
+    def add(path: Path) -> None:
+        if path in seen:
+            return
+        seen.add(path)
+        text = path.read_bytes()
+        h.update(path.name.encode() + b"\0" + text + b"\0")
+        for name in _INCLUDE.findall(text.decode()):
+            add(path.parent / name)
+
+    add(Path(scene_path))
+    return h.hexdigest()
+
+
+def robot_tag(scene_path: str | Path | None = None) -> str:
+    """The empty string for the robot of LEGACY_ROBOT_SHA256, else `_mjcf` + 10 hex digits of `robot_sha256`."""
+    digest = robot_sha256(scene_path)
+    return "" if digest == LEGACY_ROBOT_SHA256 else f"_mjcf{digest[:10]}"
+
+
 def dataset_path(cfg: CacheSettings) -> Path:
     """Cache file of the exploration data; the schema version is in the name, so switching code
-    versions does not re-collect over the other version's file."""
+    versions does not re-collect over the other version's file, and so is the robot (`robot_tag`)."""
     from continuum_bench.selfmodel.dataset import SCHEMA_VERSION
 
-    return Path(cfg.cache_dir) / f"dataset_v{SCHEMA_VERSION}_n{cfg.n_samples}_seed{cfg.seed}.npz"
+    return Path(cfg.cache_dir) / f"dataset_v{SCHEMA_VERSION}_n{cfg.n_samples}_seed{cfg.seed}{robot_tag()}.npz"
 
 
 def ensure_dataset(cfg: CacheSettings, log=print):
@@ -137,8 +178,12 @@ def _selfmodels(cfg: CacheSettings, node_cfg, key: str, ckpt_path: Path, log):
 def entry_key(config, schema_version: int, data: CacheSettings | None = None) -> str:
     """10 hex digits of the SHA-256 of a cache entry's inputs: its training config (a dataclass),
     its checkpoint schema version and, when it is trained on the exploration data (`data`), the
-    dataset's cache file name and the CollectConfig that makes it."""
+    dataset's cache file name and the CollectConfig that makes it; the robot's `robot_sha256`
+    unless it is the legacy robot's (whose keys therefore stay as they were)."""
     inputs: dict = {"kind": type(config).__name__, "config": asdict(config), "schema_version": schema_version}
+    digest = robot_sha256()
+    if digest != LEGACY_ROBOT_SHA256:
+        inputs["robot_sha256"] = digest
     if data is not None:
         from continuum_bench.selfmodel.dataset import CollectConfig
 

@@ -75,8 +75,10 @@ def cmd_collect(args: argparse.Namespace) -> int:
     elif args.obs_mode == "image":
         out = cached_dataset_path(args.samples, args.seed)  # what eval with these settings would collect
     else:
+        from continuum_bench.harness.cache import robot_tag
+
         out = cached_dataset_path(args.samples, args.seed).with_name(
-            f"dataset_projected_n{args.samples}_seed{args.seed}.npz"
+            f"dataset_projected_n{args.samples}_seed{args.seed}{robot_tag()}.npz"
         )
     if out.exists() and not args.force:
         raise FileExistsError(f"{out} exists; pass --force to overwrite it, or --out another file")
