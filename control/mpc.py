@@ -385,11 +385,24 @@ class PredictiveController(HybridController):
         still = float(np.abs(self._last_du).max()) < c.stuck_du
         self._stuck = self._stuck + 1 if (planning and off and still) else 0
 
+    def _hybrid_clear(self, hybrid_plan: np.ndarray, u_hybrid: np.ndarray, s: np.ndarray, scene) -> np.ndarray:
+        """Send the hybrid law's command: its plan (row HYBRID of s) is predicted clear of the margin."""
+        self._plan = self._best = hybrid_plan
+        self.last_terms = {
+            **self.last_terms,
+            "avoid": False,
+            "mpc": True,
+            "clearance": float(s[HYBRID].min()),  # px, or mm in 3D (`clearance_space`)
+            "clearance_space": self._space(scene),
+        }
+        return u_hybrid
+
     def _decide(self, obs: ControllerInput) -> np.ndarray:
         c = self.mpc
         _, _, u = self._state(obs)
         js, jp = self.jacobians(obs)
         du, terms = self.hybrid_rate(obs, js, jp)
+        planning = bool(self.last_terms.get("avoid"))  # the last period planned (read before it is replaced)
         self.last_terms = {**terms, "avoid": False}
         u_hybrid = self.integrate(u, du)
         tip_null = np.eye(N_INPUTS) - damped_pinv(jp, self.config.pinv_damping_tip_m) @ jp
@@ -415,19 +428,13 @@ class PredictiveController(HybridController):
                 return action
         if scene is not None and scene.get("kind") != "static" and c.moving_body == "descent":
             return null_space.descend(self, obs, u, hold, jp, obstacle, scene)
-        if c.hybrid_when_clear:  # the hybrid law's plan alone first: far from the obstacle nothing else is needed
+        # the hybrid law's plan alone first: far from the obstacle nothing else is needed; while the
+        # last period planned, the check is made on the batch's HYBRID row instead (one solve fewer)
+        if c.hybrid_when_clear and not planning:
             ys, _ = self._rollout(obs, np.stack([hybrid_plan, hold]))
             s = self._safety(ys, obstacle, scene)
             if s[HYBRID].min() >= self._margins(scene)[0]:
-                self._plan = self._best = hybrid_plan
-                self.last_terms = {
-                    **self.last_terms,
-                    "avoid": False,
-                    "mpc": True,
-                    "clearance": float(s[HYBRID].min()),  # px, or mm in 3D (`clearance_space`)
-                    "clearance_space": self._space(scene),
-                }
-                return u_hybrid
+                return self._hybrid_clear(hybrid_plan, u_hybrid, s, scene)
         structured = self._structured(obs, u, u_hybrid, js, jp)
         best_cost, best_plan, best_pred, s_best = np.inf, None, None, None
         for it in range(c.iterations):
@@ -438,6 +445,8 @@ class PredictiveController(HybridController):
             )
             ys, yp = self._rollout(obs, plans)
             s = self._safety(ys, obstacle, scene)
+            if it == 0 and c.hybrid_when_clear and planning and s[HYBRID].min() >= self._margins(scene)[0]:
+                return self._hybrid_clear(hybrid_plan, u_hybrid, s, scene)
             shape_term, other = self._tracking_costs(obs, plans, ys, yp)
             cost = c.shape_weight_near_obstacle * shape_term + other + self._barrier(s, scene).sum(-1)
             i = int(np.argmin(cost))
