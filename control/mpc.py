@@ -440,12 +440,14 @@ class PredictiveController(HybridController):
         for it in range(c.iterations):
             fixed = [hybrid_plan, hold, warm, *structured]  # rows HYBRID, HOLD, WARM first
             n, std = c.samples - len(fixed), c.noise_std / (1 + it)
+            rng_state = self._rng.bit_generator.state  # only periods that plan consume random plans
             plans = mpc_candidates.with_random_plans(
                 self._rng, u, mean, fixed, n, std, tip_null, tip_plan, c.null_space_fraction, lim
             )
             ys, yp = self._rollout(obs, plans)
             s = self._safety(ys, obstacle, scene)
             if it == 0 and c.hybrid_when_clear and planning and s[HYBRID].min() >= self._margins(scene)[0]:
+                self._rng.bit_generator.state = rng_state
                 return self._hybrid_clear(hybrid_plan, u_hybrid, s, scene)
             shape_term, other = self._tracking_costs(obs, plans, ys, yp)
             cost = c.shape_weight_near_obstacle * shape_term + other + self._barrier(s, scene).sum(-1)
