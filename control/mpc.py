@@ -52,7 +52,9 @@ the plans without a predicted contact (λ = `temperature` × their median cost s
 sent is the first step of the lowest-cost plan. Far from the obstacle (HYBRID's predicted s_k ≥ m
 over the whole horizon), and whenever no obstacle has been seen, the hybrid law's command is sent
 as it is (`hybrid_when_clear`): node_mpc equals the paper's law (control/hybrid.py) wherever the
-obstacle does not matter.
+obstacle does not matter. The check rolls out HYBRID and HOLD alone, or, while the last period
+planned, is read from the batch's HYBRID row (one solve instead of two; the random plans drawn
+for it are given back, so the results do not depend on which).
 
 Readings taken: the obstacle's image radius comes from the encoder (`obstacle_radius_px`); a view
 where the obstacle was never seen counts as clear; a view where it was seen and is now hidden keeps
