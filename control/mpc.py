@@ -366,6 +366,14 @@ class PredictiveController(HybridController):
         other += c.ddu_weight * (ddu**2).sum((-1, -2))
         return shape_term, other
 
+    def _score(self, obs: ControllerInput, plans: np.ndarray, obstacle, scene: dict | None):
+        """J (K,), every member's predicted shapes (E, K, H, 24) and s (K, H) of (K, H, 6) plans
+        (row HOLD the held command: the delta predictions need it)."""
+        ys, yp = self._rollout(obs, plans)
+        s = self._safety(ys, obstacle, scene)
+        shape_term, other = self._tracking_costs(obs, plans, ys, yp)
+        return self.mpc.shape_weight_near_obstacle * shape_term + other + self._barrier(s, scene).sum(-1), ys, s
+
     # -- control -----------------------------------------------------------------------------
     def predict(self, obs: ControllerInput, state=None, episode_start=None, deterministic: bool = True):
         """SB3-style (action, state): the first command of the best predicted plan (module docstring)."""
@@ -446,13 +454,10 @@ class PredictiveController(HybridController):
             plans = mpc_candidates.with_random_plans(
                 self._rng, u, mean, fixed, n, std, tip_null, tip_plan, c.null_space_fraction, lim
             )
-            ys, yp = self._rollout(obs, plans)
-            s = self._safety(ys, obstacle, scene)
+            cost, ys, s = self._score(obs, plans, obstacle, scene)
             if it == 0 and c.hybrid_when_clear and planning and s[HYBRID].min() >= self._margins(scene)[0]:
                 self._rng.bit_generator.state = rng_state
                 return self._hybrid_clear(hybrid_plan, u_hybrid, s, scene)
-            shape_term, other = self._tracking_costs(obs, plans, ys, yp)
-            cost = c.shape_weight_near_obstacle * shape_term + other + self._barrier(s, scene).sum(-1)
             i = int(np.argmin(cost))
             if cost[i] < best_cost:
                 best_cost, best_plan, best_pred, s_best = float(cost[i]), plans[i], ys[:, i].mean(0), s[i]

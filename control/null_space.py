@@ -112,10 +112,8 @@ def descend(
         """Costs (K,), mean predicted shapes (K, H, 24) and clearances (K, H) of [tip plan, hold, ramps]."""
         ramps = tip_plan[None] + ramp[None] * directions[:, None, :]
         plans = mpc_candidates.feasible(u, np.concatenate([np.stack([tip_plan, hold]), ramps]), lim)
-        ys, yp = ctrl._rollout(obs, plans)  # rows HYBRID (the tip plan here) and HOLD first
-        s = ctrl._safety(ys, obstacle, scene)
-        shape_term, other = ctrl._tracking_costs(obs, plans, ys, yp)
-        return c.shape_weight_near_obstacle * shape_term + other + ctrl._barrier(s, scene).sum(-1), ys.mean(0), s
+        j, ys, s = ctrl._score(obs, plans, obstacle, scene)  # rows HYBRID (the tip plan here) and HOLD first
+        return j, ys.mean(0), s
 
     j, ys, s = costs(np.concatenate([basis, -basis]))
     g = (j[2 : 2 + TIP_DIM] - j[2 + TIP_DIM :]) / 2.0
