@@ -1,11 +1,12 @@
-"""node_mpc's moving-obstacle command (control/null_space.py): the online tip-Jacobian correction
-and the step length, on a linear robot whose tip response is known."""
+"""node_mpc's moving-obstacle command (control/null_space.py): the online tip-Jacobian correction on
+a linear robot whose tip response is known, and the body step down a known cost."""
 
 import numpy as np
 import pytest
 
 from continuum_bench.control.jacobians import damped_pinv
-from continuum_bench.control.null_space import NullSpaceConfig, TipJacobianCorrection, _parabola_argmin
+from continuum_bench.control.mpc import PredictiveController
+from continuum_bench.control.null_space import NullSpaceConfig, TipJacobianCorrection, _parabola_argmin, descend
 
 
 def _tip_law_errors(j_true: np.ndarray, j_model: np.ndarray, correct: bool, periods: int = 40) -> np.ndarray:
@@ -53,3 +54,46 @@ def test_null_space_config_refuses_bad_values():
     for bad in ({"jacobian_gain": 1.5}, {"decay": 1.5}, {"min_du": 0.0}, {"direction_memory": -1.0}):
         with pytest.raises(ValueError):
             NullSpaceConfig(**bad)
+
+
+class _Models:
+    control_dt_s = 0.05
+
+    def pair(self):
+        return self
+
+
+class _QuadraticCost(PredictiveController):
+    """J(plan) = Σ_k ‖u_k − goal‖²: the predicted cost of a robot whose best pose is `goal`."""
+
+    goal = np.zeros(6)
+
+    def _score(self, obs, plans, obstacle, scene):
+        j = ((plans - self.goal) ** 2).sum((-1, -2))
+        return j, np.zeros((1, *plans.shape[:2], 24)), np.full(plans.shape[:2], 30.0)
+
+
+def _descend_once(ctrl, jp: np.ndarray, u: np.ndarray) -> np.ndarray:
+    obs = {"shape": np.zeros(24), "tip": np.zeros(3), "tip_ref": np.zeros(3), "u": u}  # tip on its reference
+    hold = np.repeat(u[None], ctrl.mpc.horizon, axis=0)
+    return descend(ctrl, obs, u, hold, jp, None, {"kind": "moving"})
+
+
+def test_the_body_steps_down_the_cost_in_the_tips_null_space_within_the_cap():
+    rng = np.random.default_rng(2)
+    jp = rng.normal(0.0, 0.05, (3, 6))
+    null = np.eye(6) - np.linalg.pinv(jp) @ jp
+    ctrl = _QuadraticCost(_Models(), np.zeros((2, 2)), null_space_config=NullSpaceConfig(jacobian_gain=0.0))
+    cap = ctrl.mpc.body_step_cap
+    u = np.zeros(6)
+    ctrl.goal = null @ rng.normal(0.0, 1.0, 6)  # far: the full cap
+    step = _descend_once(ctrl, jp, u) - u
+    assert np.abs(jp @ step).max() < 1e-9  # the tip does not move (to first order)
+    cosine = step @ ctrl.goal / (np.linalg.norm(step) * np.linalg.norm(ctrl.goal))
+    assert cosine > 0.999  # straight down the cost
+    assert np.abs(step).max() == pytest.approx(cap)
+    ctrl.reset()
+    ctrl.goal = 0.2 * cap * ctrl.goal / np.abs(ctrl.goal).max()  # near: a shorter step, toward it
+    step = _descend_once(ctrl, jp, u) - u
+    assert 0.0 < np.abs(step).max() < 0.5 * cap
+    assert step @ ctrl.goal > 0
