@@ -131,15 +131,7 @@ def follow(ctrl, obs: dict, obstacle, scene: dict) -> np.ndarray | None:
         ctrl._detour, ctrl._detour_wait = None, d.retry_periods
         return None
     action, ctrl._detour = ctrl._detour[0], (ctrl._detour[1:] if len(ctrl._detour) > 1 else None)
-    ctrl.last_terms = {
-        **ctrl.last_terms,
-        "avoid": True,
-        "mpc": True,
-        "detour": True,
-        "clearance": float(s.min()),
-        "clearance_space": ctrl._space(scene),
-        "plan_shape_px": ys[:, 0].mean(0),
-    }
+    ctrl._note_plan(True, float(s.min()), scene, detour=True, plan_shape_px=ys[:, 0].mean(0))
     return action
 
 

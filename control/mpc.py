@@ -398,14 +398,20 @@ class PredictiveController(HybridController):
     def _hybrid_clear(self, hybrid_plan: np.ndarray, u_hybrid: np.ndarray, s: np.ndarray, scene) -> np.ndarray:
         """Send the hybrid law's command: its plan (row HYBRID of s) is predicted clear of the margin."""
         self._plan = self._best = hybrid_plan
+        self._note_plan(False, float(s[HYBRID].min()), scene)
+        return u_hybrid
+
+    def _note_plan(self, avoid: bool, clearance: float, scene: dict | None, **extra) -> None:
+        """Record in `last_terms` what this period's planning decided: whether it avoided (planned),
+        the sent plan's predicted clearance (px, or mm in 3D: `clearance_space`) and `extra` terms."""
         self.last_terms = {
             **self.last_terms,
-            "avoid": False,
+            "avoid": avoid,
             "mpc": True,
-            "clearance": float(s[HYBRID].min()),  # px, or mm in 3D (`clearance_space`)
+            "clearance": clearance,
             "clearance_space": self._space(scene),
+            **extra,
         }
-        return u_hybrid
 
     def _decide(self, obs: ControllerInput) -> np.ndarray:
         c = self.mpc
@@ -471,15 +477,8 @@ class PredictiveController(HybridController):
                 mean = plans[i]
         self._best = best_plan
         self._plan = mpc_candidates.feasible(u, mean[None], lim)[0]
-        self.last_terms = {
-            **self.last_terms,
-            "avoid": True,
-            "mpc": True,
-            "cost": best_cost,
-            "clearance": float(s_best.min()),
-            "clearance_space": self._space(scene),
-            "plan_shape_px": best_pred,  # (H, 24) the sent plan's predicted shapes (figures draw them)
-        }
+        # plan_shape_px (H, 24): the sent plan's predicted shapes (figures draw them)
+        self._note_plan(True, float(s_best.min()), scene, cost=best_cost, plan_shape_px=best_pred)
         if c.body_step_cap is None or scene is None or scene.get("kind") == "static":
             return best_plan[0]
         body = tip_null @ (best_plan[0] - u)

@@ -132,14 +132,8 @@ def descend(
     ctrl._plan = ctrl._best = tip_plan
     action = np.clip(u_tip + alpha * cap * d, -1.0, 1.0) if norm > 0 else u_tip
     ctrl._tip_jacobian.sent(tip, action - u)
-    ctrl.last_terms = {
-        **ctrl.last_terms,
-        "avoid": True,
-        "mpc": True,
-        "cost": float(j[HYBRID]),
-        "clearance": float(clear.min()),  # mm (3D)
-        "clearance_space": ctrl._space(scene),
-        "body_step": alpha * cap,
-        "plan_shape_px": plan_shape,  # (H, 24) the predicted shapes of the plan nearest the step sent
-    }
+    # plan_shape_px (H, 24): the predicted shapes of the probed plan nearest the step sent
+    ctrl._note_plan(
+        True, float(clear.min()), scene, cost=float(j[HYBRID]), body_step=alpha * cap, plan_shape_px=plan_shape
+    )
     return action
