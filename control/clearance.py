@@ -26,6 +26,13 @@ Barrier (`barrier`)
     B(s) = w_B (1 − s/m)² for s < m (m: the barrier margin, in the units of s), and a plan predicted
     closer than the hard margin (which covers the prediction error) costs `CONTACT_COST` × (1 +
     hard − s) more per period: a constraint, not a trade.
+
+Approach rate (`approach_penalty`)
+    A discrete-time control-barrier condition on h = s − hard: inside the margin a plan may close at
+    most the fraction γ of what is left per period, h_k ≥ (1 − γ) h_{k−1}, h_{−1} that of the
+    measured shape. It costs w Σ_k max(0, (1 − γ) h_{k−1} − h_k)² over the periods with s_k < m.
+    The models under-predict fast motion (docs/decisions.md §10d), so plans that dive to the hard
+    margin in a period or two touch; this keeps the last periods of an approach slow.
 """
 
 from __future__ import annotations
@@ -151,6 +158,15 @@ def barrier(s: np.ndarray, weight: float, margin: float, hard: float) -> np.ndar
     b = weight * np.clip(1.0 - s / margin, 0.0, None) ** 2
     inside = s < hard
     return np.where(inside, CONTACT_COST * (1.0 + hard - s) + b, b)
+
+
+def approach_penalty(s: np.ndarray, s_now: float, margin: float, hard: float, rate: float, weight: float) -> np.ndarray:
+    """(K,) cost of (K, H) clearances `s` closing faster than `rate` (γ) of h = s − `hard` per period
+    inside `margin`, starting from the measured clearance `s_now` (module docstring, "Approach rate")."""
+    h = s - hard
+    prev = np.concatenate([np.full((s.shape[0], 1), s_now - hard), h[:, :-1]], axis=1)
+    excess = np.clip((1.0 - rate) * prev - h, 0.0, None) * (s < margin)
+    return weight * (excess**2).sum(-1)
 
 
 def epipolar_clearance(

@@ -5,7 +5,7 @@ through the shape and tip NODE ensembles in one batched RK4 solve (`PairSolver.r
 ensemble member integrating its own trajectory, and scored:
 
     J(U) = Σ_k [ w_s ρ(ē_s,k / σ_s) + w_p ρ(‖x̂_p,k − x_p^d(t_k)‖ / σ_p) + B(s_k) ]
-           + w_Δ Σ_k ‖Δu_k‖² + w_ΔΔ Σ_k ‖Δu_k − Δu_{k−1}‖²,        ρ(x) = √(1 + x²) − 1
+           + w_Δ Σ_k ‖Δu_k‖² + w_ΔΔ Σ_k ‖Δu_k − Δu_{k−1}‖² [+ A(s)],   ρ(x) = √(1 + x²) − 1
 
 - Predictions in "delta" form (`prediction`): the measured state plus the plan's predicted change
   against holding the current command, x̃_k(U) = x + x̂_k(U) − x̂_k(hold). The models' absolute
@@ -23,6 +23,9 @@ ensemble member integrating its own trajectory, and scored:
   `static_hard_mm`; the obstacle triangulated from its last unoccluded sightings. Two overlapping
   views do not mean contact, and the obstacle witnesses pass where both views overlap. While a
   view's encoding is held (`shape_held`: the shape is stale there) only the image bound counts.
+  The approach is rate-limited (A(s), for the image clearance too): inside the margin a plan may
+  close at most `approach_rate` of its clearance above the hard margin per period (a discrete-time
+  control-barrier condition, penalized with `approach_weight`: `clearance.approach_penalty`).
   Two dead-end remedies: while the planner has held the command (largest change under `stuck_du`)
   with the shape more than `stuck_shape_px` off, the soft margin relaxes linearly to
   `stuck_margin_mm` over `stuck_relax_periods`; and after `DetourConfig.stuck_periods` such
@@ -125,6 +128,10 @@ class MpcConfig:
     static_clearance: str = "epipolar"  # "epipolar": the image bound or the curves' own epipolar 3D bound; "image"
     static_margin_mm: float = 15.0  # m of the barrier, mm between the surfaces
     static_hard_mm: float = 3.0  # plans predicted closer are refused
+    approach_rate: float | None = (
+        0.3  # γ: a plan may close this fraction of its clearance above the hard margin per period
+    )
+    approach_weight: float = 100.0  # per (mm or px)² of faster approach (clearance.approach_penalty)
     stuck_relax_periods: int = 20  # stuck (no command motion, shape off): margin relaxes over this many periods
     stuck_margin_mm: float = 6.0  # ... down to this
     stuck_du: float = 0.01  # a period counts as stuck below this largest command change
@@ -155,7 +162,10 @@ class MpcConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.approach_rate is not None and not 0 < self.approach_rate <= 1:
+            raise ValueError(f"approach_rate must be in (0, 1] or None, got {self.approach_rate}")
         for name in (
+            "approach_weight",
             "noise_std",
             "shape_weight",
             "shape_weight_near_obstacle",
@@ -372,7 +382,19 @@ class PredictiveController(HybridController):
         ys, yp = self._rollout(obs, plans)
         s = self._safety(ys, obstacle, scene)
         shape_term, other = self._tracking_costs(obs, plans, ys, yp)
-        return self.mpc.shape_weight_near_obstacle * shape_term + other + self._barrier(s, scene).sum(-1), ys, s
+        cost = self.mpc.shape_weight_near_obstacle * shape_term + other + self._barrier(s, scene).sum(-1)
+        return cost + self._approach(obs, s, obstacle, scene), ys, s
+
+    def _approach(self, obs: ControllerInput, s: np.ndarray, obstacle, scene: dict | None) -> np.ndarray | float:
+        """(K,) `clearance.approach_penalty` of the plans' clearances s (K, H) around a static obstacle
+        (image or epipolar clearance); 0 once it moves (3D clearance) or with `approach_rate` None."""
+        c = self.mpc
+        if c.approach_rate is None or (scene is not None and scene.get("kind") != "static"):
+            return 0.0
+        shape, _, _ = self._state(obs)
+        s_now = float(self._safety(shape[None, None, None], obstacle, scene)[0, 0])
+        margin, hard = self._margins(scene)
+        return clearance.approach_penalty(s, s_now, margin, hard, c.approach_rate, c.approach_weight)
 
     # -- control -----------------------------------------------------------------------------
     def predict(self, obs: ControllerInput, state=None, episode_start=None, deterministic: bool = True):

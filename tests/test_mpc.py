@@ -306,3 +306,38 @@ def test_goal_command_finds_the_reference_command_of_a_linear_robot():
     obs = {"shape": s0, "tip": t0, "u": np.zeros(N_INPUTS), "shape_ref": s0 + a @ u_ref, "tip_ref": t0 + c @ u_ref}
     goal = detour.goal_command(ctl, obs, iterations=40)
     np.testing.assert_allclose(goal[:2], u_ref[:2], atol=0.02)
+
+
+def test_approach_penalty_lets_a_plan_close_at_the_rate_and_prices_a_dive():
+    from continuum_bench.control.clearance import approach_penalty
+
+    margin, hard, rate, weight = 15.0, 3.0, 0.3, 100.0
+    s_now = 13.0  # 10 above the hard margin
+    at_rate = hard + 10.0 * (1 - rate) ** np.arange(1, 6)  # closes 30 % of what is left per period
+    dive = np.array([3.5, 3.5, 3.5, 3.5, 3.5])  # to just above the hard margin in one period
+    far = np.array([40.0, 30.0, 20.0, 16.0, 15.5])  # fast, but outside the margin
+    cost = approach_penalty(np.stack([at_rate, dive, far]), s_now, margin, hard, rate, weight)
+    assert cost[0] == pytest.approx(0.0, abs=1e-9)
+    assert cost[2] == 0.0
+    # period 1 may end 7 above the hard margin (0.5 is), then 0.35 (0.5 is: no further cost)
+    assert cost[1] == pytest.approx(weight * (7.0 - 0.5) ** 2)
+
+
+def test_the_approach_rate_applies_to_a_static_obstacle_only():
+    with pytest.raises(ValueError, match="approach_rate"):
+        MpcConfig(approach_rate=0.0)
+    s0, _, t0, _ = _shape_map()
+    obs = {"shape": s0, "tip": t0, "u": np.zeros(N_INPUTS)}
+    # 20 px beside the straight body in both views: 12.5 px clear (radius 5, half-width 2.5)
+    obstacle = (np.array([[148.0, 160.0], [148.0, 160.0]]), np.zeros((2, 2)), RADIUS_PX)
+    dive = np.array([[2.5, 2.5]])  # to just above the hard margin (2 px) in one period
+
+    def approach(mpc: MpcConfig, s: np.ndarray, scene):
+        return LinearMpc(_LinearModels(), BASE_PX, HybridConfig(), mpc, control_dt_s=DT_S)._approach(
+            obs, s, obstacle, scene
+        )
+
+    assert approach(MpcConfig(), dive, None)[0] > 0.0  # image clearance, static obstacle: priced
+    assert approach(MpcConfig(), dive + 30.0, None)[0] == 0.0  # outside the margin: free
+    assert approach(MpcConfig(), dive, {"kind": "3d"}) == 0.0  # the obstacle moves: the descent's business
+    assert approach(MpcConfig(approach_rate=None), dive, None) == 0.0
