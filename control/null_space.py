@@ -42,7 +42,7 @@ class NullSpaceConfig:
     jacobian_gain: float = 0.3  # γ of the Broyden update of the tip Jacobian's correction; 0: none
     decay: float = 0.95  # per period: the correction fades away from where it was measured
     min_du: float = 0.01  # steps below this (largest |Δu|) carry no information about the Jacobian
-    direction_memory: float = 1.0  # weight of last period's body direction against this period's descent
+    direction_memory: float = 1.5  # weight of last period's body direction against this period's descent
 
     def __post_init__(self):
         if not 0.0 <= self.jacobian_gain <= 1.0:
