@@ -7,6 +7,8 @@ from continuum_bench.envs.env import OBS_MODES
 from continuum_bench.harness import commands
 from continuum_bench.harness.cli_types import COUNT, NON_NEGATIVE
 
+STRICT_HELP = "exit with status 1 when a bar is missed (after writing the results), naming the bars"
+
 
 def add_validate_parser(sub) -> None:
     """`continuum-bench validate shape|physics`."""
@@ -20,7 +22,8 @@ def add_validate_parser(sub) -> None:
         description="Does the 24-number shape vector (both views' Bezier control points) determine the 3D "
         "backbone? Triangulates it (epipolar matching, envs/reconstruction.py) over random, planar "
         "(edge-on in one view) and S-shaped poses and compares it with the simulator's backbone: error per "
-        "backbone point (mm: mean, percentiles, max), the worst poses, a histogram and the worst pose.",
+        "backbone point (mm: mean, percentiles, max), the worst poses, a histogram and the worst pose. Exits 0 "
+        "whether or not the bars are met unless --strict.",
     )
     v.add_argument("--poses", type=COUNT, default=200, help="poses, drawn in turn from the 4 families (default 200)")
     v.add_argument("--seed", type=NON_NEGATIVE, default=0)
@@ -32,6 +35,7 @@ def add_validate_parser(sub) -> None:
     )
     v.add_argument("--out", default="results/validate/shape", help="results folder (default results/validate/shape)")
     v.add_argument("--json", action="store_true", help="print the results as JSON instead of the table")
+    v.add_argument("--strict", action="store_true", help=STRICT_HELP)
     v.set_defaults(func=commands.cmd_validate_shape)
     v = vsub.add_parser(
         "physics",
@@ -41,7 +45,8 @@ def add_validate_parser(sub) -> None:
         "under the cable tensions it works with (one case per random command) and plain steel and TPU rods under "
         "gravity and mid/tip wrenches against the reference; a convergence study over links per segment with the "
         "physics real-time factor of each. Errors in %% of the backbone length. Takes about 13 minutes with the "
-        "defaults on 2 cores. Exits 0 whether or not the bars are met (the tables and results.json say which).",
+        "defaults on 2 cores. Exits 0 whether or not the bars are met (the tables and results.json say which) "
+        "unless --strict.",
     )
     v.add_argument("--robot-cases", type=COUNT, default=50, help="load cases on the default robot (default 50)")
     v.add_argument("--rod-cases", type=COUNT, default=50, help="load cases on the plain rods (default 50)")
@@ -75,4 +80,5 @@ def add_validate_parser(sub) -> None:
         "--out", default="results/validate/physics", help="results folder (default results/validate/physics)"
     )
     v.add_argument("--json", action="store_true", help="print the results as JSON instead of the tables")
+    v.add_argument("--strict", action="store_true", help=STRICT_HELP)
     v.set_defaults(func=commands.cmd_validate_physics)

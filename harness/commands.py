@@ -298,12 +298,13 @@ def cmd_validate_shape(args: argparse.Namespace) -> int:
     print(dumps(res) if args.json else format_shape_validation(res))
     if not args.json:
         print(f"wrote {out / 'results.json'} and {out / 'shape_reconstruction.png'}")
-    return 0
+    missed = [] if res["summary"]["meets_bars"] else ["two-view reconstruction mean/p99"]
+    return _strict_status(args, missed)
 
 
 def cmd_validate_physics(args: argparse.Namespace) -> int:
     from continuum_bench.assets.params import RobotParams
-    from continuum_bench.harness.validate_physics import validate_physics
+    from continuum_bench.harness.validate_physics import missed_bars, validate_physics
     from continuum_bench.harness.validate_physics_report import (
         dumps,
         format_physics_validation,
@@ -331,4 +332,12 @@ def cmd_validate_physics(args: argparse.Namespace) -> int:
     print(dumps(res) if args.json else format_physics_validation(res))
     if not args.json:
         print(f"wrote {out / 'results.json'}, shapes.png, error_along_arc.png and convergence.png in {out}")
+    return _strict_status(args, missed_bars(res))
+
+
+def _strict_status(args: argparse.Namespace, missed: list[str]) -> int:
+    """`validate --strict`: 1 (and the missed bars on stderr) when a bar is missed; 0 otherwise."""
+    if args.strict and missed:
+        print(f"bars not met: {', '.join(missed)}", file=sys.stderr)
+        return 1
     return 0

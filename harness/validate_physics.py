@@ -291,6 +291,17 @@ def check_frequencies(chain: dict | None = None) -> list[dict]:
     return rows
 
 
+def missed_bars(res: dict) -> list[str]:
+    """The bars (`BARS`) that a `validate_physics` result misses, by name; [] when all are met."""
+    missed = [f"closed form {c['case']}" for c in res["closed_forms"] if not c["meets_bar"]]
+    missed += [f"frequency {f['rod']}" for f in res["frequency"] if f["meets_bar"] is False]
+    if not res["robot"]["meets_bars"]:
+        missed.append("robot tip/backbone")
+    if not res["rod_meets_bars"]:
+        missed.append("plain rod tip")
+    return missed
+
+
 def physics_real_time_factor(links_per_segment: int, duration_s: float = 2.0, chain: dict | None = None) -> float:
     """Simulated / wall time of `mj_step` for the robot at this link count (servo cables at rest)."""
     p = chain_params(chain, links_per_segment=links_per_segment, physics_timestep_s=_timestep_s(links_per_segment))

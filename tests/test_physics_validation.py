@@ -108,13 +108,35 @@ def test_statics_builder_errors_name_the_fix():
         solve_static(p, plain_rod=False, cable_tensions_n=np.r_[10.0, np.zeros(11)], max_time_s=0.05)
 
 
-def test_validate_physics_cli_writes_tables_and_figures(tmp_path):
+def test_missed_bars_names_every_bar_a_result_misses():
+    from continuum_bench.harness.validate_physics import missed_bars
+
+    res = {
+        "closed_forms": [{"case": "end_moment", "meets_bar": True}, {"case": "elastica", "meets_bar": True}],
+        "frequency": [{"rod": "steel", "meets_bar": True}, {"rod": "steel", "meets_bar": None}],
+        "robot": {"meets_bars": True},
+        "rod_meets_bars": True,
+    }
+    assert missed_bars(res) == []  # None: a row reported without a bar (with armature)
+    res["closed_forms"][1]["meets_bar"] = False
+    res["frequency"][0]["meets_bar"] = False
+    res["robot"]["meets_bars"] = False
+    res["rod_meets_bars"] = False
+    assert missed_bars(res) == ["closed form elastica", "frequency steel", "robot tip/backbone", "plain rod tip"]
+
+
+def test_validate_physics_cli_writes_tables_and_figures(tmp_path, capsys):
     from continuum_bench.harness.cli import main
+    from continuum_bench.harness.validate_physics import missed_bars
 
     out = tmp_path / "physics"
     args = ["validate", "physics", "--robot-cases", "2", "--rod-cases", "2", "--links", "4", "--study-cases", "1"]
-    assert main([*args, "--out", str(out)]) == 0
+    status = main([*args, "--out", str(out), "--strict"])
     res = json.loads((out / "results.json").read_text())
+    missed = missed_bars(res)
+    assert status == (1 if missed else 0)  # --strict: the exit status says whether every bar is met
+    err = capsys.readouterr().err
+    assert all(name in err for name in missed)
     assert all(r["meets_bar"] for r in res["closed_forms"])
     assert res["robot"]["summary"]["disks"]["cases"] == 2 and set(res["robot"]["families"]) == {
         "operating",

@@ -63,7 +63,7 @@ def test_validate_shape_cli_writes_table_json_and_figure(tmp_path, capsys):
     from continuum_bench.harness.cli import main
 
     out = tmp_path / "v"
-    assert main(["validate", "shape", "--poses", "8", "--obs-mode", "projected", "--out", str(out)]) == 0
+    assert main(["validate", "shape", "--poses", "8", "--obs-mode", "projected", "--out", str(out), "--strict"]) == 0
     text = capsys.readouterr().out
     assert "planar_ac" in text and "s_shape" in text and "bars mean <= 2.0 mm" in text
     res = json.loads((out / "results.json").read_text())
