@@ -387,12 +387,16 @@ class PredictiveController(HybridController):
 
     def _approach(self, obs: ControllerInput, s: np.ndarray, obstacle, scene: dict | None) -> np.ndarray | float:
         """(K,) `clearance.approach_penalty` of the plans' clearances s (K, H) around a static obstacle
-        (image or epipolar clearance); 0 once it moves (3D clearance) or with `approach_rate` None."""
+        (image or epipolar clearance); 0 once it moves (3D clearance) or with `approach_rate` None.
+        Row HOLD of s is the held command's: with delta predictions, the measured shape's clearance."""
         c = self.mpc
         if c.approach_rate is None or (scene is not None and scene.get("kind") != "static"):
             return 0.0
-        shape, _, _ = self._state(obs)
-        s_now = float(self._safety(shape[None, None, None], obstacle, scene)[0, 0])
+        if c.prediction == "delta":  # the held plan's prediction is the measured shape itself
+            s_now = float(s[HOLD, 0])
+        else:
+            shape, _, _ = self._state(obs)
+            s_now = float(self._safety(shape[None, None, None], obstacle, scene)[0, 0])
         margin, hard = self._margins(scene)
         return clearance.approach_penalty(s, s_now, margin, hard, c.approach_rate, c.approach_weight)
 

@@ -9,6 +9,8 @@ contact. The way around bends the body out of the obstacle in view 2 first.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -330,12 +332,18 @@ def test_the_approach_rate_applies_to_a_static_obstacle_only():
     obs = {"shape": s0, "tip": t0, "u": np.zeros(N_INPUTS)}
     # 20 px beside the straight body in both views: 12.5 px clear (radius 5, half-width 2.5)
     obstacle = (np.array([[148.0, 160.0], [148.0, 160.0]]), np.zeros((2, 2)), RADIUS_PX)
-    dive = np.array([[2.5, 2.5]])  # to just above the hard margin (2 px) in one period
+    dive = np.array([2.5, 2.5])  # to just above the hard margin (2 px) in one period
 
-    def approach(mpc: MpcConfig, s: np.ndarray, scene):
-        return LinearMpc(_LinearModels(), BASE_PX, HybridConfig(), mpc, control_dt_s=DT_S)._approach(
-            obs, s, obstacle, scene
-        )
+    def approach(mpc: MpcConfig, plan: np.ndarray, scene):
+        ctl = LinearMpc(_LinearModels(), BASE_PX, HybridConfig(), mpc, control_dt_s=DT_S)
+        s = np.stack([plan, np.full(2, 12.5)])  # row HOLD: the held command, where the body is now
+        for prediction in ("delta", "absolute"):  # absolute: the measured shape's clearance is computed
+            ctl.mpc = replace(mpc, prediction=prediction)
+            out = ctl._approach(obs, s, obstacle, scene)
+            if prediction == "delta":
+                first = out
+            np.testing.assert_allclose(out, first)
+        return first
 
     assert approach(MpcConfig(), dive, None)[0] > 0.0  # image clearance, static obstacle: priced
     assert approach(MpcConfig(), dive + 30.0, None)[0] == 0.0  # outside the margin: free
