@@ -128,9 +128,7 @@ class MpcConfig:
     static_clearance: str = "epipolar"  # "epipolar": the image bound or the curves' own epipolar 3D bound; "image"
     static_margin_mm: float = 15.0  # m of the barrier, mm between the surfaces
     static_hard_mm: float = 3.0  # plans predicted closer are refused
-    approach_rate: float | None = (
-        0.3  # γ: a plan may close this fraction of its clearance above the hard margin per period
-    )
+    approach_rate: float | None = 0.3  # γ: share of its clearance above the hard margin a plan may close per period
     approach_weight: float = 100.0  # per (mm or px)² of faster approach (clearance.approach_penalty)
     stuck_relax_periods: int = 20  # stuck (no command motion, shape off): margin relaxes over this many periods
     stuck_margin_mm: float = 6.0  # ... down to this

@@ -335,15 +335,15 @@ def test_the_approach_rate_applies_to_a_static_obstacle_only():
     dive = np.array([2.5, 2.5])  # to just above the hard margin (2 px) in one period
 
     def approach(mpc: MpcConfig, plan: np.ndarray, scene):
-        ctl = LinearMpc(_LinearModels(), BASE_PX, HybridConfig(), mpc, control_dt_s=DT_S)
         s = np.stack([plan, np.full(2, 12.5)])  # row HOLD: the held command, where the body is now
-        for prediction in ("delta", "absolute"):  # absolute: the measured shape's clearance is computed
-            ctl.mpc = replace(mpc, prediction=prediction)
-            out = ctl._approach(obs, s, obstacle, scene)
-            if prediction == "delta":
-                first = out
-            np.testing.assert_allclose(out, first)
-        return first
+        delta, absolute = (  # delta reads the measured clearance from row HOLD, absolute computes it
+            LinearMpc(
+                _LinearModels(), BASE_PX, HybridConfig(), replace(mpc, prediction=p), control_dt_s=DT_S
+            )._approach(obs, s, obstacle, scene)
+            for p in ("delta", "absolute")
+        )
+        np.testing.assert_allclose(delta, absolute)
+        return delta
 
     assert approach(MpcConfig(), dive, None)[0] > 0.0  # image clearance, static obstacle: priced
     assert approach(MpcConfig(), dive + 30.0, None)[0] == 0.0  # outside the margin: free
