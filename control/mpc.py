@@ -388,7 +388,7 @@ class PredictiveController(HybridController):
         (image or epipolar clearance); 0 once it moves (3D clearance) or with `approach_rate` None.
         Row HOLD of s is the held command's: with delta predictions, the measured shape's clearance."""
         c = self.mpc
-        if c.approach_rate is None or (scene is not None and scene.get("kind") != "static"):
+        if c.approach_rate is None or self._space(scene) == "3d":
             return 0.0
         if c.prediction == "delta":  # the held plan's prediction is the measured shape itself
             s_now = float(s[HOLD, 0])
