@@ -5,7 +5,10 @@
    half-way, and the draw is kept only if the obstacle centre is at least `obstacle_clear_m` plus
    its radius from the start and reference backbones and, in at least one view, more than
    `warning_distance_px` + 2 px from each of them (`image_distances`), so the reference is reached
-   only by passing it, and only if a witness is found (below). 15 s.
+   only by passing it, and only if a witness is found (below). 15 s. The reference is recorded
+   with the obstacle in place, as in the episode: where the obstacle touches the reference pose's
+   silhouette in a view, the encoder reports a different shape there (up to 16 px), and a
+   reference recorded without it would be a shape no pose measures (docs/decisions.md §11).
 4. self_motion (`self_motion_tasks`): the robot starts on a reference pose, holds its tip, and the
    obstacle moves toward the middle of its body (a random horizontal heading made perpendicular to
    the body's local tangent) at `self_motion_speed_m_s`, from `self_motion_approach_m` away to
@@ -124,7 +127,7 @@ def obstacle_tasks(
                 f"no solvable obstacle placement found in {cfg.max_draws} draws ({no_witness} had no witness); "
                 "raise TaskConfig.max_draws or relax the placement rules"
             )
-        ref = static_reference(env, u, seed, cfg)
+        ref = static_reference(env, u, seed, cfg, obstacle_m=p)  # in the episode's scene
         out.append(
             TaskInstance(
                 **constant_reference(
@@ -170,8 +173,8 @@ def self_motion_tasks(
     for i in tqdm(range(n), desc="certifying self-motion instances", unit="instance", leave=False):
         for draw in range(cfg.max_draws):  # noqa: B007  (the count is recorded below)
             u = rng.uniform(-0.6 * cfg.reference_u_max, 0.6 * cfg.reference_u_max, N_INPUTS)
-            ref = static_reference(env, u, int(rng.integers(2**31 - 1)), cfg)
-            bb = ref["backbone"]
+            ref_seed = int(rng.integers(2**31 - 1))
+            bb = static_reference(env, u, ref_seed, cfg)["backbone"]
             j = int(rng.integers(int(0.4 * len(bb)), int(0.7 * len(bb))))
             target = bb[j]
             tangent = bb[min(j + 1, len(bb) - 1)] - bb[max(j - 1, 0)]
@@ -188,6 +191,7 @@ def self_motion_tasks(
             raise RuntimeError(
                 f"no self-motion draw had a witness in {cfg.max_draws} draws; raise TaskConfig.max_draws"
             )
+        ref = static_reference(env, u, ref_seed, cfg, obstacle_m=path[0])  # in the episode's scene
         out.append(
             TaskInstance(
                 **constant_reference(

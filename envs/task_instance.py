@@ -6,8 +6,10 @@ the obstacle tasks, the witness that proves it solvable (envs/witness.py). Refer
 the controller is given the reference of the current time, `TaskInstance.observation_at(k)` =
 `*_ref[k − 1]` (docs/decisions.md §12). A static reference (`static_reference`) is what the robot
 itself did: driven to a command, held `TaskConfig.settle_steps` periods, its shape and tip averaged
-over `TaskConfig.average_frames` frames, recorded through the env the episodes run in (so it is
-reachable and is what the encoder reports for that pose). The task builders: envs/tasks.py
+over `TaskConfig.average_frames` frames, recorded through the env the episodes run in and in the
+scene they start in, the obstacle in place (so it is reachable and is what the encoder reports for
+that pose in that scene: an obstacle that touches the robot's silhouette in a view changes the
+encoding there, docs/decisions.md §11). The task builders: envs/tasks.py
 (regulation, tracking, the `TASKS` registry) and envs/obstacle_tasks.py (obstacle, self-motion).
 """
 
@@ -82,14 +84,23 @@ class TaskInstance:
         return out
 
 
-def static_reference(env: TendonRobotEnv, u: np.ndarray, seed: int, cfg: TaskConfig) -> dict:
+def static_reference(
+    env: TendonRobotEnv, u: np.ndarray, seed: int, cfg: TaskConfig, obstacle_m: np.ndarray | None = None
+) -> dict:
     """Settle at command u (`cfg.settle_steps` periods from reset(seed)), then average `cfg.average_frames` frames.
+
+    `obstacle_m` (3,) m: the obstacle's position during the recording (the episode's first one), so
+    that the reference is what the encoder reports for the pose with the obstacle in view; None:
+    no obstacle (it must not overlap the robot: `reset` raises ValueError then).
 
     Returns:
         {"shape" (24,) px, "tip" (3,) m: the averages; "backbone" (N, 3) m of the last frame, or
         None without ground truth; "images": view -> image of the last frame, or None}.
     """
-    obs, info = env.reset(seed=seed, options={"initial_u": u, "settle_steps": cfg.settle_steps})
+    options = {"initial_u": u, "settle_steps": cfg.settle_steps}
+    if obstacle_m is not None:
+        options["obstacle_m"] = np.asarray(obstacle_m, dtype=np.float64)
+    obs, info = env.reset(seed=seed, options=options)
     shapes, tips = [], []
     for _ in range(cfg.average_frames):
         obs, _, _, _, info = env.step(u)

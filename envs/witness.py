@@ -28,8 +28,10 @@ exactly, in any observation mode):
   obstacle's whole future path: it is a planner with perfect foresight and a perfect model.
 
 The bars' reference pose is measured in the same env: the robot settled at the reference command
-from the straight pose (projected shape, true tip); the image-mode reference of the task differs
-from it by the encoder's error, which is the controller's problem, not the task's.
+from the straight pose (projected shape, true tip). The image-mode reference of the task is the
+encoder's reading of that pose in the episode's scene (obstacle in place, envs/task_instance.py
+`static_reference`); it differs from the projected one by the encoder's error, which is the
+controller's problem, not the task's.
 """
 
 from __future__ import annotations
