@@ -173,8 +173,8 @@ def self_motion_tasks(
     for i in tqdm(range(n), desc="certifying self-motion instances", unit="instance", leave=False):
         for draw in range(cfg.max_draws):  # noqa: B007  (the count is recorded below)
             u = rng.uniform(-0.6 * cfg.reference_u_max, 0.6 * cfg.reference_u_max, N_INPUTS)
-            ref_seed = int(rng.integers(2**31 - 1))
-            bb = static_reference(env, u, ref_seed, cfg)["backbone"]
+            ref = static_reference(env, u, int(rng.integers(2**31 - 1)), cfg)
+            bb = ref["backbone"]
             j = int(rng.integers(int(0.4 * len(bb)), int(0.7 * len(bb))))
             target = bb[j]
             tangent = bb[min(j + 1, len(bb) - 1)] - bb[max(j - 1, 0)]
@@ -191,7 +191,6 @@ def self_motion_tasks(
             raise RuntimeError(
                 f"no self-motion draw had a witness in {cfg.max_draws} draws; raise TaskConfig.max_draws"
             )
-        ref = static_reference(env, u, ref_seed, cfg, obstacle_m=path[0])  # in the episode's scene
         out.append(
             TaskInstance(
                 **constant_reference(

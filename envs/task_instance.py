@@ -6,10 +6,10 @@ the obstacle tasks, the witness that proves it solvable (envs/witness.py). Refer
 the controller is given the reference of the current time, `TaskInstance.observation_at(k)` =
 `*_ref[k − 1]` (docs/decisions.md §12). A static reference (`static_reference`) is what the robot
 itself did: driven to a command, held `TaskConfig.settle_steps` periods, its shape and tip averaged
-over `TaskConfig.average_frames` frames, recorded through the env the episodes run in and in the
-scene they start in, the obstacle in place (so it is reachable and is what the encoder reports for
-that pose in that scene: an obstacle that touches the robot's silhouette in a view changes the
-encoding there, docs/decisions.md §11). The task builders: envs/tasks.py
+over `TaskConfig.average_frames` frames, recorded through the env the episodes run in (so it is
+reachable and is what the encoder reports for that pose). The obstacle task's reference is recorded
+with the obstacle in place (`obstacle_m`): where it touches the robot's silhouette in a view, the
+encoder reads that view differently (docs/decisions.md §11). The task builders: envs/tasks.py
 (regulation, tracking, the `TASKS` registry) and envs/obstacle_tasks.py (obstacle, self-motion).
 """
 

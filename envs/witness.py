@@ -29,7 +29,7 @@ exactly, in any observation mode):
 
 The bars' reference pose is measured in the same env: the robot settled at the reference command
 from the straight pose (projected shape, true tip). The image-mode reference of the task is the
-encoder's reading of that pose in the episode's scene (obstacle in place, envs/task_instance.py
+encoder's reading of that pose (the obstacle task's with the obstacle in place, envs/task_instance.py
 `static_reference`); it differs from the projected one by the encoder's error, which is the
 controller's problem, not the task's.
 """
