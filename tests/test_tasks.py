@@ -116,10 +116,10 @@ def test_witness_shape_error_is_the_benchmarks_per_view_error():
 def test_a_static_reference_is_what_the_encoder_reports_in_the_episodes_scene(tiny_tasks):
     """An obstacle in front of the robot in one view changes that view's encoding: the reference
     recorded with it in place is what the robot settled at the reference command then measures."""
-    from continuum_bench.envs import bezier
     from continuum_bench.envs.env import TendonRobotEnv
     from continuum_bench.envs.reconstruction import camera_centre
     from continuum_bench.envs.task_instance import static_reference
+    from continuum_bench.envs.witness import shape_error_px
 
     env = TendonRobotEnv(obs_mode="image")
     try:
@@ -130,13 +130,14 @@ def test_a_static_reference_is_what_the_encoder_reports_in_the_episodes_scene(ti
         towards_camera = (cam - tip) / np.linalg.norm(cam - tip)
         obstacle_m = tip + towards_camera * (env.backend.obstacle_radius_m + 0.025)  # hides the tip in view 1
         scene = static_reference(env, u, 3, tiny_tasks, obstacle_m=obstacle_m)
-        per_view = np.linalg.norm(bezier.split_shape_vector(scene["shape"] - free["shape"]), axis=-1).max(-1)
+        per_view = shape_error_px(scene["shape"], free["shape"])
         assert per_view[0] > 2.0 and per_view[1] < 0.5  # only the occluded view reads differently
         np.testing.assert_allclose(scene["tip"], free["tip"], atol=1e-3)  # the same pose
         obs, _ = env.reset(
             seed=5, options={"initial_u": u, "settle_steps": tiny_tasks.settle_steps, "obstacle_m": obstacle_m}
         )
-        now = np.linalg.norm(bezier.split_shape_vector(obs["shape"] - scene["shape"]), axis=-1).max()
-        assert now < 0.5  # the scene's reference is what the settled robot measures
+        assert (
+            max(shape_error_px(obs["shape"], scene["shape"])) < 0.5
+        )  # the scene's reference is what the settled robot measures
     finally:
         env.close()
