@@ -44,6 +44,7 @@ def test_certified_instances_replay_their_witness_without_contact(tiny_tasks):
     from continuum_bench.envs.env import TendonRobotEnv
     from continuum_bench.envs.tasks import build_tasks
     from continuum_bench.envs.witness import WITNESS_BARS, reference_pose
+    from continuum_bench.harness.metrics import BARS, episode_metrics
     from continuum_bench.harness.runner import run_episode
 
     class Replay(BaseController):
@@ -72,6 +73,10 @@ def test_certified_instances_replay_their_witness_without_contact(tiny_tasks):
             assert np.nanmin(rec.min_clearance_m) == pytest.approx(w.metrics.min_clearance_m, abs=1e-6)
             if inst.task == "obstacle":
                 assert w.metrics.min_clearance_m >= tiny_tasks.witness.min_clearance_m
+                # judged as every controller is, in image mode against the reference recorded in the
+                # episode's scene, the witness ends within the shape bar too
+                final_px = episode_metrics(rec)["shape_err_px"]["final_max"]
+                assert max(final_px) <= BARS["obstacle"]["final_shape_px"]
                 _, tip_ref = reference_pose(planner, inst.reference_u, inst.settle_steps)
                 assert np.linalg.norm(rec.tip_true[-1] - tip_ref) <= tiny_tasks.witness.tip_tol_m
             else:
