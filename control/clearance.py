@@ -227,15 +227,14 @@ def epipolar_clearance(
         lines = np.cross(e2, b)  # their epipolar lines in view 2
         lines /= np.maximum(np.linalg.norm(lines[:, :2], axis=-1, keepdims=True), 1e-12)
         curve = points // n_pts  # (M,) flat (E, K, H) index of each point's curve
-        cand = seg_near.reshape(n_curves, -1)[curve]  # (M, P-1) the near segments of the same curve
-        m, q = np.nonzero(cand)
-        poly = x[1].reshape(n_curves, n_pts, 2)
-        q0, q1 = poly[curve[m], q], poly[curve[m], q + 1]  # the view-2 segments
-        s0 = (lines[m, :2] * q0).sum(-1) + lines[m, 2]  # px from the line at both ends
-        s1 = (lines[m, :2] * q1).sum(-1) + lines[m, 2]
-        hit = np.flatnonzero((s0 * s1) <= 0.0)  # the line crosses the segment
-        if len(hit):
-            m, s0, s1, q0, q1 = m[hit], s0[hit], s1[hit], q0[hit], q1[hit]
+        poly = x[1].reshape(n_curves, n_pts, 2)[curve]  # (M, P, 2) the view-2 polyline of each point's curve
+        # px of every vertex from the point's epipolar line; a near segment whose ends lie on both sides is crossed
+        side = lines[:, None, 0] * poly[..., 0] + lines[:, None, 1] * poly[..., 1] + lines[:, None, 2]
+        crossed = seg_near.reshape(n_curves, -1)[curve] & (side[:, :-1] * side[:, 1:] <= 0.0)  # (M, P-1)
+        m, q = np.nonzero(crossed)
+        if len(m):
+            s0, s1 = side[m, q], side[m, q + 1]
+            q0, q1 = poly[m, q], poly[m, q + 1]  # the crossed view-2 segments
             frac = (s0 / np.where(s0 != s1, s0 - s1, 1.0))[:, None]
             x2 = q0 + frac * (q1 - q0)  # the crossings
             a = b[m, :2] - x2 * b[m, 2:3]  # depth λ on ray 1: x₂ ≃ e₂ + λ b (least squares)
