@@ -141,8 +141,7 @@ def test_a_static_reference_is_what_the_encoder_reports_in_the_episodes_scene(ti
         obs, _ = env.reset(
             seed=5, options={"initial_u": u, "settle_steps": tiny_tasks.settle_steps, "obstacle_m": obstacle_m}
         )
-        assert (
-            max(shape_error_px(obs["shape"], scene["shape"])) < 0.5
-        )  # the scene's reference is what the settled robot measures
+        settled = shape_error_px(obs["shape"], scene["shape"])
+        assert max(settled) < 0.5  # the scene's reference is what the settled robot measures
     finally:
         env.close()
