@@ -22,18 +22,19 @@ CABLE_ANGLES_DEG = (0.0, 90.0, 180.0, 270.0)
 
 # Where the backbone chain's joints sit (RobotParams.joint_placement); the nodes are the arc
 # lengths 0, l, 2l, ..., L (l = link length), the spacer disks sit at nodes:
-#   "link_start"    the benchmark's chain: a joint at the start of every link (arc lengths 0, l,
-#                   ..., L - l, the first one at the clamp), each with stiffness E·I/l; a spacer disk
-#                   on the link ending at it, so the disk turns with the link proximal of it;
-#   "node_centred"  links centred on the nodes l, 2l, ..., L with a joint between every two nodes:
-#                   at the midpoint (the midpoint rule of the rod's curvature), except next to a
-#                   node with cable holes (the base, a disk), where it sits `disk_joint_offset_links`
-#                   links from that node; each joint has stiffness E·I over its Voronoi length (half
-#                   the distance between its neighbours; at the clamp from 0, at the tip up to L).
-#                   The part from the base to the first joint is rigid with the clamp, the last link
-#                   ends at the tip, every disk sits at the centre of a link (it turns with the mean
-#                   of the rod's tangent around it). A plain rod has no holes: every joint at a
-#                   midpoint.
+#   "link_start"    a joint at the start of every link (arc lengths 0, l, ..., L - l, the first one
+#                   at the clamp), each with stiffness E·I/l; a spacer disk on the link ending at
+#                   it, so the disk turns with the link proximal of it (the benchmark's chain until
+#                   its statics were validated, docs/decisions.md §20);
+#   "node_centred"  the benchmark's chain: links centred on the nodes l, 2l, ..., L with a joint
+#                   between every two nodes: at the midpoint (the midpoint rule of the rod's
+#                   curvature), except next to a node with cable holes (the base, a disk), where
+#                   it sits `disk_joint_offset_links` links from that node; each joint has
+#                   stiffness E·I over its Voronoi length (half the distance between its
+#                   neighbours; at the clamp from 0, at the tip up to L). The part from the base
+#                   to the first joint is rigid with the clamp, the last link ends at the tip,
+#                   every disk sits at the centre of a link (it turns with the mean of the rod's
+#                   tangent around it). A plain rod has no holes: every joint at a midpoint.
 JOINT_PLACEMENTS = ("link_start", "node_centred")
 
 
@@ -47,7 +48,7 @@ class RobotParams:
     disks_per_segment: int = 4  # evenly spaced; the last one sits at the segment's end
     # A torsion joint at every n-th link (stiffness G·J / (n·l)); bending joints at every link.
     torsion_every_n_links: int = 2
-    joint_placement: str = "link_start"  # JOINT_PLACEMENTS; "link_start" is the benchmark's robot
+    joint_placement: str = "node_centred"  # JOINT_PLACEMENTS; "node_centred" is the benchmark's robot
     # "node_centred" only: distance (links) from a node with cable holes to each joint next to it;
     # 0.5 puts every joint at a midpoint (docs/decisions.md §20: how it was chosen).
     disk_joint_offset_links: float = 0.3625

@@ -34,6 +34,7 @@
     <body name='base' pos='0 0 0.42'>
       <geom name='base_mount' type='cylinder' size='0.022 0.012' pos='0 0 0.012' material='mount' contype='0' conaffinity='0'/>
       <site name='base_center' class='backbone' pos='0 0 0'/>
+      <geom name='base_stub' class='backbone' fromto='0 0 0 0 0 -0.00453125' mass='0.000132789'/>
       <site name='base_seg1_a' class='backbone' pos='0.007 0 0'/>
       <site name='base_seg2_a' class='backbone' pos='0.007 0 0'/>
       <site name='base_seg3_a' class='backbone' pos='0.007 0 0'/>
@@ -46,175 +47,175 @@
       <site name='base_seg1_d' class='backbone' pos='-1.28588e-18 -0.007 0'/>
       <site name='base_seg2_d' class='backbone' pos='-1.28588e-18 -0.007 0'/>
       <site name='base_seg3_d' class='backbone' pos='-1.28588e-18 -0.007 0'/>
-      <body name='seg1_link1' pos='0 0 0' childclass='backbone'>
-        <joint name='seg1_link1_bx' axis='1 0 0'/>
-        <joint name='seg1_link1_by' axis='0 1 0'/>
-        <joint name='seg1_link1_tz' class='torsion'/>
-        <geom name='seg1_link1_geom'/>
+      <body name='seg1_link1' pos='0 0 -0.0125' childclass='backbone'>
+        <joint name='seg1_link1_bx' axis='1 0 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+        <joint name='seg1_link1_by' axis='0 1 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+        <joint name='seg1_link1_tz' class='torsion' pos='0 0 0.00796875'/>
+        <geom name='seg1_link1_geom' fromto='0 0 0.00796875 0 0 -0.00796875' mass='0.000467051'/>
         <body name='seg1_link2' pos='0 0 -0.0125' childclass='backbone'>
-          <joint name='seg1_link2_bx' axis='1 0 0'/>
-          <joint name='seg1_link2_by' axis='0 1 0'/>
-          <geom name='seg1_link2_geom'/>
-          <geom name='seg1_disk1' class='disk' pos='0 0 -0.0125'/>
-          <site name='seg1_disk1_a' pos='0.007 0 -0.0125'/>
-          <site name='seg1_disk1_b' pos='4.28626e-19 0.007 -0.0125'/>
-          <site name='seg1_disk1_c' pos='-0.007 8.57253e-19 -0.0125'/>
-          <site name='seg1_disk1_d' pos='-1.28588e-18 -0.007 -0.0125'/>
+          <joint name='seg1_link2_bx' axis='1 0 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+          <joint name='seg1_link2_by' axis='0 1 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+          <geom name='seg1_link2_geom' fromto='0 0 0.00453125 0 0 -0.00453125' mass='0.000265578'/>
+          <geom name='seg1_disk1' class='disk' pos='0 0 0'/>
+          <site name='seg1_disk1_a' pos='0.007 0 0'/>
+          <site name='seg1_disk1_b' pos='4.28626e-19 0.007 0'/>
+          <site name='seg1_disk1_c' pos='-0.007 8.57253e-19 0'/>
+          <site name='seg1_disk1_d' pos='-1.28588e-18 -0.007 0'/>
           <body name='seg1_link3' pos='0 0 -0.0125' childclass='backbone'>
-            <joint name='seg1_link3_bx' axis='1 0 0'/>
-            <joint name='seg1_link3_by' axis='0 1 0'/>
-            <joint name='seg1_link3_tz' class='torsion'/>
-            <geom name='seg1_link3_geom'/>
+            <joint name='seg1_link3_bx' axis='1 0 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+            <joint name='seg1_link3_by' axis='0 1 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+            <joint name='seg1_link3_tz' class='torsion' pos='0 0 0.00796875'/>
+            <geom name='seg1_link3_geom' fromto='0 0 0.00796875 0 0 -0.00796875' mass='0.000467051'/>
             <body name='seg1_link4' pos='0 0 -0.0125' childclass='backbone'>
-              <joint name='seg1_link4_bx' axis='1 0 0'/>
-              <joint name='seg1_link4_by' axis='0 1 0'/>
-              <geom name='seg1_link4_geom'/>
-              <geom name='seg1_disk2' class='disk' pos='0 0 -0.0125'/>
-              <site name='seg1_disk2_a' pos='0.007 0 -0.0125'/>
-              <site name='seg1_disk2_b' pos='4.28626e-19 0.007 -0.0125'/>
-              <site name='seg1_disk2_c' pos='-0.007 8.57253e-19 -0.0125'/>
-              <site name='seg1_disk2_d' pos='-1.28588e-18 -0.007 -0.0125'/>
+              <joint name='seg1_link4_bx' axis='1 0 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+              <joint name='seg1_link4_by' axis='0 1 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+              <geom name='seg1_link4_geom' fromto='0 0 0.00453125 0 0 -0.00453125' mass='0.000265578'/>
+              <geom name='seg1_disk2' class='disk' pos='0 0 0'/>
+              <site name='seg1_disk2_a' pos='0.007 0 0'/>
+              <site name='seg1_disk2_b' pos='4.28626e-19 0.007 0'/>
+              <site name='seg1_disk2_c' pos='-0.007 8.57253e-19 0'/>
+              <site name='seg1_disk2_d' pos='-1.28588e-18 -0.007 0'/>
               <body name='seg1_link5' pos='0 0 -0.0125' childclass='backbone'>
-                <joint name='seg1_link5_bx' axis='1 0 0'/>
-                <joint name='seg1_link5_by' axis='0 1 0'/>
-                <joint name='seg1_link5_tz' class='torsion'/>
-                <geom name='seg1_link5_geom'/>
+                <joint name='seg1_link5_bx' axis='1 0 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                <joint name='seg1_link5_by' axis='0 1 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                <joint name='seg1_link5_tz' class='torsion' pos='0 0 0.00796875'/>
+                <geom name='seg1_link5_geom' fromto='0 0 0.00796875 0 0 -0.00796875' mass='0.000467051'/>
                 <body name='seg1_link6' pos='0 0 -0.0125' childclass='backbone'>
-                  <joint name='seg1_link6_bx' axis='1 0 0'/>
-                  <joint name='seg1_link6_by' axis='0 1 0'/>
-                  <geom name='seg1_link6_geom'/>
-                  <geom name='seg1_disk3' class='disk' pos='0 0 -0.0125'/>
-                  <site name='seg1_disk3_a' pos='0.007 0 -0.0125'/>
-                  <site name='seg1_disk3_b' pos='4.28626e-19 0.007 -0.0125'/>
-                  <site name='seg1_disk3_c' pos='-0.007 8.57253e-19 -0.0125'/>
-                  <site name='seg1_disk3_d' pos='-1.28588e-18 -0.007 -0.0125'/>
+                  <joint name='seg1_link6_bx' axis='1 0 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                  <joint name='seg1_link6_by' axis='0 1 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                  <geom name='seg1_link6_geom' fromto='0 0 0.00453125 0 0 -0.00453125' mass='0.000265578'/>
+                  <geom name='seg1_disk3' class='disk' pos='0 0 0'/>
+                  <site name='seg1_disk3_a' pos='0.007 0 0'/>
+                  <site name='seg1_disk3_b' pos='4.28626e-19 0.007 0'/>
+                  <site name='seg1_disk3_c' pos='-0.007 8.57253e-19 0'/>
+                  <site name='seg1_disk3_d' pos='-1.28588e-18 -0.007 0'/>
                   <body name='seg1_link7' pos='0 0 -0.0125' childclass='backbone'>
-                    <joint name='seg1_link7_bx' axis='1 0 0'/>
-                    <joint name='seg1_link7_by' axis='0 1 0'/>
-                    <joint name='seg1_link7_tz' class='torsion'/>
-                    <geom name='seg1_link7_geom'/>
+                    <joint name='seg1_link7_bx' axis='1 0 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                    <joint name='seg1_link7_by' axis='0 1 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                    <joint name='seg1_link7_tz' class='torsion' pos='0 0 0.00796875'/>
+                    <geom name='seg1_link7_geom' fromto='0 0 0.00796875 0 0 -0.00796875' mass='0.000467051'/>
                     <body name='seg1_link8' pos='0 0 -0.0125' childclass='backbone'>
-                      <joint name='seg1_link8_bx' axis='1 0 0'/>
-                      <joint name='seg1_link8_by' axis='0 1 0'/>
-                      <geom name='seg1_link8_geom'/>
-                      <geom name='seg1_disk4' class='disk' pos='0 0 -0.0125'/>
-                      <site name='seg1_disk4_a' pos='0.007 0 -0.0125'/>
-                      <site name='seg1_disk4_b' pos='4.28626e-19 0.007 -0.0125'/>
-                      <site name='seg1_disk4_c' pos='-0.007 8.57253e-19 -0.0125'/>
-                      <site name='seg1_disk4_d' pos='-1.28588e-18 -0.007 -0.0125'/>
+                      <joint name='seg1_link8_bx' axis='1 0 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                      <joint name='seg1_link8_by' axis='0 1 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                      <geom name='seg1_link8_geom' fromto='0 0 0.00453125 0 0 -0.00453125' mass='0.000265578'/>
+                      <geom name='seg1_disk4' class='disk' pos='0 0 0'/>
+                      <site name='seg1_disk4_a' pos='0.007 0 0'/>
+                      <site name='seg1_disk4_b' pos='4.28626e-19 0.007 0'/>
+                      <site name='seg1_disk4_c' pos='-0.007 8.57253e-19 0'/>
+                      <site name='seg1_disk4_d' pos='-1.28588e-18 -0.007 0'/>
                       <body name='seg2_link1' pos='0 0 -0.0125' childclass='backbone'>
-                        <joint name='seg2_link1_bx' axis='1 0 0'/>
-                        <joint name='seg2_link1_by' axis='0 1 0'/>
-                        <joint name='seg2_link1_tz' class='torsion'/>
-                        <geom name='seg2_link1_geom'/>
+                        <joint name='seg2_link1_bx' axis='1 0 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                        <joint name='seg2_link1_by' axis='0 1 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                        <joint name='seg2_link1_tz' class='torsion' pos='0 0 0.00796875'/>
+                        <geom name='seg2_link1_geom' fromto='0 0 0.00796875 0 0 -0.00796875' mass='0.000467051'/>
                         <body name='seg2_link2' pos='0 0 -0.0125' childclass='backbone'>
-                          <joint name='seg2_link2_bx' axis='1 0 0'/>
-                          <joint name='seg2_link2_by' axis='0 1 0'/>
-                          <geom name='seg2_link2_geom'/>
-                          <geom name='seg2_disk1' class='disk' pos='0 0 -0.0125'/>
-                          <site name='seg2_disk1_a' pos='0.007 0 -0.0125'/>
-                          <site name='seg2_disk1_b' pos='4.28626e-19 0.007 -0.0125'/>
-                          <site name='seg2_disk1_c' pos='-0.007 8.57253e-19 -0.0125'/>
-                          <site name='seg2_disk1_d' pos='-1.28588e-18 -0.007 -0.0125'/>
+                          <joint name='seg2_link2_bx' axis='1 0 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                          <joint name='seg2_link2_by' axis='0 1 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                          <geom name='seg2_link2_geom' fromto='0 0 0.00453125 0 0 -0.00453125' mass='0.000265578'/>
+                          <geom name='seg2_disk1' class='disk' pos='0 0 0'/>
+                          <site name='seg2_disk1_a' pos='0.007 0 0'/>
+                          <site name='seg2_disk1_b' pos='4.28626e-19 0.007 0'/>
+                          <site name='seg2_disk1_c' pos='-0.007 8.57253e-19 0'/>
+                          <site name='seg2_disk1_d' pos='-1.28588e-18 -0.007 0'/>
                           <body name='seg2_link3' pos='0 0 -0.0125' childclass='backbone'>
-                            <joint name='seg2_link3_bx' axis='1 0 0'/>
-                            <joint name='seg2_link3_by' axis='0 1 0'/>
-                            <joint name='seg2_link3_tz' class='torsion'/>
-                            <geom name='seg2_link3_geom'/>
+                            <joint name='seg2_link3_bx' axis='1 0 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                            <joint name='seg2_link3_by' axis='0 1 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                            <joint name='seg2_link3_tz' class='torsion' pos='0 0 0.00796875'/>
+                            <geom name='seg2_link3_geom' fromto='0 0 0.00796875 0 0 -0.00796875' mass='0.000467051'/>
                             <body name='seg2_link4' pos='0 0 -0.0125' childclass='backbone'>
-                              <joint name='seg2_link4_bx' axis='1 0 0'/>
-                              <joint name='seg2_link4_by' axis='0 1 0'/>
-                              <geom name='seg2_link4_geom'/>
-                              <geom name='seg2_disk2' class='disk' pos='0 0 -0.0125'/>
-                              <site name='seg2_disk2_a' pos='0.007 0 -0.0125'/>
-                              <site name='seg2_disk2_b' pos='4.28626e-19 0.007 -0.0125'/>
-                              <site name='seg2_disk2_c' pos='-0.007 8.57253e-19 -0.0125'/>
-                              <site name='seg2_disk2_d' pos='-1.28588e-18 -0.007 -0.0125'/>
+                              <joint name='seg2_link4_bx' axis='1 0 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                              <joint name='seg2_link4_by' axis='0 1 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                              <geom name='seg2_link4_geom' fromto='0 0 0.00453125 0 0 -0.00453125' mass='0.000265578'/>
+                              <geom name='seg2_disk2' class='disk' pos='0 0 0'/>
+                              <site name='seg2_disk2_a' pos='0.007 0 0'/>
+                              <site name='seg2_disk2_b' pos='4.28626e-19 0.007 0'/>
+                              <site name='seg2_disk2_c' pos='-0.007 8.57253e-19 0'/>
+                              <site name='seg2_disk2_d' pos='-1.28588e-18 -0.007 0'/>
                               <body name='seg2_link5' pos='0 0 -0.0125' childclass='backbone'>
-                                <joint name='seg2_link5_bx' axis='1 0 0'/>
-                                <joint name='seg2_link5_by' axis='0 1 0'/>
-                                <joint name='seg2_link5_tz' class='torsion'/>
-                                <geom name='seg2_link5_geom'/>
+                                <joint name='seg2_link5_bx' axis='1 0 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                                <joint name='seg2_link5_by' axis='0 1 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                                <joint name='seg2_link5_tz' class='torsion' pos='0 0 0.00796875'/>
+                                <geom name='seg2_link5_geom' fromto='0 0 0.00796875 0 0 -0.00796875' mass='0.000467051'/>
                                 <body name='seg2_link6' pos='0 0 -0.0125' childclass='backbone'>
-                                  <joint name='seg2_link6_bx' axis='1 0 0'/>
-                                  <joint name='seg2_link6_by' axis='0 1 0'/>
-                                  <geom name='seg2_link6_geom'/>
-                                  <geom name='seg2_disk3' class='disk' pos='0 0 -0.0125'/>
-                                  <site name='seg2_disk3_a' pos='0.007 0 -0.0125'/>
-                                  <site name='seg2_disk3_b' pos='4.28626e-19 0.007 -0.0125'/>
-                                  <site name='seg2_disk3_c' pos='-0.007 8.57253e-19 -0.0125'/>
-                                  <site name='seg2_disk3_d' pos='-1.28588e-18 -0.007 -0.0125'/>
+                                  <joint name='seg2_link6_bx' axis='1 0 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                                  <joint name='seg2_link6_by' axis='0 1 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                                  <geom name='seg2_link6_geom' fromto='0 0 0.00453125 0 0 -0.00453125' mass='0.000265578'/>
+                                  <geom name='seg2_disk3' class='disk' pos='0 0 0'/>
+                                  <site name='seg2_disk3_a' pos='0.007 0 0'/>
+                                  <site name='seg2_disk3_b' pos='4.28626e-19 0.007 0'/>
+                                  <site name='seg2_disk3_c' pos='-0.007 8.57253e-19 0'/>
+                                  <site name='seg2_disk3_d' pos='-1.28588e-18 -0.007 0'/>
                                   <body name='seg2_link7' pos='0 0 -0.0125' childclass='backbone'>
-                                    <joint name='seg2_link7_bx' axis='1 0 0'/>
-                                    <joint name='seg2_link7_by' axis='0 1 0'/>
-                                    <joint name='seg2_link7_tz' class='torsion'/>
-                                    <geom name='seg2_link7_geom'/>
+                                    <joint name='seg2_link7_bx' axis='1 0 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                                    <joint name='seg2_link7_by' axis='0 1 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                                    <joint name='seg2_link7_tz' class='torsion' pos='0 0 0.00796875'/>
+                                    <geom name='seg2_link7_geom' fromto='0 0 0.00796875 0 0 -0.00796875' mass='0.000467051'/>
                                     <body name='seg2_link8' pos='0 0 -0.0125' childclass='backbone'>
-                                      <joint name='seg2_link8_bx' axis='1 0 0'/>
-                                      <joint name='seg2_link8_by' axis='0 1 0'/>
-                                      <geom name='seg2_link8_geom'/>
-                                      <geom name='seg2_disk4' class='disk' pos='0 0 -0.0125'/>
-                                      <site name='seg2_disk4_a' pos='0.007 0 -0.0125'/>
-                                      <site name='seg2_disk4_b' pos='4.28626e-19 0.007 -0.0125'/>
-                                      <site name='seg2_disk4_c' pos='-0.007 8.57253e-19 -0.0125'/>
-                                      <site name='seg2_disk4_d' pos='-1.28588e-18 -0.007 -0.0125'/>
+                                      <joint name='seg2_link8_bx' axis='1 0 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                                      <joint name='seg2_link8_by' axis='0 1 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                                      <geom name='seg2_link8_geom' fromto='0 0 0.00453125 0 0 -0.00453125' mass='0.000265578'/>
+                                      <geom name='seg2_disk4' class='disk' pos='0 0 0'/>
+                                      <site name='seg2_disk4_a' pos='0.007 0 0'/>
+                                      <site name='seg2_disk4_b' pos='4.28626e-19 0.007 0'/>
+                                      <site name='seg2_disk4_c' pos='-0.007 8.57253e-19 0'/>
+                                      <site name='seg2_disk4_d' pos='-1.28588e-18 -0.007 0'/>
                                       <body name='seg3_link1' pos='0 0 -0.0125' childclass='backbone'>
-                                        <joint name='seg3_link1_bx' axis='1 0 0'/>
-                                        <joint name='seg3_link1_by' axis='0 1 0'/>
-                                        <joint name='seg3_link1_tz' class='torsion'/>
-                                        <geom name='seg3_link1_geom'/>
+                                        <joint name='seg3_link1_bx' axis='1 0 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                                        <joint name='seg3_link1_by' axis='0 1 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                                        <joint name='seg3_link1_tz' class='torsion' pos='0 0 0.00796875'/>
+                                        <geom name='seg3_link1_geom' fromto='0 0 0.00796875 0 0 -0.00796875' mass='0.000467051'/>
                                         <body name='seg3_link2' pos='0 0 -0.0125' childclass='backbone'>
-                                          <joint name='seg3_link2_bx' axis='1 0 0'/>
-                                          <joint name='seg3_link2_by' axis='0 1 0'/>
-                                          <geom name='seg3_link2_geom'/>
-                                          <geom name='seg3_disk1' class='disk' pos='0 0 -0.0125'/>
-                                          <site name='seg3_disk1_a' pos='0.007 0 -0.0125'/>
-                                          <site name='seg3_disk1_b' pos='4.28626e-19 0.007 -0.0125'/>
-                                          <site name='seg3_disk1_c' pos='-0.007 8.57253e-19 -0.0125'/>
-                                          <site name='seg3_disk1_d' pos='-1.28588e-18 -0.007 -0.0125'/>
+                                          <joint name='seg3_link2_bx' axis='1 0 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                                          <joint name='seg3_link2_by' axis='0 1 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                                          <geom name='seg3_link2_geom' fromto='0 0 0.00453125 0 0 -0.00453125' mass='0.000265578'/>
+                                          <geom name='seg3_disk1' class='disk' pos='0 0 0'/>
+                                          <site name='seg3_disk1_a' pos='0.007 0 0'/>
+                                          <site name='seg3_disk1_b' pos='4.28626e-19 0.007 0'/>
+                                          <site name='seg3_disk1_c' pos='-0.007 8.57253e-19 0'/>
+                                          <site name='seg3_disk1_d' pos='-1.28588e-18 -0.007 0'/>
                                           <body name='seg3_link3' pos='0 0 -0.0125' childclass='backbone'>
-                                            <joint name='seg3_link3_bx' axis='1 0 0'/>
-                                            <joint name='seg3_link3_by' axis='0 1 0'/>
-                                            <joint name='seg3_link3_tz' class='torsion'/>
-                                            <geom name='seg3_link3_geom'/>
+                                            <joint name='seg3_link3_bx' axis='1 0 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                                            <joint name='seg3_link3_by' axis='0 1 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                                            <joint name='seg3_link3_tz' class='torsion' pos='0 0 0.00796875'/>
+                                            <geom name='seg3_link3_geom' fromto='0 0 0.00796875 0 0 -0.00796875' mass='0.000467051'/>
                                             <body name='seg3_link4' pos='0 0 -0.0125' childclass='backbone'>
-                                              <joint name='seg3_link4_bx' axis='1 0 0'/>
-                                              <joint name='seg3_link4_by' axis='0 1 0'/>
-                                              <geom name='seg3_link4_geom'/>
-                                              <geom name='seg3_disk2' class='disk' pos='0 0 -0.0125'/>
-                                              <site name='seg3_disk2_a' pos='0.007 0 -0.0125'/>
-                                              <site name='seg3_disk2_b' pos='4.28626e-19 0.007 -0.0125'/>
-                                              <site name='seg3_disk2_c' pos='-0.007 8.57253e-19 -0.0125'/>
-                                              <site name='seg3_disk2_d' pos='-1.28588e-18 -0.007 -0.0125'/>
+                                              <joint name='seg3_link4_bx' axis='1 0 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                                              <joint name='seg3_link4_by' axis='0 1 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                                              <geom name='seg3_link4_geom' fromto='0 0 0.00453125 0 0 -0.00453125' mass='0.000265578'/>
+                                              <geom name='seg3_disk2' class='disk' pos='0 0 0'/>
+                                              <site name='seg3_disk2_a' pos='0.007 0 0'/>
+                                              <site name='seg3_disk2_b' pos='4.28626e-19 0.007 0'/>
+                                              <site name='seg3_disk2_c' pos='-0.007 8.57253e-19 0'/>
+                                              <site name='seg3_disk2_d' pos='-1.28588e-18 -0.007 0'/>
                                               <body name='seg3_link5' pos='0 0 -0.0125' childclass='backbone'>
-                                                <joint name='seg3_link5_bx' axis='1 0 0'/>
-                                                <joint name='seg3_link5_by' axis='0 1 0'/>
-                                                <joint name='seg3_link5_tz' class='torsion'/>
-                                                <geom name='seg3_link5_geom'/>
+                                                <joint name='seg3_link5_bx' axis='1 0 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                                                <joint name='seg3_link5_by' axis='0 1 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                                                <joint name='seg3_link5_tz' class='torsion' pos='0 0 0.00796875'/>
+                                                <geom name='seg3_link5_geom' fromto='0 0 0.00796875 0 0 -0.00796875' mass='0.000467051'/>
                                                 <body name='seg3_link6' pos='0 0 -0.0125' childclass='backbone'>
-                                                  <joint name='seg3_link6_bx' axis='1 0 0'/>
-                                                  <joint name='seg3_link6_by' axis='0 1 0'/>
-                                                  <geom name='seg3_link6_geom'/>
-                                                  <geom name='seg3_disk3' class='disk' pos='0 0 -0.0125'/>
-                                                  <site name='seg3_disk3_a' pos='0.007 0 -0.0125'/>
-                                                  <site name='seg3_disk3_b' pos='4.28626e-19 0.007 -0.0125'/>
-                                                  <site name='seg3_disk3_c' pos='-0.007 8.57253e-19 -0.0125'/>
-                                                  <site name='seg3_disk3_d' pos='-1.28588e-18 -0.007 -0.0125'/>
+                                                  <joint name='seg3_link6_bx' axis='1 0 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                                                  <joint name='seg3_link6_by' axis='0 1 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                                                  <geom name='seg3_link6_geom' fromto='0 0 0.00453125 0 0 -0.00453125' mass='0.000265578'/>
+                                                  <geom name='seg3_disk3' class='disk' pos='0 0 0'/>
+                                                  <site name='seg3_disk3_a' pos='0.007 0 0'/>
+                                                  <site name='seg3_disk3_b' pos='4.28626e-19 0.007 0'/>
+                                                  <site name='seg3_disk3_c' pos='-0.007 8.57253e-19 0'/>
+                                                  <site name='seg3_disk3_d' pos='-1.28588e-18 -0.007 0'/>
                                                   <body name='seg3_link7' pos='0 0 -0.0125' childclass='backbone'>
-                                                    <joint name='seg3_link7_bx' axis='1 0 0'/>
-                                                    <joint name='seg3_link7_by' axis='0 1 0'/>
-                                                    <joint name='seg3_link7_tz' class='torsion'/>
-                                                    <geom name='seg3_link7_geom'/>
+                                                    <joint name='seg3_link7_bx' axis='1 0 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                                                    <joint name='seg3_link7_by' axis='0 1 0' pos='0 0 0.00796875' stiffness='1.19282'/>
+                                                    <joint name='seg3_link7_tz' class='torsion' pos='0 0 0.00796875'/>
+                                                    <geom name='seg3_link7_geom' fromto='0 0 0.00796875 0 0 -0.00796875' mass='0.000467051'/>
                                                     <body name='seg3_link8' pos='0 0 -0.0125' childclass='backbone'>
-                                                      <joint name='seg3_link8_bx' axis='1 0 0'/>
-                                                      <joint name='seg3_link8_by' axis='0 1 0'/>
-                                                      <geom name='seg3_link8_geom'/>
-                                                      <geom name='seg3_disk4' class='disk' pos='0 0 -0.0125'/>
-                                                      <site name='seg3_disk4_a' pos='0.007 0 -0.0125'/>
-                                                      <site name='seg3_disk4_b' pos='4.28626e-19 0.007 -0.0125'/>
-                                                      <site name='seg3_disk4_c' pos='-0.007 8.57253e-19 -0.0125'/>
-                                                      <site name='seg3_disk4_d' pos='-1.28588e-18 -0.007 -0.0125'/>
-                                                      <site name='tip' pos='0 0 -0.0125'/>
+                                                      <joint name='seg3_link8_bx' axis='1 0 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                                                      <joint name='seg3_link8_by' axis='0 1 0' pos='0 0 0.00453125' stiffness='1.19282'/>
+                                                      <geom name='seg3_link8_geom' fromto='0 0 0.00453125 0 0 0' mass='0.000132789'/>
+                                                      <geom name='seg3_disk4' class='disk' pos='0 0 0'/>
+                                                      <site name='seg3_disk4_a' pos='0.007 0 0'/>
+                                                      <site name='seg3_disk4_b' pos='4.28626e-19 0.007 0'/>
+                                                      <site name='seg3_disk4_c' pos='-0.007 8.57253e-19 0'/>
+                                                      <site name='seg3_disk4_d' pos='-1.28588e-18 -0.007 0'/>
+                                                      <site name='tip' pos='0 0 0'/>
                                                     </body>
                                                   </body>
                                                 </body>

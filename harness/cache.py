@@ -1,7 +1,7 @@
 """The evaluation cache: exploration data and trained contenders, per seed, trained when missing.
 
 Files under `cache_dir` (default results/cache):
-    dataset_v{schema}_n{samples}_seed{seed}.npz   exploration data (selfmodel/dataset.py)
+    dataset_v{schema}_n{samples}_seed{seed}_mjcf{robot}.npz   exploration data (selfmodel/dataset.py)
     selfmodel_n{samples}_seed{seed}_{key}.pt (+ .json)   shape and tip self-models
     dvik_n{samples}_seed{seed}_{key}.pt (+ .json)        DVIK
     rl_{algo}_seed{seed}_{key}/                           model.json + policy.pt (+ SB3's model.zip)
@@ -9,10 +9,9 @@ Files under `cache_dir` (default results/cache):
 training settings (NodeConfig, DvikConfig, RlConfig), the checkpoint schema version and, for
 models trained on the exploration data, the dataset's file name and CollectConfig.
 Every entry depends on the simulated robot: `robot_sha256` hashes the MJCF the env loads
-(scene.xml and the files it includes, as text). For the robot the cache was first built on
-(`LEGACY_ROBOT_SHA256`, the committed assets) names and keys stay as above; for any other robot
-the dataset's name ends in `_mjcf{10 hex digits of the hash}` and every {key} includes the hash, so
-a regenerated robot.xml never reuses another robot's data or models. Models also
+(scene.xml and the files it includes, as text); {robot} is its first 10 hex digits (`robot_tag`)
+and every {key} includes the whole hash, so a regenerated robot.xml never reuses another robot's
+data or models. Models also
 record the SHA-256 of the dataset file they were trained on (`dataset_sha256` in their metadata):
 a cached model whose dataset file has since changed is trained again. Every hit is logged with
 its key. A cached file that cannot be used (`CheckpointError`, `DatasetError`: older schema,
@@ -65,10 +64,6 @@ def cache_lock(entry: Path, log=print) -> Iterator[None]:
         lock.release()
 
 
-# SHA-256 (`robot_sha256`) of the MJCF every cache entry without a robot hash in its name or key was
-# built on: the benchmark's robot.xml and scene.xml as committed with 8 link_start links per segment.
-# Keep it when the assets change: it is what keeps the older entries apart from the new robot's.
-LEGACY_ROBOT_SHA256 = "00effd0807374e55ab2666b8baa0e4b30f3258596e3a02860e243347d91a51be"
 _INCLUDE = re.compile(r"<include\s+file\s*=\s*['\"]([^'\"]+)['\"]")
 
 
@@ -95,9 +90,8 @@ def robot_sha256(scene_path: str | Path | None = None) -> str:
 
 
 def robot_tag(scene_path: str | Path | None = None) -> str:
-    """The empty string for the robot of LEGACY_ROBOT_SHA256, else `_mjcf` + 10 hex digits of `robot_sha256`."""
-    digest = robot_sha256(scene_path)
-    return "" if digest == LEGACY_ROBOT_SHA256 else f"_mjcf{digest[:10]}"
+    """`_mjcf` + the first 10 hex digits of `robot_sha256(scene_path)`: the robot's part of a cache file name."""
+    return f"_mjcf{robot_sha256(scene_path)[:10]}"
 
 
 def dataset_path(cfg: CacheSettings) -> Path:
@@ -178,12 +172,13 @@ def _selfmodels(cfg: CacheSettings, node_cfg, key: str, ckpt_path: Path, log):
 def entry_key(config, schema_version: int, data: CacheSettings | None = None) -> str:
     """10 hex digits of the SHA-256 of a cache entry's inputs: its training config (a dataclass),
     its checkpoint schema version and, when it is trained on the exploration data (`data`), the
-    dataset's cache file name and the CollectConfig that makes it; the robot's `robot_sha256`
-    unless it is the legacy robot's (whose keys therefore stay as they were)."""
-    inputs: dict = {"kind": type(config).__name__, "config": asdict(config), "schema_version": schema_version}
-    digest = robot_sha256()
-    if digest != LEGACY_ROBOT_SHA256:
-        inputs["robot_sha256"] = digest
+    dataset's cache file name and the CollectConfig that makes it; the robot's `robot_sha256`."""
+    inputs: dict = {
+        "kind": type(config).__name__,
+        "config": asdict(config),
+        "schema_version": schema_version,
+        "robot_sha256": robot_sha256(),
+    }
     if data is not None:
         from continuum_bench.selfmodel.dataset import CollectConfig
 

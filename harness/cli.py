@@ -90,7 +90,8 @@ def _add_train(sub) -> None:
         "--data",
         default=None,
         help="dataset from `continuum-bench collect` "
-        "(default: the main job's, results/cache/dataset_v2_n1000_seed0.npz)",
+        "(default: the main job's, results/cache/dataset_v2_n1000_seed0_mjcf<robot>.npz; <robot>: 10 hex "
+        "digits of the robot's MJCF hash)",
     )
     t.add_argument(
         "--out", default="results/cache/selfmodel.pt", help="checkpoint path (a .json sidecar is written too)"
@@ -122,7 +123,7 @@ def _add_train(sub) -> None:
         "--data",
         default=None,
         help="image-mode dataset from `continuum-bench collect` (schema v2, with view-1 frames; default: the "
-        "main job's, results/cache/dataset_v2_n1000_seed0.npz)",
+        "main job's, results/cache/dataset_v2_n1000_seed0_mjcf<robot>.npz)",
     )
     t.add_argument("--out", default="results/cache/dvik.pt", help="checkpoint path (a .json sidecar is written too)")
     t.add_argument("--epochs", type=COUNT, default=None, help="training epochs (default: DvikConfig's)")

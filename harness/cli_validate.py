@@ -44,7 +44,7 @@ def add_validate_parser(sub) -> None:
         "forms; MuJoCo's first bending frequency of clamped plain rods against Euler-Bernoulli; the default robot "
         "under the cable tensions it works with (one case per random command) and plain steel and TPU rods under "
         "gravity and mid/tip wrenches against the reference; a convergence study over links per segment with the "
-        "physics real-time factor of each. Errors in %% of the backbone length. Takes about 13 minutes with the "
+        "physics real-time factor of each. Errors in % of the backbone length. Takes about 13 minutes with the "
         "defaults on 2 cores. Exits 0 whether or not the bars are met (the tables and results.json say which) "
         "unless --strict.",
     )
@@ -65,9 +65,9 @@ def add_validate_parser(sub) -> None:
         "--joint-placement",
         choices=JOINT_PLACEMENTS,
         default=RobotParams().joint_placement,
-        help="where the chain's joints sit (assets/params.py JOINT_PLACEMENTS): link_start, the benchmark's robot "
-        "(default), or node_centred (links centred on the nodes, disks at link centres); the load cases stay "
-        "those of the benchmark's robot",
+        help="where the chain's joints sit (assets/params.py JOINT_PLACEMENTS): node_centred, the benchmark's "
+        "robot (default: links centred on the nodes, disks at link centres), or link_start (a joint at the start "
+        "of every link, the chain before it); the load cases stay those of the benchmark's robot",
     )
     v.add_argument(
         "--disk-joint-offset",

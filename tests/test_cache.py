@@ -39,7 +39,7 @@ def test_two_runs_on_one_empty_cache_both_succeed_and_train_once(tmp_path):
     assert len(paths) == 1  # both use the one cache entry
 
 
-def test_cache_names_and_keys_carry_the_robot_hash_only_for_another_robot(tmp_path, monkeypatch):
+def test_cache_names_and_keys_carry_the_robot_hash_so_another_robot_never_reuses_them(tmp_path, monkeypatch):
     from continuum_bench.assets.generate import write_assets
     from continuum_bench.assets.params import RobotParams
     from continuum_bench.harness import cache
@@ -47,15 +47,15 @@ def test_cache_names_and_keys_carry_the_robot_hash_only_for_another_robot(tmp_pa
     from continuum_bench.selfmodel.node import CHECKPOINT_VERSION, NodeConfig
 
     cfg = dataclasses.replace(EvalConfig(), cache_dir=str(tmp_path))
-    assert cache.robot_sha256() == cache.LEGACY_ROBOT_SHA256  # the committed assets: names and keys as before
-    assert cache.dataset_path(cfg).name == "dataset_v2_n1000_seed0.npz"
-    legacy_key = cache.entry_key(NodeConfig(seed=0), CHECKPOINT_VERSION, cfg)
-    write_assets(tmp_path, RobotParams(joint_placement="node_centred"))
+    committed = cache.robot_sha256()
+    assert cache.dataset_path(cfg).name == f"dataset_v2_n1000_seed0_mjcf{committed[:10]}.npz"
+    committed_key = cache.entry_key(NodeConfig(seed=0), CHECKPOINT_VERSION, cfg)
+    write_assets(tmp_path, RobotParams(joint_placement="link_start"))  # the chain before node_centred
     other = cache.robot_sha256(tmp_path / "scene.xml")
-    assert other != cache.LEGACY_ROBOT_SHA256
+    assert other != committed
     monkeypatch.setattr(cache, "robot_sha256", lambda scene_path=None: other)
     assert cache.dataset_path(cfg).name == f"dataset_v2_n1000_seed0_mjcf{other[:10]}.npz"
-    assert cache.entry_key(NodeConfig(seed=0), CHECKPOINT_VERSION, cfg) != legacy_key
+    assert cache.entry_key(NodeConfig(seed=0), CHECKPOINT_VERSION, cfg) != committed_key
     # an edit of the included robot.xml changes the hash too
     (tmp_path / "robot.xml").write_text((tmp_path / "robot.xml").read_text().replace("0.04", "0.05", 1))
     monkeypatch.undo()

@@ -12,10 +12,11 @@ from continuum_bench.harness.validate_physics import RODS, hanging_rod
 from continuum_bench.validation.cosserat import PointLoad, solve_statics
 
 NODE_CENTRED = {"joint_placement": "node_centred"}
+LINK_START = {"joint_placement": "link_start"}  # the chain before node_centred, an option
 
 
-def test_the_benchmark_robot_is_link_start_and_its_assets_are_what_the_generator_writes():
-    assert RobotParams().joint_placement == "link_start"
+def test_the_benchmark_robot_is_node_centred_and_its_assets_are_what_the_generator_writes():
+    assert RobotParams().joint_placement == "node_centred"
     assert robot_xml() == (ASSET_DIR / "robot.xml").read_text()
 
 
@@ -50,14 +51,15 @@ def _plain_rod_tip_error(chain: dict) -> float:
 
 
 def test_a_node_centred_plain_rod_matches_the_reference_better_than_the_link_start_one():
-    old, new = _plain_rod_tip_error({}), _plain_rod_tip_error(NODE_CENTRED)
+    old, new = _plain_rod_tip_error(LINK_START), _plain_rod_tip_error(NODE_CENTRED)
     assert new < 0.1 * old and new < 0.002 * 0.4  # measured: 1.71 % and 0.022 % of L
 
 
-def test_the_env_runs_a_node_centred_robot_and_its_backbone_spans_base_to_tip(tmp_path):
+@pytest.mark.parametrize("chain", [NODE_CENTRED, LINK_START], ids=["node_centred", "link_start"])
+def test_the_env_runs_either_chain_and_its_backbone_spans_base_to_tip(tmp_path, chain):
     from continuum_bench.envs.mujoco_backend import MujocoBackend, SimConfig
 
-    write_assets(tmp_path, RobotParams(**NODE_CENTRED))
+    write_assets(tmp_path, RobotParams(**chain))
     backend = MujocoBackend(SimConfig(scene_path=str(tmp_path / "scene.xml"), render=False))
     backend.reset()
     backbone = backend.backbone_m()
@@ -65,4 +67,5 @@ def test_the_env_runs_a_node_centred_robot_and_its_backbone_spans_base_to_tip(tm
     assert backbone[0] == pytest.approx([0.0, 0.0, RobotParams().base_height_m])
     assert backbone[-1] == pytest.approx(backend.true_tip_m())
     assert np.diff(backbone[:, 2]) == pytest.approx(np.full(RobotParams().n_links, -RobotParams().link_length_m))
-    assert "base_stub" in {backend.model.geom(int(g)).name for g in backend._robot_geoms}
+    stub = "base_stub" in {backend.model.geom(int(g)).name for g in backend._robot_geoms}
+    assert stub == (chain == NODE_CENTRED)  # the rod proximal of a node_centred chain's first joint

@@ -3,6 +3,7 @@ import sys
 
 import pytest
 
+from continuum_bench.harness.cache import robot_tag
 from continuum_bench.harness.cli import main
 
 
@@ -70,7 +71,8 @@ def test_collect_never_overwrites_without_force_and_train_finds_the_main_jobs_da
     monkeypatch.chdir(tmp_path)
     assert main(["train", "selfmodel", "--epochs", "1"]) == 2  # nothing collected yet: says where and how
     err = capsys.readouterr().err
-    assert "results/cache/dataset_v2_n1000_seed0.npz: no such dataset" in err and "continuum-bench collect" in err
+    assert f"results/cache/dataset_v2_n1000_seed0{robot_tag()}.npz: no such dataset" in err
+    assert "continuum-bench collect" in err
     data = tmp_path / "d.npz"
     data.write_bytes(b"precious")
     assert main(["collect", "--samples", "10", "--obs-mode", "projected", "--out", str(data)]) == 2
@@ -78,7 +80,7 @@ def test_collect_never_overwrites_without_force_and_train_finds_the_main_jobs_da
     assert main(["collect", "--samples", "10", "--obs-mode", "projected", "--out", str(data), "--force"]) == 0
     assert data.stat().st_size > 1000
     assert main(["collect", "--samples", "10", "--obs-mode", "projected"]) == 0
-    assert "results/cache/dataset_projected_n10_seed0.npz" in capsys.readouterr().out
+    assert f"results/cache/dataset_projected_n10_seed0{robot_tag()}.npz" in capsys.readouterr().out
 
 
 def test_collect_and_train_from_the_command_line(tmp_path, capsys):

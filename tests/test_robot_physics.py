@@ -119,9 +119,15 @@ def test_cables_only_pull(physics_backend):
 
 
 def test_backbone_length_is_fixed(physics_backend):
+    """The rigid links keep the arc length: the polyline base, joint, node, joint, ..., tip is L long bent."""
     settle(physics_backend, [1, 0, -1, 1, 0, -1])
-    bb = physics_backend.backbone_m()
-    assert np.linalg.norm(np.diff(bb, axis=0), axis=1).sum() == pytest.approx(P.total_length_m, abs=1e-9)
+    nodes = physics_backend.backbone_m()
+    m, d = physics_backend.model, physics_backend.data
+    joints = [d.xanchor[j] for j in range(m.njnt) if m.joint(j).name.endswith("_bx")]  # base to tip
+    assert len(joints) == len(nodes) - 1
+    path = np.vstack([np.vstack([n, a]) for n, a in zip(nodes[:-1], joints)] + [nodes[-1:]])
+    assert np.linalg.norm(np.diff(path, axis=0), axis=1).sum() == pytest.approx(P.total_length_m, abs=1e-9)
+    assert np.linalg.norm(nodes[-1] - nodes[0]) < 0.9 * P.total_length_m  # and it is bent
 
 
 def test_servo_speed_limit_spreads_a_step_over_several_periods(physics_backend):
