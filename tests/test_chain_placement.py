@@ -69,3 +69,16 @@ def test_the_env_runs_either_chain_and_its_backbone_spans_base_to_tip(tmp_path, 
     assert np.diff(backbone[:, 2]) == pytest.approx(np.full(RobotParams().n_links, -RobotParams().link_length_m))
     stub = "base_stub" in {backend.model.geom(int(g)).name for g in backend._robot_geoms}
     assert stub == (chain == NODE_CENTRED)  # the rod proximal of a node_centred chain's first joint
+
+
+@pytest.mark.parametrize("tensions_n", [[10.0] + [0.0] * 11, [0.0] * 9 + [8.0, 0.0, 0.0]], ids=["seg1_a", "seg3_b"])
+def test_the_benchmark_robot_under_one_cable_bends_as_the_cosserat_rod(tensions_n):
+    from continuum_bench.harness.validate_physics import robot_case
+
+    def tip_error_pct(chain: dict) -> float:
+        case = robot_case(RobotParams(**chain), np.array(tensions_n), routings=("disks",))
+        assert np.linalg.norm(case["sim"].positions_m[-1] - [0.0, 0.0, RobotParams().base_height_m - 0.3]) > 0.05
+        return float(case["disks"][1][-1])
+
+    benchmark, before = tip_error_pct({}), tip_error_pct(LINK_START)
+    assert benchmark < 0.2 and benchmark < 0.5 * before  # measured: 0.088 / 0.101 % against 0.27 / 1.31 %
