@@ -39,7 +39,7 @@ from continuum_bench.control.mpc_candidates import HYBRID
 class NullSpaceConfig:
     """The moving-obstacle command of node_mpc (module docstring)."""
 
-    jacobian_gain: float = 0.3  # γ of the Broyden update of the tip Jacobian's correction; 0: none
+    jacobian_gain: float = 0.8  # γ of the Broyden update of the tip Jacobian's correction; 0: none
     decay: float = 0.95  # per period: the correction fades away from where it was measured
     min_du: float = 0.01  # steps below this (largest |Δu|) carry no information about the Jacobian
     direction_memory: float = 1.5  # weight of last period's body direction against this period's descent
