@@ -125,7 +125,8 @@ def test_backbone_length_is_fixed(physics_backend):
     m, d = physics_backend.model, physics_backend.data
     joints = [d.xanchor[j] for j in range(m.njnt) if m.joint(j).name.endswith("_bx")]  # base to tip
     assert len(joints) == len(nodes) - 1
-    path = np.vstack([np.vstack([n, a]) for n, a in zip(nodes[:-1], joints)] + [nodes[-1:]])
+    path = np.empty((len(nodes) + len(joints), 3))
+    path[0::2], path[1::2] = nodes, joints  # node, joint, node, ..., tip
     assert np.linalg.norm(np.diff(path, axis=0), axis=1).sum() == pytest.approx(P.total_length_m, abs=1e-9)
     assert np.linalg.norm(nodes[-1] - nodes[0]) < 0.9 * P.total_length_m  # and it is bent
 
