@@ -74,6 +74,7 @@ import torch
 
 from continuum_bench.contracts import N_INPUTS, N_VIEWS, SHAPE_DIM, TIP_DIM, ControllerInput, input_array
 from continuum_bench.control import clearance, detour, mpc_candidates, null_space
+from continuum_bench.control.hold import HoldConfig, InPositionHold
 from continuum_bench.control.clearance import CONTACT_COST
 from continuum_bench.control.hybrid import HybridConfig, HybridController
 from continuum_bench.control.jacobians import damped_pinv
@@ -197,6 +198,7 @@ class PredictiveController(HybridController):
         control_dt_s: float | None = None,
         detours: detour.DetourConfig = detour.DetourConfig(),
         null_space_config: null_space.NullSpaceConfig = null_space.NullSpaceConfig(),
+        hold: HoldConfig = HoldConfig(),
     ):
         super().__init__(models, config, control_dt_s)
         if models is not None and models.pair() is None:
@@ -208,6 +210,7 @@ class PredictiveController(HybridController):
         self._tip_jacobian = null_space.TipJacobianCorrection(null_space_config)
         self._weights = curve_weights(mpc.curve_points)  # (P, 7)
         self._track = ObstacleTrack()  # the obstacle's image centre, velocity, radius and motion latch
+        self._hold = InPositionHold(hold)  # the in-position hold at a static reference (control/hold.py)
         self.reset()
 
     def reset(self) -> None:
@@ -222,6 +225,7 @@ class PredictiveController(HybridController):
         self._body_direction: np.ndarray | None = None  # (6,) last body direction (control/null_space.py)
         self._tip_jacobian.reset()
         self._track.reset()
+        self._hold.reset()
 
     def _obstacle(self, obs: ControllerInput) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(centre (2, 2) px, velocity (2, 2) px per period, radius (2,) px); NaN where never seen."""
@@ -440,6 +444,11 @@ class PredictiveController(HybridController):
     def _decide(self, obs: ControllerInput) -> np.ndarray:
         c = self.mpc
         _, _, u = self._state(obs)
+        obstacle = self._obstacle(obs)
+        if self._hold.update(obs, allowed=not self._track.moved):  # at a static reference, in a static scene
+            self._plan = self._best = self._detour = None
+            self.last_terms = {"avoid": False, "mpc": False, "hold": True}
+            return u.copy()
         js, jp = self.jacobians(obs)
         du, terms = self.hybrid_rate(obs, js, jp)
         planning = bool(self.last_terms.get("avoid"))  # the last period planned (read before it is replaced)
@@ -447,7 +456,6 @@ class PredictiveController(HybridController):
         u_hybrid = self.integrate(u, du)
         tip_null = np.eye(N_INPUTS) - damped_pinv(jp, self.config.pinv_damping_tip_m) @ jp
         u_tip = self.integrate(u, terms["du_p"])
-        obstacle = self._obstacle(obs)
         # the hybrid law's command, continued at the same rate (how the paper's law keeps moving)
         steps = np.arange(1, c.horizon + 1)[:, None]
         lim = c.max_du_per_step

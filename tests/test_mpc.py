@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM
+from continuum_bench.control.hold import HoldConfig
 from continuum_bench.control.hybrid import HybridConfig, HybridController
 from continuum_bench.control.mpc import MpcConfig, PredictiveController
 from continuum_bench.envs import bezier
@@ -349,3 +350,33 @@ def test_the_approach_rate_applies_to_a_static_obstacle_only():
     assert approach(MpcConfig(), dive + 30.0, None)[0] == 0.0  # outside the margin: free
     assert approach(MpcConfig(), dive, {"kind": "3d"}) == 0.0  # the obstacle moves: the descent's business
     assert approach(MpcConfig(approach_rate=None), dive, None) == 0.0
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_node_mpc_keeps_its_command_still_at_a_reached_reference_under_measurement_noise(enabled):
+    s0, a, t0, c = _shape_map()
+    u_ref = np.zeros(N_INPUTS)
+    u_ref[0] = 0.5
+    ref = {"shape_ref": s0 + a @ u_ref, "tip_ref": t0 + c @ u_ref}
+    ctl = LinearMpc(_LinearModels(), BASE_PX, HybridConfig(), MpcConfig(), control_dt_s=DT_S, hold=HoldConfig(enabled=enabled))
+    rng = np.random.default_rng(0)
+    u, commands = np.zeros(N_INPUTS), []
+    never_seen = np.full((2, 2), np.nan)
+    for _ in range(80):
+        obs = {
+            "shape": s0 + a @ u + rng.normal(0.0, 0.2, SHAPE_DIM),
+            "tip": t0 + c @ u + rng.normal(0.0, 2e-4, TIP_DIM),
+            "u": u,
+            **ref,
+            "obstacle_px": never_seen,
+            "obstacle_radius_px": RADIUS_PX,
+        }
+        u = np.asarray(ctl.predict(obs)[0], dtype=np.float64)
+        commands.append(u)
+    late = np.asarray(commands[40:])
+    assert np.abs(late[-1] - u_ref).max() < 0.02  # at the reference either way
+    moved = np.abs(np.diff(late, axis=0)).max()
+    if enabled:
+        assert moved == 0.0  # held still: the noise is not chased
+    else:
+        assert moved > 1e-4  # the law alone keeps acting on the noise

@@ -1,0 +1,61 @@
+"""node_mpc's in-position hold (control/hold.py): still at a reached static reference, moving otherwise.
+
+In closed loop on the linear robot: tests/test_mpc.py."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM
+from continuum_bench.control.hold import HoldConfig, InPositionHold
+
+
+def _obs(shape_err_px: float, tip_err_m: float, rate: float = 0.0) -> dict:
+    """An observation whose first control point is `shape_err_px` off and tip `tip_err_m` off."""
+    shape_ref, tip_ref = np.zeros(SHAPE_DIM), np.zeros(TIP_DIM)
+    shape, tip = shape_ref.copy(), tip_ref.copy()
+    shape[0] += shape_err_px
+    tip[0] += tip_err_m
+    return {
+        "shape": shape,
+        "tip": tip,
+        "u": np.zeros(N_INPUTS),
+        "shape_ref": shape_ref,
+        "tip_ref": tip_ref,
+        "shape_ref_rate": np.full(SHAPE_DIM, rate),
+        "tip_ref_rate": np.zeros(TIP_DIM),
+    }
+
+
+def test_holds_after_arriving_and_releases_when_the_error_grows():
+    hold = InPositionHold(HoldConfig())
+    assert not hold.update(_obs(20.0, 0.02))  # far away
+    assert [hold.update(_obs(0.5, 0.5e-3)) for _ in range(3)] == [False, False, True]  # three settled periods
+    assert hold.update(_obs(1.4, 1.1e-3))  # noise inside the release band keeps it
+    assert hold.update(_obs(0.5, 0.5e-3))
+    results = [hold.update(_obs(3.0, 0.5e-3)) for _ in range(3)]
+    assert results[-1] is False  # the window's mean left the release band: the law resumes
+    assert not hold.update(_obs(0.5, 0.5e-3))  # and must settle again before holding
+
+
+def test_never_holds_where_it_did_not_arrive_or_where_the_reference_or_scene_moves():
+    started_there = InPositionHold(HoldConfig())
+    assert not any(started_there.update(_obs(0.2, 0.2e-3)) for _ in range(10))  # e.g. self-motion's start
+    moving_ref = InPositionHold(HoldConfig())
+    moving_ref.update(_obs(20.0, 0.02, rate=1.0))
+    assert not any(moving_ref.update(_obs(0.2, 0.2e-3, rate=1.0)) for _ in range(10))  # tracking
+    scene = InPositionHold(HoldConfig())
+    scene.update(_obs(20.0, 0.02))
+    assert [scene.update(_obs(0.2, 0.2e-3)) for _ in range(3)][-1]
+    assert not scene.update(_obs(0.2, 0.2e-3), allowed=False)  # the obstacle moves: released
+    off = InPositionHold(HoldConfig(enabled=False))
+    off.update(_obs(20.0, 0.02))
+    assert not any(off.update(_obs(0.2, 0.2e-3)) for _ in range(5))
+
+
+def test_hold_config_refuses_bands_outside_their_release_bands():
+    with pytest.raises(ValueError, match="release"):
+        HoldConfig(shape_px=2.0, release_shape_px=1.5)
+    with pytest.raises(ValueError, match="settle_periods"):
+        HoldConfig(settle_periods=0)
