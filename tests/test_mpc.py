@@ -358,7 +358,9 @@ def test_node_mpc_keeps_its_command_still_at_a_reached_reference_under_measureme
     u_ref = np.zeros(N_INPUTS)
     u_ref[0] = 0.5
     ref = {"shape_ref": s0 + a @ u_ref, "tip_ref": t0 + c @ u_ref}
-    ctl = LinearMpc(_LinearModels(), BASE_PX, HybridConfig(), MpcConfig(), control_dt_s=DT_S, hold=HoldConfig(enabled=enabled))
+    ctl = LinearMpc(
+        _LinearModels(), BASE_PX, HybridConfig(), MpcConfig(), control_dt_s=DT_S, hold=HoldConfig(enabled=enabled)
+    )
     rng = np.random.default_rng(0)
     u, commands = np.zeros(N_INPUTS), []
     never_seen = np.full((2, 2), np.nan)
