@@ -49,7 +49,8 @@ ensemble member integrating its own trajectory, and scored:
 
 Candidates (control/mpc_candidates.py), feasible by construction (|Δu| ≤ `max_du_per_step`, |u| ≤ 1):
 the hybrid law's plan, the held command, the warm start, the `detour_candidates`, the
-`staged_candidates`, and MPPI random plans (`noise_std`, `null_space_fraction`) around the mean plan.
+`staged_candidates`, the ramp (`ramp_rate` per period straight to the law's Gauss-Newton goal
+u + u̇/λ_s, then held), and MPPI random plans (`noise_std`, `null_space_fraction`) around the mean plan.
 After each of `iterations` rounds the mean plan becomes the exp(−(J − J_min)/λ)-weighted mean of
 the plans without a predicted contact (λ = `temperature` × their median cost spread). The command
 sent is the first step of the lowest-cost plan. Far from the obstacle (HYBRID's predicted s_k ≥ m
@@ -58,6 +59,9 @@ as it is (`hybrid_when_clear`): node_mpc equals the paper's law (control/hybrid.
 obstacle does not matter. The check rolls out HYBRID and HOLD alone, or, while the last period
 planned, is read from the batch's HYBRID row (one solve instead of two; the random plans drawn
 for it are given back, so the results do not depend on which).
+
+At a static reference in a static scene, once reached, the command is held (`HoldConfig`,
+control/hold.py: an in-position band below the bars), before anything above is computed.
 
 Readings taken: the obstacle's image radius comes from the encoder (`obstacle_radius_px`); a view
 where the obstacle was never seen counts as clear; a view where it was seen and is now hidden keeps
@@ -96,7 +100,7 @@ class MpcConfig:
     """Gains and budget of the predictive controller (see the module docstring for the cost)."""
 
     horizon: int = 10  # H control periods
-    samples: int = 32  # K sequences per iteration (21 of them fixed candidates, 11 random)
+    samples: int = 32  # K sequences per iteration (22 of them fixed candidates, 10 random)
     iterations: int = 1
     noise_std: float = 0.07  # std of the per-period command-change perturbation
     temperature: float = 0.1  # MPPI λ as a fraction of the samples' cost spread
@@ -117,6 +121,7 @@ class MpcConfig:
     hybrid_when_clear: bool = True
     detour_candidates: bool = True  # 2m ramp candidates besides the random samples (mpc_candidates.detours)
     staged_candidates: bool = True  # the hybrid law on one or two segments only (mpc_candidates.staged)
+    ramp_rate: float | None = 0.03  # the ramp to the law's goal per period (mpc_candidates.ramp); None: no ramp
     null_space_fraction: float = 0.9  # perturbations that move the body but not (to first order) the tip
     prediction: str = "delta"  # "delta": measured state + the plan's predicted change against holding u
     # a moving obstacle (module docstring, "Moving obstacle")
@@ -153,10 +158,13 @@ class MpcConfig:
             raise ValueError(f"clearance_space must be one of {CLEARANCE_SPACES}, got {self.clearance_space!r}")
         fixed = 3 + (2 * N_INPUTS if self.detour_candidates else 0)
         fixed += len(SEGMENT_SUBSETS) if self.staged_candidates else 0
+        fixed += 1 if self.ramp_rate is not None else 0
         if self.samples <= fixed:
             raise ValueError(
-                f"samples must exceed the fixed candidates (3, 12 detours, 6 staged: {fixed} here) by at least one"
+                f"samples must exceed the fixed candidates (3, 12 detours, 6 staged, 1 ramp: {fixed} here) by at least one"
             )
+        if self.ramp_rate is not None and not 0 < self.ramp_rate <= self.max_du_per_step:
+            raise ValueError(f"ramp_rate must be in (0, max_du_per_step] or None, got {self.ramp_rate}")
         positive = ("shape_scale_px", "tip_scale_m", "clearance_margin_px", "max_du_per_step", "temperature")
         for name in positive:
             if not getattr(self, name) > 0:
@@ -235,15 +243,19 @@ class PredictiveController(HybridController):
     def _structured(
         self, obs: ControllerInput, u: np.ndarray, u_hybrid: np.ndarray, js: np.ndarray, jp: np.ndarray
     ) -> list[np.ndarray]:
-        """The fixed candidates after HYBRID, HOLD and WARM: the detours, then the staged plans."""
+        """The fixed candidates after HYBRID, HOLD and WARM: the detours, the staged plans, the ramp."""
         c = self.mpc
 
         def step(mask: np.ndarray) -> np.ndarray:  # the hybrid law on the masked inputs only
             du, _ = self.hybrid_rate(obs, js * mask, jp * mask)
             return self.integrate(u, du * mask)
 
-        detours = mpc_candidates.detours(u, u_hybrid, c.horizon, c.max_du_per_step) if c.detour_candidates else []
-        return detours + (mpc_candidates.staged(u, c.horizon, step) if c.staged_candidates else [])
+        out = mpc_candidates.detours(u, u_hybrid, c.horizon, c.max_du_per_step) if c.detour_candidates else []
+        out += mpc_candidates.staged(u, c.horizon, step) if c.staged_candidates else []
+        if c.ramp_rate is not None:  # the goal: the law's rate over its decay rate, J†e at a static reference
+            du, _ = self.hybrid_rate(obs, js, jp)
+            out.append(mpc_candidates.ramp(u, u + du / self.config.lambda_s, c.horizon, c.ramp_rate))
+        return out
 
     # -- cost --------------------------------------------------------------------------------
     def _clearance(

@@ -12,6 +12,9 @@ shifted by one period, the warm start); then, when enabled:
   rarely find;
 - `staged`: the hybrid law solved with the inputs of one or two segments only (`SEGMENT_SUBSETS`,
   6 plans), as the obstacle witnesses move one segment at a time;
+- `ramp`: a straight line to the linearized models' goal (the law's Gauss-Newton step) at a slow
+  rate, then held: the middle way between HYBRID, whose constant rate runs far past the goal over
+  the horizon, and HOLD;
 and last the random plans (`with_random_plans`): MPPI-style random walks of the command change
 around a mean plan, of which a fraction are projected onto the null space of the tip Jacobian and
 centred on the position controller's own plan (body motions that leave the tip to the tip term).
@@ -97,3 +100,11 @@ def staged(u: np.ndarray, horizon: int, step: Callable[[np.ndarray], np.ndarray]
             mask[2 * seg : 2 * seg + 2] = 1.0
         out.append(u + steps * (step(mask) - u))
     return out
+
+
+def ramp(u: np.ndarray, goal: np.ndarray, horizon: int, rate: float) -> np.ndarray:
+    """(H, 6): from u straight to `goal` at `rate` per period on the largest axis, then held there."""
+    d = np.clip(goal, -1.0, 1.0) - u
+    n = float(np.abs(d).max())
+    k = np.arange(1, horizon + 1)[:, None]
+    return u + d * (np.minimum(1.0, k * rate / n) if n > 0 else np.zeros_like(k, dtype=float))

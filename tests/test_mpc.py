@@ -291,6 +291,22 @@ def test_detour_candidates_are_feasible_and_end_held_at_the_goal():
         detour.DetourConfig(leg_periods=0)
 
 
+def test_the_ramp_candidate_goes_straight_to_the_goal_at_its_rate_and_stays():
+    from continuum_bench.control import mpc_candidates
+
+    u = np.array([0.0, 0.1, -0.2, 0.3, 0.0, 0.0])
+    goal = u + np.array([0.09, -0.045, 0.0, 0.0, 0.03, 0.0])
+    plan = mpc_candidates.ramp(u, goal, horizon=10, rate=0.03)
+    steps = np.diff(np.vstack([u, plan]), axis=0)
+    np.testing.assert_allclose(steps[:3], np.broadcast_to((goal - u) / 3, (3, N_INPUTS)))  # 0.03 on the largest axis
+    np.testing.assert_allclose(plan[3:], np.broadcast_to(goal, (7, N_INPUTS)))  # then held at the goal
+    np.testing.assert_allclose(mpc_candidates.ramp(u, u, 4, 0.03), np.broadcast_to(u, (4, N_INPUTS)))
+    outside = mpc_candidates.ramp(u, u + 5.0, 100, 0.03)
+    assert np.abs(outside).max() <= 1.0  # a goal beyond the bounds is clipped to them
+    with pytest.raises(ValueError, match="ramp_rate"):
+        MpcConfig(ramp_rate=0.5)
+
+
 class _LinearPredict(_LinearMixin):
     def _predict_plans(self, obs, plans):
         return self._rollout(obs, plans)
