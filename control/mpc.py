@@ -161,7 +161,8 @@ class MpcConfig:
         fixed += 1 if self.ramp_rate is not None else 0
         if self.samples <= fixed:
             raise ValueError(
-                f"samples must exceed the fixed candidates (3, 12 detours, 6 staged, 1 ramp: {fixed} here) by at least one"
+                f"samples must exceed the fixed candidates (3, 12 detours, 6 staged, 1 ramp: {fixed} here) "
+                "by at least one"
             )
         if self.ramp_rate is not None and not 0 < self.ramp_rate <= self.max_du_per_step:
             raise ValueError(f"ramp_rate must be in (0, max_du_per_step] or None, got {self.ramp_rate}")
