@@ -1,4 +1,4 @@
-"""In-position hold for node_mpc: once a static reference is reached, stop commanding.
+"""node_mpc at a static reference: an in-position hold, and a rebalanced law where it stalls.
 
 Near its reference the learned-Jacobian law keeps acting on measurement noise (tracker ~0.35 mm,
 encoder ~0.3 px), and where the models' Jacobian is wrong enough that loop is unstable along some
@@ -10,8 +10,18 @@ the release band (a task that starts at its reference, as self-motion does, is l
 released when the mean measured error over the last `settle_periods`
 periods leaves the release band (`release_shape_px`, `release_tip_m`), and the law resumes.
 
-Only for static references (zero reference rates) and a static scene: the caller disengages it while
-the obstacle moves. A term whose reference or measurement is absent is not checked.
+Stall balance (`StallBalance`). The stacked law (control/hybrid.py) weighs the tip rows against
+the shape rows with a fixed w = 500 px/m; where its learned Jacobians are wrong its fixed point can
+lie outside the bars in one term while the other is well inside (e.g. 1.3 px, 3.7 mm). After
+`stall_periods` consecutive periods in which the law's command (not the planner's) moved less than
+`stall_du` with the measured errors outside the release band, the weight is rebalanced every
+period by the terms' distances to their bars, r_s = shape / `bar_shape_px`, r_p = tip / `bar_tip_m`:
+w ← clip(w (r_p / r_s)^`balance_exponent`, `tip_weight_range`), which moves the law's compromise
+toward the term further out of its bar (an online minimax of the two). The weight returns to the
+config's once the hold engages, the reference or the scene moves, or the episode ends.
+
+Only for static references (zero reference rates) and a static scene: the caller disengages both
+while the obstacle moves. A term whose reference or measurement is absent is not checked.
 """
 
 from __future__ import annotations
@@ -35,10 +45,26 @@ class HoldConfig:
     release_shape_px: float = 1.5  # release band (mean over the window), below the 2 px bar
     release_tip_m: float = 1.25e-3  # release band (mean over the window), below the 1.5 mm bar
     settle_periods: int = 3  # consecutive periods in the hold band before holding; the release window
+    # stall balance (module docstring)
+    balance: bool = True
+    stall_periods: int = 10  # consecutive stalled periods of the law before rebalancing
+    stall_du: float = 0.01  # a period counts as stalled below this largest command change
+    bar_shape_px: float = 2.0  # the bars the balance measures against (harness/metrics.py BARS)
+    bar_tip_m: float = 1.5e-3
+    balance_exponent: float = 0.25
+    tip_weight_range: tuple[float, float] = (125.0, 8000.0)  # px/m
 
     def __post_init__(self):
-        if isinstance(self.settle_periods, bool) or not isinstance(self.settle_periods, int) or self.settle_periods < 1:
-            raise ValueError(f"settle_periods must be an integer >= 1, got {self.settle_periods!r}")
+        for name in ("settle_periods", "stall_periods"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        lo, hi = self.tip_weight_range
+        if not (self.stall_du > 0 and self.bar_shape_px > 0 and self.bar_tip_m > 0 and 0 < lo <= hi):
+            raise ValueError(
+                "stall_du, bar_shape_px, bar_tip_m must be > 0 and tip_weight_range an increasing pair > 0, got "
+                f"{self.stall_du}, {self.bar_shape_px}, {self.bar_tip_m}, {self.tip_weight_range}"
+            )
         if not (0 < self.shape_px <= self.release_shape_px and 0 < self.tip_m <= self.release_tip_m):
             raise ValueError(
                 "the hold bands must be positive and inside the release bands, got "
@@ -101,3 +127,43 @@ class InPositionHold:
             full = self._away and len(self._errors) == c.settle_periods
             self.holding = bool(full and (e[:, 0] <= c.shape_px).all() and (e[:, 1] <= c.tip_m).all())
         return self.holding
+
+
+class StallBalance:
+    """The stall balance's state over an episode (module docstring): `tip_weight(obs, ...)` before
+    the law runs, `note(obs, du, ...)` after the command is chosen."""
+
+    def __init__(self, config: HoldConfig, default_tip_weight_px_per_m: float):
+        self.config = config
+        self.default = float(default_tip_weight_px_per_m)
+        self.reset()
+
+    def reset(self) -> None:
+        self.weight = self.default
+        self.active = False
+        self._stalled = 0
+
+    def tip_weight(self, obs: ControllerInput, allowed: bool, holding: bool) -> float:
+        """This period's weight of the tip rows, px/m (the default unless the law has stalled)."""
+        c = self.config
+        if not (c.enabled and c.balance and allowed and static_reference(obs)) or holding:
+            self.reset()
+        elif self.active:
+            shape_err, tip_err = measured_errors(obs)
+            ratio = max(tip_err / c.bar_tip_m, 1e-3) / max(shape_err / c.bar_shape_px, 1e-3)
+            self.weight = float(np.clip(self.weight * ratio**c.balance_exponent, *c.tip_weight_range))
+        return self.weight
+
+    def note(self, obs: ControllerInput, du: np.ndarray, law_sent: bool, allowed: bool) -> None:
+        """Count the period as stalled: the law's command (`law_sent`) moved less than `stall_du`
+        with the measured errors outside the release band; activate after `stall_periods`."""
+        c = self.config
+        shape_err, tip_err = measured_errors(obs)
+        outside = shape_err > c.release_shape_px or tip_err > c.release_tip_m
+        static = c.enabled and c.balance and allowed and static_reference(obs)
+        if static and outside and law_sent and float(np.abs(du).max()) < c.stall_du:
+            self._stalled += 1
+        elif not self.active:
+            self._stalled = 0
+        if self._stalled >= c.stall_periods:
+            self.active = True

@@ -135,9 +135,12 @@ class HybridController:
             v_p = c.feedforward_gain * rate + c.lambda_p * (ref - tip)
         return v_s, v_p
 
-    def hybrid_rate(self, obs: dict, js: np.ndarray, jp: np.ndarray) -> tuple[np.ndarray, dict]:
+    def hybrid_rate(
+        self, obs: dict, js: np.ndarray, jp: np.ndarray, tip_weight_px_per_m: float | None = None
+    ) -> tuple[np.ndarray, dict]:
         """The shape-position command rate by `config.combine`, and the terms for `last_terms`:
-        du_s and du_p, the paper's shape and position controllers' rates (each on its own)."""
+        du_s and du_p, the paper's shape and position controllers' rates (each on its own).
+        `tip_weight_px_per_m` replaces the config's weight of the tip rows ("stacked") when given."""
         c = self.config
         v_s, v_p = self.task_velocities(obs)
         du_s = np.zeros(N_INPUTS) if v_s is None else damped_pinv(js, c.pinv_damping_shape_px) @ v_s
@@ -145,7 +148,7 @@ class HybridController:
         terms = {"du_s": du_s, "du_p": du_p}
         if c.combine == "sum":
             return du_s + du_p, terms
-        w = c.tip_weight_px_per_m
+        w = c.tip_weight_px_per_m if tip_weight_px_per_m is None else tip_weight_px_per_m
         rows = ([js] if v_s is not None else []) + ([w * jp] if v_p is not None else [])
         rhs = ([v_s] if v_s is not None else []) + ([w * v_p] if v_p is not None else [])
         if not rows:

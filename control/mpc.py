@@ -61,7 +61,9 @@ planned, is read from the batch's HYBRID row (one solve instead of two; the rand
 for it are given back, so the results do not depend on which).
 
 At a static reference in a static scene, once reached, the command is held (`HoldConfig`,
-control/hold.py: an in-position band below the bars), before anything above is computed.
+control/hold.py: an in-position band below the bars), before anything above is computed; where
+the law stalls outside the bars there, its tip weight is rebalanced against the shape's by their
+distances to the bars (control/hold.py "Stall balance").
 
 Readings taken: the obstacle's image radius comes from the encoder (`obstacle_radius_px`); a view
 where the obstacle was never seen counts as clear; a view where it was seen and is now hidden keeps
@@ -79,7 +81,7 @@ import torch
 from continuum_bench.contracts import N_INPUTS, N_VIEWS, SHAPE_DIM, TIP_DIM, ControllerInput, input_array
 from continuum_bench.control import clearance, detour, mpc_candidates, null_space
 from continuum_bench.control.clearance import CONTACT_COST
-from continuum_bench.control.hold import HoldConfig, InPositionHold
+from continuum_bench.control.hold import HoldConfig, InPositionHold, StallBalance
 from continuum_bench.control.hybrid import HybridConfig, HybridController
 from continuum_bench.control.jacobians import damped_pinv
 from continuum_bench.control.mpc_candidates import HOLD, HYBRID, SEGMENT_SUBSETS
@@ -220,6 +222,7 @@ class PredictiveController(HybridController):
         self._weights = curve_weights(mpc.curve_points)  # (P, 7)
         self._track = ObstacleTrack()  # the obstacle's image centre, velocity, radius and motion latch
         self._hold = InPositionHold(hold)  # the in-position hold at a static reference (control/hold.py)
+        self._balance = StallBalance(hold, config.tip_weight_px_per_m)  # ... and the stalled law's tip weight
         self.reset()
 
     def reset(self) -> None:
@@ -235,6 +238,7 @@ class PredictiveController(HybridController):
         self._tip_jacobian.reset()
         self._track.reset()
         self._hold.reset()
+        self._balance.reset()
 
     def _obstacle(self, obs: ControllerInput) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(centre (2, 2) px, velocity (2, 2) px per period, radius (2,) px); NaN where never seen."""
@@ -416,12 +420,21 @@ class PredictiveController(HybridController):
         return clearance.approach_penalty(s, s_now, margin, hard, c.approach_rate, c.approach_weight)
 
     # -- control -----------------------------------------------------------------------------
+    def hybrid_rate(
+        self, obs: dict, js: np.ndarray, jp: np.ndarray, tip_weight_px_per_m: float | None = None
+    ) -> tuple[np.ndarray, dict]:
+        """The hybrid law's rate (control/hybrid.py) with the stall balance's tip weight (control/hold.py)."""
+        w = self._balance.weight if tip_weight_px_per_m is None else tip_weight_px_per_m
+        return super().hybrid_rate(obs, js, jp, w)
+
     def predict(self, obs: ControllerInput, state=None, episode_start=None, deterministic: bool = True):
         """SB3-style (action, state): the first command of the best predicted plan (module docstring)."""
         _, _, u = self._state(obs)
         action = self._decide(obs)
         self._last_du = action - u
         self._note_progress(obs)
+        law_sent = not (self.last_terms.get("avoid") or self.last_terms.get("hold"))
+        self._balance.note(obs, self._last_du, law_sent, allowed=not self._track.moved)
         return action.astype(np.float32), state
 
     def _note_progress(self, obs: ControllerInput) -> None:
@@ -458,6 +471,7 @@ class PredictiveController(HybridController):
         c = self.mpc
         _, _, u = self._state(obs)
         obstacle = self._obstacle(obs)
+        self._balance.tip_weight(obs, allowed=not self._track.moved, holding=self._hold.holding)
         if self._hold.update(obs, allowed=not self._track.moved):  # at a static reference, in a static scene
             self._plan = self._best = self._detour = None
             self.last_terms = {"avoid": False, "mpc": False, "hold": True}

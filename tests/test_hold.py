@@ -59,3 +59,29 @@ def test_hold_config_refuses_bands_outside_their_release_bands():
         HoldConfig(shape_px=2.0, release_shape_px=1.5)
     with pytest.raises(ValueError, match="settle_periods"):
         HoldConfig(settle_periods=0)
+
+
+def test_the_stall_balance_waits_for_a_stall_then_weighs_the_term_further_out_of_its_bar():
+    from continuum_bench.control.hold import StallBalance
+
+    cfg = HoldConfig(stall_periods=3)
+    bal = StallBalance(cfg, 500.0)
+    tip_out = _obs(0.5, 3.0e-3)  # shape well inside its 2 px bar, tip twice its 1.5 mm bar
+    for _ in range(2):
+        assert bal.tip_weight(tip_out, allowed=True, holding=False) == 500.0
+        bal.note(tip_out, np.full(N_INPUTS, 0.001), law_sent=True, allowed=True)
+    bal.note(tip_out, np.full(N_INPUTS, 0.05), law_sent=True, allowed=True)  # the law moved: not stalled
+    assert not bal.active
+    for _ in range(3):
+        bal.note(tip_out, np.full(N_INPUTS, 0.001), law_sent=True, allowed=True)
+    assert bal.active
+    weights = [bal.tip_weight(tip_out, allowed=True, holding=False) for _ in range(40)]
+    assert weights[0] > 500.0 and all(b >= a for a, b in zip(weights, weights[1:]))
+    assert weights[-1] == cfg.tip_weight_range[1]  # bounded
+    shape_out = _obs(4.0, 0.2e-3)
+    assert bal.tip_weight(shape_out, allowed=True, holding=False) < weights[-1]  # and back toward the shape
+    assert bal.tip_weight(shape_out, allowed=True, holding=True) == 500.0  # holding: the config's weight again
+    planner = StallBalance(cfg, 500.0)
+    for _ in range(5):
+        planner.note(tip_out, np.zeros(N_INPUTS), law_sent=False, allowed=True)  # the planner held, not the law
+    assert not planner.active

@@ -398,3 +398,27 @@ def test_node_mpc_keeps_its_command_still_at_a_reached_reference_under_measureme
         assert moved == 0.0  # held still: the noise is not chased
     else:
         assert moved > 1e-4  # the law alone keeps acting on the noise
+
+
+@pytest.mark.parametrize("balance", [False, True])
+def test_a_stalled_law_is_rebalanced_toward_the_term_outside_its_bar(balance):
+    """References no command meets at once (shape at u0 = 0.5, tip at u0 = 0.54): the stacked law's
+    compromise leaves the shape 0.6 px off and the tip 2.5 mm off; the stall balance moves it until
+    both are within their bars (2 px, 1.5 mm)."""
+    s0, a, t0, c = _shape_map()
+    u_shape, u_tip = np.zeros(N_INPUTS), np.zeros(N_INPUTS)
+    u_shape[0], u_tip[0] = 0.5, 0.54
+    ref = {"shape_ref": s0 + a @ u_shape, "tip_ref": t0 + c @ u_tip}
+    hold = HoldConfig(balance=balance)
+    ctl = LinearMpc(_LinearModels(), BASE_PX, HybridConfig(), MpcConfig(), control_dt_s=DT_S, hold=hold)
+    u = np.zeros(N_INPUTS)
+    for _ in range(150):
+        obs = {"shape": s0 + a @ u, "tip": t0 + c @ u, "u": u, **ref, "obstacle_px": np.full((2, 2), np.nan)}
+        u = np.asarray(ctl.predict(obs)[0], dtype=np.float64)
+    shape_px = float(np.linalg.norm(bezier.split_shape_vector(s0 + a @ u - ref["shape_ref"]), axis=-1).max())
+    tip_m = float(np.linalg.norm(t0 + c @ u - ref["tip_ref"]))
+    if balance:
+        assert shape_px <= 2.0 and tip_m <= 1.5e-3
+        assert ctl._balance.weight > HybridConfig().tip_weight_px_per_m
+    else:
+        assert shape_px < 1.0 and tip_m > 2.0e-3  # the fixed weight's compromise: the tip outside its bar
