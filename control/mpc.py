@@ -49,8 +49,9 @@ ensemble member integrating its own trajectory, and scored:
 
 Candidates (control/mpc_candidates.py), feasible by construction (|Δu| ≤ `max_du_per_step`, |u| ≤ 1):
 the hybrid law's plan, the held command, the warm start, the `detour_candidates`, the
-`staged_candidates`, the ramp (`ramp_rate` per period straight to the law's Gauss-Newton goal
-u + u̇/λ_s, then held), and MPPI random plans (`noise_std`, `null_space_fraction`) around the mean plan.
+`staged_candidates`, once the planner has been stuck `ramp_stuck_periods` the ramp (`ramp_rate`
+per period straight to the law's Gauss-Newton goal u + u̇/λ_s, then held), and MPPI random plans
+(`noise_std`, `null_space_fraction`) around the mean plan.
 After each of `iterations` rounds the mean plan becomes the exp(−(J − J_min)/λ)-weighted mean of
 the plans without a predicted contact (λ = `temperature` × their median cost spread). The command
 sent is the first step of the lowest-cost plan. Far from the obstacle (HYBRID's predicted s_k ≥ m
@@ -102,7 +103,7 @@ class MpcConfig:
     """Gains and budget of the predictive controller (see the module docstring for the cost)."""
 
     horizon: int = 10  # H control periods
-    samples: int = 32  # K sequences per iteration (22 of them fixed candidates, 10 random)
+    samples: int = 32  # K sequences per iteration (21 fixed candidates, 22 with the ramp; the rest random)
     iterations: int = 1
     noise_std: float = 0.07  # std of the per-period command-change perturbation
     temperature: float = 0.1  # MPPI λ as a fraction of the samples' cost spread
@@ -124,6 +125,7 @@ class MpcConfig:
     detour_candidates: bool = True  # 2m ramp candidates besides the random samples (mpc_candidates.detours)
     staged_candidates: bool = True  # the hybrid law on one or two segments only (mpc_candidates.staged)
     ramp_rate: float | None = 0.03  # the ramp to the law's goal per period (mpc_candidates.ramp); None: no ramp
+    ramp_stuck_periods: int = 3  # ... offered once the planner has been stuck this many periods (`stuck_du`)
     null_space_fraction: float = 0.9  # perturbations that move the body but not (to first order) the tip
     prediction: str = "delta"  # "delta": measured state + the plan's predicted change against holding u
     # a moving obstacle (module docstring, "Moving obstacle")
@@ -150,6 +152,9 @@ class MpcConfig:
         ints = {k: getattr(self, k) for k in ("horizon", "samples", "iterations", "curve_points")}
         if any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in ints.values()):
             raise ValueError(f"horizon, samples, iterations and curve_points must be integers >= 1, got {ints}")
+        r = self.ramp_stuck_periods
+        if isinstance(r, bool) or not isinstance(r, int) or r < 0:
+            raise ValueError(f"ramp_stuck_periods must be an integer >= 0, got {r!r}")
         if self.prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
         if self.static_clearance not in STATIC_CLEARANCES:
@@ -257,7 +262,7 @@ class PredictiveController(HybridController):
 
         out = mpc_candidates.detours(u, u_hybrid, c.horizon, c.max_du_per_step) if c.detour_candidates else []
         out += mpc_candidates.staged(u, c.horizon, step) if c.staged_candidates else []
-        if c.ramp_rate is not None:  # the goal: the law's rate over its decay rate, J†e at a static reference
+        if c.ramp_rate is not None and self._stuck >= c.ramp_stuck_periods:  # the goal: u̇/λ_s, J†e when static
             du, _ = self.hybrid_rate(obs, js, jp)
             out.append(mpc_candidates.ramp(u, u + du / self.config.lambda_s, c.horizon, c.ramp_rate))
         return out

@@ -12,9 +12,9 @@ shifted by one period, the warm start); then, when enabled:
   rarely find;
 - `staged`: the hybrid law solved with the inputs of one or two segments only (`SEGMENT_SUBSETS`,
   6 plans), as the obstacle witnesses move one segment at a time;
-- `ramp`: a straight line to the linearized models' goal (the law's Gauss-Newton step) at a slow
-  rate, then held: the middle way between HYBRID, whose constant rate runs far past the goal over
-  the horizon, and HOLD;
+- `ramp` (once the planner is stuck): a straight line to the linearized models' goal (the law's
+  Gauss-Newton step) at a slow rate, then held: the middle way between HYBRID, whose constant rate
+  runs far past the goal over the horizon, and HOLD;
 and last the random plans (`with_random_plans`): MPPI-style random walks of the command change
 around a mean plan, of which a fraction are projected onto the null space of the tip Jacobian and
 centred on the position controller's own plan (body motions that leave the tip to the tip term).
