@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, ControllerInput, input_array
+from continuum_bench.control.hold import HoldConfig
 from continuum_bench.control.hybrid import HybridConfig
 from continuum_bench.control.mpc import MpcConfig, PredictiveController
 from continuum_bench.control.obstacle import ObstacleAwareController, ObstacleConfig
@@ -162,6 +163,7 @@ class OraclePredictiveController(PredictiveController):
     It is given callables, never the simulator: `rollout_fn(plans) -> (shapes, tips)`
     (envs/oracle.py `SimulatorRollout`) and `jacobian_fn(u) -> (J_s, J_p)` (`SimulatorJacobian`).
     Its predictions are exact, so they are used as they are (`MpcConfig.prediction = "absolute"`).
+    The in-position hold and the stall balance (control/hold.py, `hold`) apply as in node_mpc.
     Slow: K·H simulated periods per step.
     """
 
@@ -175,10 +177,11 @@ class OraclePredictiveController(PredictiveController):
         config: HybridConfig = HybridConfig(),
         mpc: MpcConfig = MpcConfig(prediction="absolute"),
         control_dt_s: float = 0.05,
+        hold: HoldConfig = HoldConfig(),
     ):
         self.jacobian_fn = jacobian_fn
         self.rollout_fn = rollout_fn
-        super().__init__(None, base_px, config, mpc, control_dt_s)
+        super().__init__(None, base_px, config, mpc, control_dt_s, hold=hold)
 
     def jacobians(self, obs: dict) -> tuple[np.ndarray, np.ndarray]:
         _, _, u = self._state(obs)

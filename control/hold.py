@@ -5,23 +5,27 @@ encoder ~0.3 px), and where the models' Jacobian is wrong enough that loop is un
 command direction: the robot walks off a reference it has reached (docs/decisions.md §10e). A servo's
 in-position band removes both: after `settle_periods` consecutive periods with the measured errors
 inside the hold band (largest control-point error of either view ≤ `shape_px`, tip ≤ `tip_m`), the
-command is held, provided the robot has arrived there: some earlier period of the episode was outside
-the release band (a task that starts at its reference, as self-motion does, is left to the law); it is
-released when the mean measured error over the last `settle_periods`
+command is held, provided the robot has arrived there: some earlier period since the reference last
+became static was outside the release band (a task that starts at its reference, as self-motion does,
+is left to the law); it is released when the mean measured error over the last `settle_periods`
 periods leaves the release band (`release_shape_px`, `release_tip_m`), and the law resumes.
 
 Stall balance (`StallBalance`). The stacked law (control/hybrid.py) weighs the tip rows against
-the shape rows with a fixed w = 500 px/m; where its learned Jacobians are wrong its fixed point can
-lie outside the bars in one term while the other is well inside (e.g. 1.3 px, 3.7 mm). After
+the shape rows with a fixed w (`HybridConfig.tip_weight_px_per_m`, 500 px/m); where its learned
+Jacobians are wrong its fixed point can lie outside the bars in one term while the other is well
+inside (e.g. 1.3 px, 3.7 mm). After
 `stall_periods` consecutive periods in which the law's command (not the planner's) moved less than
 `stall_du` with the measured errors outside the release band, the weight is rebalanced every
 period by the terms' distances to their bars, r_s = shape / `bar_shape_px`, r_p = tip / `bar_tip_m`:
 w ← clip(w (r_p / r_s)^`balance_exponent`, `tip_weight_range`), which moves the law's compromise
-toward the term further out of its bar (an online minimax of the two). The weight returns to the
+toward the term further out of its bar (an online minimax of the two). It needs both terms (shape
+and tip, each with its reference and measurement) and the stacked law. The weight returns to the
 config's once the hold engages, the reference or the scene moves, or the episode ends.
 
 Only for static references (zero reference rates) and a static scene: the caller disengages both
-while the obstacle moves. A term whose reference or measurement is absent is not checked.
+once the obstacle has moved (for the rest of the episode: the motion is latched). A term whose
+reference or measurement is absent, or that the law does not control (`use_shape`, `use_tip`), is
+not checked.
 """
 
 from __future__ import annotations
@@ -51,7 +55,7 @@ class HoldConfig:
     stall_du: float = 0.01  # a period counts as stalled below this largest command change
     bar_shape_px: float = 2.0  # the bars the balance measures against (harness/metrics.py BARS)
     bar_tip_m: float = 1.5e-3
-    balance_exponent: float = 0.25
+    balance_exponent: float = 0.25  # > 0: the weight's step per period is (r_p / r_s) to this power
     tip_weight_range: tuple[float, float] = (125.0, 8000.0)  # px/m
 
     def __post_init__(self):
@@ -60,10 +64,11 @@ class HoldConfig:
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
         lo, hi = self.tip_weight_range
-        if not (self.stall_du > 0 and self.bar_shape_px > 0 and self.bar_tip_m > 0 and 0 < lo <= hi):
+        positive = (self.stall_du, self.bar_shape_px, self.bar_tip_m, self.balance_exponent)
+        if not (all(v > 0 for v in positive) and 0 < lo <= hi):
             raise ValueError(
-                "stall_du, bar_shape_px, bar_tip_m must be > 0 and tip_weight_range an increasing pair > 0, got "
-                f"{self.stall_du}, {self.bar_shape_px}, {self.bar_tip_m}, {self.tip_weight_range}"
+                "stall_du, bar_shape_px, bar_tip_m, balance_exponent must be > 0 and tip_weight_range an "
+                f"increasing pair > 0, got {positive}, {self.tip_weight_range}"
             )
         if not (0 < self.shape_px <= self.release_shape_px and 0 < self.tip_m <= self.release_tip_m):
             raise ValueError(
@@ -72,7 +77,7 @@ class HoldConfig:
             )
 
 
-def static_reference(obs: ControllerInput) -> bool:
+def reference_is_static(obs: ControllerInput) -> bool:
     """True when the observation has a reference and both reference rates are zero (or absent)."""
     if obs.get("shape_ref") is None and obs.get("tip_ref") is None:
         return False
@@ -83,38 +88,48 @@ def static_reference(obs: ControllerInput) -> bool:
     return True
 
 
-def measured_errors(obs: ControllerInput) -> tuple[float, float]:
-    """(largest control-point error of either view px, tip error m); 0 for a term that is absent."""
+def measured_errors(obs: ControllerInput, use_shape: bool = True, use_tip: bool = True) -> tuple[float, float]:
+    """(largest control-point error of either view px, tip error m); 0 for a term that is absent
+    (its reference or measurement) or not used."""
     shape_err = tip_err = 0.0
     shape, ref = input_array(obs, "shape", SHAPE_DIM), input_array(obs, "shape_ref", SHAPE_DIM)
-    if shape is not None and ref is not None:
+    if use_shape and shape is not None and ref is not None:
         shape_err = float(np.linalg.norm(bezier.split_shape_vector(shape - ref), axis=-1).max())
     tip, tip_ref = input_array(obs, "tip", TIP_DIM), input_array(obs, "tip_ref", TIP_DIM)
-    if tip is not None and tip_ref is not None:
+    if use_tip and tip is not None and tip_ref is not None:
         tip_err = float(np.linalg.norm(tip - tip_ref))
     return shape_err, tip_err
 
 
-class InPositionHold:
-    """The hold's state over an episode: `update(obs, allowed)` says whether to hold this period."""
+def both_terms(obs: ControllerInput) -> bool:
+    """True when the shape and the tip are both measured and both have a reference."""
+    return all(input_array(obs, k, d) is not None for k, d in (("shape", SHAPE_DIM), ("shape_ref", SHAPE_DIM))) and all(
+        input_array(obs, k, d) is not None for k, d in (("tip", TIP_DIM), ("tip_ref", TIP_DIM))
+    )
 
-    def __init__(self, config: HoldConfig = HoldConfig()):
+
+class InPositionHold:
+    """The hold's state over an episode: `update(obs, allowed)` says whether to hold this period.
+    `use_shape`, `use_tip`: the terms the law controls (`HybridConfig`); only those are checked."""
+
+    def __init__(self, config: HoldConfig = HoldConfig(), use_shape: bool = True, use_tip: bool = True):
         self.config = config
+        self.terms = (use_shape, use_tip)
         self.reset()
 
     def reset(self) -> None:
         self._errors: deque[tuple[float, float]] = deque(maxlen=self.config.settle_periods)
-        self._away = False  # some period of the episode was outside the release band
+        self._away = False  # some period since the reference became static was outside the release band
         self.holding = False
 
     def update(self, obs: ControllerInput, allowed: bool = True) -> bool:
         """Record this period's measured errors; True to hold the command. `allowed=False` (a moving
         scene, a moving reference) releases the hold and forgets the window."""
         c = self.config
-        if not (c.enabled and allowed and static_reference(obs)):
+        if not (c.enabled and allowed and reference_is_static(obs)):
             self.reset()
             return False
-        shape_err, tip_err = measured_errors(obs)
+        shape_err, tip_err = measured_errors(obs, *self.terms)
         self._away = self._away or shape_err > c.release_shape_px or tip_err > c.release_tip_m
         self._errors.append((shape_err, tip_err))
         e = np.asarray(self._errors)
@@ -131,12 +146,18 @@ class InPositionHold:
 
 class StallBalance:
     """The stall balance's state over an episode (module docstring): `tip_weight(obs, ...)` before
-    the law runs, `note(obs, du, ...)` after the command is chosen."""
+    the law runs, `note(obs, du, ...)` after the command is chosen. `applies=False` (a law that is
+    not the stacked one, or that leaves a term out) keeps the default weight."""
 
-    def __init__(self, config: HoldConfig, default_tip_weight_px_per_m: float):
+    def __init__(self, config: HoldConfig, default_tip_weight_px_per_m: float, applies: bool = True):
         self.config = config
         self.default = float(default_tip_weight_px_per_m)
+        self.applies = applies
         self.reset()
+
+    def _on(self, obs: ControllerInput, allowed: bool) -> bool:
+        c = self.config
+        return c.enabled and c.balance and self.applies and allowed and reference_is_static(obs) and both_terms(obs)
 
     def reset(self) -> None:
         self.weight = self.default
@@ -146,7 +167,7 @@ class StallBalance:
     def tip_weight(self, obs: ControllerInput, allowed: bool, holding: bool) -> float:
         """This period's weight of the tip rows, px/m (the default unless the law has stalled)."""
         c = self.config
-        if not (c.enabled and c.balance and allowed and static_reference(obs)) or holding:
+        if not self._on(obs, allowed) or holding:
             self.reset()
         elif self.active:
             shape_err, tip_err = measured_errors(obs)
@@ -160,8 +181,7 @@ class StallBalance:
         c = self.config
         shape_err, tip_err = measured_errors(obs)
         outside = shape_err > c.release_shape_px or tip_err > c.release_tip_m
-        static = c.enabled and c.balance and allowed and static_reference(obs)
-        if static and outside and law_sent and float(np.abs(du).max()) < c.stall_du:
+        if self._on(obs, allowed) and outside and law_sent and float(np.abs(du).max()) < c.stall_du:
             self._stalled += 1
         elif not self.active:
             self._stalled = 0

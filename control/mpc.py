@@ -47,19 +47,20 @@ ensemble member integrating its own trajectory, and scored:
     intends. (`moving_body="plan"`: the best MPPI plan's first step projected onto the null space
     and capped, the tip law's step added.)
 
-Candidates (control/mpc_candidates.py), feasible by construction (|Δu| ≤ `max_du_per_step`, |u| ≤ 1):
-the hybrid law's plan, the held command, the warm start, the `detour_candidates`, the
-`staged_candidates`, once the planner has been stuck `ramp_stuck_periods` the ramp (`ramp_rate`
-per period straight to the law's Gauss-Newton goal u + u̇/λ_s, then held), and MPPI random plans
-(`noise_std`, `null_space_fraction`) around the mean plan.
-After each of `iterations` rounds the mean plan becomes the exp(−(J − J_min)/λ)-weighted mean of
-the plans without a predicted contact (λ = `temperature` × their median cost spread). The command
-sent is the first step of the lowest-cost plan. Far from the obstacle (HYBRID's predicted s_k ≥ m
-over the whole horizon), and whenever no obstacle has been seen, the hybrid law's command is sent
-as it is (`hybrid_when_clear`): node_mpc equals the paper's law (control/hybrid.py) wherever the
-obstacle does not matter. The check rolls out HYBRID and HOLD alone, or, while the last period
-planned, is read from the batch's HYBRID row (one solve instead of two; the random plans drawn
-for it are given back, so the results do not depend on which).
+Candidates (control/mpc_candidates.py), feasible by construction (|Δu| ≤ `max_du_per_step`, |u| ≤
+1): the hybrid law's plan, the held command, the warm start, the `detour_candidates`, the
+`staged_candidates`, in the periods the planner is stuck (`_stuck` ≥ `ramp_stuck_periods`; after its
+first step it lives on as WARM) the ramp (`ramp_rate` per period straight to the law's Gauss-Newton
+goal u + u̇/λ_s, then held), and MPPI random plans (`noise_std`, `null_space_fraction`) around the
+mean plan. After each of `iterations` rounds the mean plan becomes the exp(−(J − J_min)/λ)-weighted
+mean of the plans without a predicted contact (λ = `temperature` × their median cost spread). The
+command sent is the first step of the lowest-cost plan. Far from the obstacle (HYBRID's predicted
+s_k ≥ m over the whole horizon), and whenever no obstacle has been seen, the hybrid law's command is
+sent as it is (`hybrid_when_clear`): node_mpc equals the paper's law (control/hybrid.py) wherever
+the obstacle does not matter, but for the hold and the stall balance at a static reference (below).
+The check rolls out HYBRID and HOLD alone, or, while the last period planned, is read from the
+batch's HYBRID row (one solve instead of two; the random plans drawn for it are given back, so the
+results do not depend on which).
 
 At a static reference in a static scene, once reached, the command is held (`HoldConfig`,
 control/hold.py: an in-position band below the bars), before anything above is computed; where
@@ -82,7 +83,7 @@ import torch
 from continuum_bench.contracts import N_INPUTS, N_VIEWS, SHAPE_DIM, TIP_DIM, ControllerInput, input_array
 from continuum_bench.control import clearance, detour, mpc_candidates, null_space
 from continuum_bench.control.clearance import CONTACT_COST
-from continuum_bench.control.hold import HoldConfig, InPositionHold, StallBalance
+from continuum_bench.control.hold import HoldConfig, InPositionHold, StallBalance, measured_errors
 from continuum_bench.control.hybrid import HybridConfig, HybridController
 from continuum_bench.control.jacobians import damped_pinv
 from continuum_bench.control.mpc_candidates import HOLD, HYBRID, SEGMENT_SUBSETS
@@ -125,7 +126,7 @@ class MpcConfig:
     detour_candidates: bool = True  # 2m ramp candidates besides the random samples (mpc_candidates.detours)
     staged_candidates: bool = True  # the hybrid law on one or two segments only (mpc_candidates.staged)
     ramp_rate: float | None = 0.03  # the ramp to the law's goal per period (mpc_candidates.ramp); None: no ramp
-    ramp_stuck_periods: int = 3  # ... offered once the planner has been stuck this many periods (`stuck_du`)
+    ramp_stuck_periods: int = 3  # ... offered in the periods the planner has been stuck at least this long
     null_space_fraction: float = 0.9  # perturbations that move the body but not (to first order) the tip
     prediction: str = "delta"  # "delta": measured state + the plan's predicted change against holding u
     # a moving obstacle (module docstring, "Moving obstacle")
@@ -226,8 +227,13 @@ class PredictiveController(HybridController):
         self._tip_jacobian = null_space.TipJacobianCorrection(null_space_config)
         self._weights = curve_weights(mpc.curve_points)  # (P, 7)
         self._track = ObstacleTrack()  # the obstacle's image centre, velocity, radius and motion latch
-        self._hold = InPositionHold(hold)  # the in-position hold at a static reference (control/hold.py)
-        self._balance = StallBalance(hold, config.tip_weight_px_per_m)  # ... and the stalled law's tip weight
+        self._hold = InPositionHold(hold, config.use_shape, config.use_tip)  # at a static reference (control/hold.py)
+        stacked_both = config.combine == "stacked" and config.use_shape and config.use_tip
+        self._balance = StallBalance(hold, config.tip_weight_px_per_m, stacked_both)  # the stalled law's tip weight
+        if mpc.ramp_rate is not None and not config.lambda_s > 0:
+            raise ValueError(
+                f"the ramp candidate needs HybridConfig.lambda_s > 0 (its goal is u + u̇/λ_s), got {config.lambda_s}"
+            )
         self.reset()
 
     def reset(self) -> None:
@@ -251,19 +257,20 @@ class PredictiveController(HybridController):
 
     # -- candidates (control/mpc_candidates.py) ------------------------------------------
     def _structured(
-        self, obs: ControllerInput, u: np.ndarray, u_hybrid: np.ndarray, js: np.ndarray, jp: np.ndarray
+        self, obs: ControllerInput, u: np.ndarray, du: np.ndarray, js: np.ndarray, jp: np.ndarray
     ) -> list[np.ndarray]:
-        """The fixed candidates after HYBRID, HOLD and WARM: the detours, the staged plans, the ramp."""
+        """The fixed candidates after HYBRID, HOLD and WARM: the detours, the staged plans and, while
+        the planner is stuck (`ramp_stuck_periods`), the ramp. `du`: the hybrid law's rate (1/s)."""
         c = self.mpc
 
         def step(mask: np.ndarray) -> np.ndarray:  # the hybrid law on the masked inputs only
             du, _ = self.hybrid_rate(obs, js * mask, jp * mask)
             return self.integrate(u, du * mask)
 
+        u_hybrid = self.integrate(u, du)
         out = mpc_candidates.detours(u, u_hybrid, c.horizon, c.max_du_per_step) if c.detour_candidates else []
         out += mpc_candidates.staged(u, c.horizon, step) if c.staged_candidates else []
         if c.ramp_rate is not None and self._stuck >= c.ramp_stuck_periods:  # the goal: u̇/λ_s, J†e when static
-            du, _ = self.hybrid_rate(obs, js, jp)
             out.append(mpc_candidates.ramp(u, u + du / self.config.lambda_s, c.horizon, c.ramp_rate))
         return out
 
@@ -445,11 +452,7 @@ class PredictiveController(HybridController):
     def _note_progress(self, obs: ControllerInput) -> None:
         """Count the periods the planner has held the command with the shape off its reference."""
         c = self.mpc
-        ref = obs.get("shape_ref")
-        off = (
-            ref is not None
-            and float(np.linalg.norm(bezier.split_shape_vector(obs["shape"] - ref), axis=-1).max()) > c.stuck_shape_px
-        )
+        off = obs.get("shape_ref") is not None and measured_errors(obs)[0] > c.stuck_shape_px
         planning = bool(self.last_terms.get("avoid"))
         still = float(np.abs(self._last_du).max()) < c.stuck_du
         self._stuck = self._stuck + 1 if (planning and off and still) else 0
@@ -515,7 +518,7 @@ class PredictiveController(HybridController):
             s = self._safety(ys, obstacle, scene)
             if s[HYBRID].min() >= self._margins(scene)[0]:
                 return self._hybrid_clear(hybrid_plan, u_hybrid, s, scene)
-        structured = self._structured(obs, u, u_hybrid, js, jp)
+        structured = self._structured(obs, u, du, js, jp)
         best_cost, best_plan, best_pred, s_best = np.inf, None, None, None
         for it in range(c.iterations):
             fixed = [hybrid_plan, hold, warm, *structured]  # rows HYBRID, HOLD, WARM first

@@ -34,9 +34,13 @@ def test_holds_after_arriving_and_releases_when_the_error_grows():
     assert [hold.update(_obs(0.5, 0.5e-3)) for _ in range(3)] == [False, False, True]  # three settled periods
     assert hold.update(_obs(1.4, 1.1e-3))  # noise inside the release band keeps it
     assert hold.update(_obs(0.5, 0.5e-3))
-    results = [hold.update(_obs(3.0, 0.5e-3)) for _ in range(3)]
-    assert results[-1] is False  # the window's mean left the release band: the law resumes
+    assert hold.update(_obs(2.2, 0.5e-3))  # one spike: the window's mean (1.07 px) stays inside
+    assert not hold.update(_obs(3.0, 0.5e-3))  # the mean (1.9 px) leaves the release band: the law resumes
     assert not hold.update(_obs(0.5, 0.5e-3))  # and must settle again before holding
+    tip = InPositionHold(HoldConfig())
+    tip.update(_obs(20.0, 0.02))
+    assert [tip.update(_obs(0.5, 0.5e-3)) for _ in range(3)][-1]
+    assert not tip.update(_obs(0.5, 3.5e-3))  # the tip's window mean (1.5 mm) leaves its 1.25 mm band
 
 
 def test_never_holds_where_it_did_not_arrive_or_where_the_reference_or_scene_moves():
@@ -52,6 +56,16 @@ def test_never_holds_where_it_did_not_arrive_or_where_the_reference_or_scene_mov
     off = InPositionHold(HoldConfig(enabled=False))
     off.update(_obs(20.0, 0.02))
     assert not any(off.update(_obs(0.2, 0.2e-3)) for _ in range(5))
+
+
+def test_reset_forgets_the_arrival_and_a_term_the_law_does_not_control_is_not_checked():
+    hold = InPositionHold(HoldConfig())
+    hold.update(_obs(20.0, 0.02))
+    hold.reset()  # a new episode that starts at its reference (self-motion) is left to the law
+    assert not any(hold.update(_obs(0.2, 0.2e-3)) for _ in range(5))
+    shape_only = InPositionHold(HoldConfig(), use_tip=False)
+    shape_only.update(_obs(20.0, 0.02))
+    assert [shape_only.update(_obs(0.5, 5e-3)) for _ in range(3)][-1]  # the tip is not the law's
 
 
 def test_hold_config_refuses_bands_outside_their_release_bands():
@@ -85,3 +99,11 @@ def test_the_stall_balance_waits_for_a_stall_then_weighs_the_term_further_out_of
     for _ in range(5):
         planner.note(tip_out, np.zeros(N_INPUTS), law_sent=False, allowed=True)  # the planner held, not the law
     assert not planner.active
+
+
+def test_the_balance_measures_against_the_benchmarks_bars():
+    from continuum_bench.harness.metrics import BARS
+
+    c = HoldConfig()
+    assert (c.bar_shape_px, c.bar_tip_m) == (BARS["regulation"]["final_shape_px"], BARS["regulation"]["final_tip_m"])
+    assert BARS["obstacle"] == BARS["regulation"]  # the hold and the balance serve both

@@ -305,6 +305,8 @@ def test_the_ramp_candidate_goes_straight_to_the_goal_at_its_rate_and_stays():
     assert np.abs(outside).max() <= 1.0  # a goal beyond the bounds is clipped to them
     with pytest.raises(ValueError, match="ramp_rate"):
         MpcConfig(ramp_rate=0.5)
+    with pytest.raises(ValueError, match="lambda_s"):
+        LinearMpc(_LinearModels(), BASE_PX, HybridConfig(lambda_s=0.0), MpcConfig(), control_dt_s=DT_S)
 
 
 def test_the_planner_offers_the_ramp_only_once_it_is_stuck():
@@ -313,14 +315,16 @@ def test_the_planner_offers_the_ramp_only_once_it_is_stuck():
     u = np.zeros(N_INPUTS)
     obs = {"shape": s0, "tip": t0, "u": u, "shape_ref": s0 + 0.5 * a[:, 0], "tip_ref": t0 + 0.5 * c[:, 0]}
     js, jp = ctl.jacobians(obs)
-    u_hybrid = ctl.integrate(u, ctl.hybrid_rate(obs, js, jp)[0])
-    n_free = len(ctl._structured(obs, u, u_hybrid, js, jp))
+    du = ctl.hybrid_rate(obs, js, jp)[0]
+    n_free = len(ctl._structured(obs, u, du, js, jp))
+    ctl._stuck = MpcConfig().ramp_stuck_periods - 1
+    assert len(ctl._structured(obs, u, du, js, jp)) == n_free  # not yet
     ctl._stuck = MpcConfig().ramp_stuck_periods
-    plans = ctl._structured(obs, u, u_hybrid, js, jp)
+    plans = ctl._structured(obs, u, du, js, jp)
     assert len(plans) == n_free + 1
     from continuum_bench.control import mpc_candidates
 
-    goal = u + ctl.hybrid_rate(obs, js, jp)[0] / HybridConfig().lambda_s  # the law's Gauss-Newton goal
+    goal = u + du / HybridConfig().lambda_s  # the law's Gauss-Newton goal
     assert goal[0] == pytest.approx(0.5, abs=0.01)  # J†e: the reference's command on this linear robot
     np.testing.assert_allclose(plans[-1], mpc_candidates.ramp(u, goal, MpcConfig().horizon, MpcConfig().ramp_rate))
 
