@@ -103,9 +103,8 @@ def measured_errors(obs: ControllerInput, use_shape: bool = True, use_tip: bool 
 
 def both_terms(obs: ControllerInput) -> bool:
     """True when the shape and the tip are both measured and both have a reference."""
-    return all(input_array(obs, k, d) is not None for k, d in (("shape", SHAPE_DIM), ("shape_ref", SHAPE_DIM))) and all(
-        input_array(obs, k, d) is not None for k, d in (("tip", TIP_DIM), ("tip_ref", TIP_DIM))
-    )
+    keys = (("shape", SHAPE_DIM), ("shape_ref", SHAPE_DIM), ("tip", TIP_DIM), ("tip_ref", TIP_DIM))
+    return all(input_array(obs, key, dim) is not None for key, dim in keys)
 
 
 class InPositionHold:

@@ -479,8 +479,9 @@ class PredictiveController(HybridController):
         c = self.mpc
         _, _, u = self._state(obs)
         obstacle = self._obstacle(obs)
-        self._balance.tip_weight(obs, allowed=not self._track.moved, holding=self._hold.holding)
-        if self._hold.update(obs, allowed=not self._track.moved):  # at a static reference, in a static scene
+        static_scene = not self._track.moved
+        self._balance.tip_weight(obs, allowed=static_scene, holding=self._hold.holding)
+        if self._hold.update(obs, allowed=static_scene):  # at a static reference, in a static scene
             self._plan = self._best = self._detour = None
             self.last_terms = {"avoid": False, "mpc": False, "hold": True}
             return u.copy()
