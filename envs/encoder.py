@@ -23,7 +23,11 @@ gap between the end of the base piece's centre line and the nearest skeleton poi
 piece is at most the obstacle's diameter plus `bridge_slack_px`, and at least
 `bridge_cover_fraction` of the gap's chord lies on (or next to) the obstacle, the two centre lines
 are joined (base piece first, its far end not treated as a tip) and fitted as one curve: the
-hidden stretch is the chord across the obstacle. `Encoding.bridged` says so.
+hidden stretch is the chord across the obstacle. `Encoding.bridged` says so. A second piece too
+small to count as a split (under `split_fraction`) is bridged the same way when the obstacle
+touches the robot and the piece has at least `bridge_min_piece_px` pixels: near the tip the far
+piece can be that small, and fitting the base piece alone would report a robot cut short at the
+obstacle as a valid encoding. Where such a piece fails the bridge's tests it is ignored as before.
 
 The encoder never raises on bad images. It returns an `Encoding` whose `ok` is False with a
 `reason`: no robot pixels, a largest blob under `min_robot_pixels`, a silhouette split into pieces
@@ -68,6 +72,7 @@ class EncoderConfig:
     bridge_contact_px: int = 2  # both pieces come this close to obstacle pixels
     bridge_slack_px: float = 6.0  # the gap is at most the obstacle's diameter plus this
     bridge_cover_fraction: float = 0.5  # this fraction of the gap's chord lies on (or next to) the obstacle
+    bridge_min_piece_px: int = 4  # a second piece under `split_fraction` is bridged from this size on
 
 
 @dataclass(frozen=True)
@@ -289,8 +294,9 @@ class ShapeEncoder:
             near = cv2.dilate(red, np.ones((3, 3), np.uint8))
             occluded = bool((near & (labels == best)).any())
         bridged = False
-        if len(order) > 1 and areas[order[1]] > cfg.split_fraction * area:
-            second = int(areas[order[1]])
+        second = int(areas[order[1]]) if len(order) > 1 else 0
+        path = None
+        if second > cfg.split_fraction * area:
             path = self._bridge(labels, order, areas, red, obstacle, base)
             if path is None:
                 return fail(
@@ -303,6 +309,9 @@ class ShapeEncoder:
                     area,
                     occluded,
                 )
+        elif occluded and second >= cfg.bridge_min_piece_px:  # a small far piece beyond the obstacle
+            path = self._bridge(labels, order, areas, red, obstacle, base)
+        if path is not None:
             bridged, area = True, area + second
         else:
             path = self._piece_path(labels, best, base, cap=True)

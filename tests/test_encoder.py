@@ -50,6 +50,27 @@ def test_robot_split_by_an_obstacle_in_front_is_bridged(encoder):
     assert np.abs(e.control_points[:, 0] - 127.5).max() < 1.0
 
 
+def test_a_small_tip_piece_beyond_the_obstacle_is_bridged_not_dropped(encoder):
+    # The far piece (v 163-170, about 30 px) is under split_fraction of the base piece: fitting
+    # the base piece alone would report a robot that ends at the obstacle as a valid encoding.
+    img = white()
+    cv2.line(img, (127, 68), (127, 170), (20, 20, 20), 4)
+    cv2.circle(img, (127, 155), 7, (215, 20, 20), -1)  # hides the robot from v = 148 to 162
+    e = encoder.encode("view1", img)
+    assert e.ok and e.bridged and e.occluded
+    assert abs(e.control_points[-1, 1] - 170) < 2.0
+
+
+def test_a_small_dark_blob_away_from_the_obstacle_is_ignored(encoder):
+    img = white()
+    cv2.line(img, (127, 68), (127, 140), (20, 20, 20), 4)
+    cv2.circle(img, (135, 110), 5, (215, 20, 20), -1)  # the obstacle touches the robot's side
+    cv2.rectangle(img, (200, 200), (205, 205), (20, 20, 20), -1)  # 36 px of dark clutter far away
+    e = encoder.encode("view1", img)
+    assert e.ok and not e.bridged and e.occluded
+    assert abs(e.control_points[-1, 1] - 140) < 2.0
+
+
 def test_a_gap_the_obstacle_does_not_cover_is_not_bridged(encoder):
     img = white()
     cv2.line(img, (127, 68), (127, 120), (20, 20, 20), 4)
