@@ -37,6 +37,7 @@ from continuum_bench.control.hold import HoldConfig
 from continuum_bench.control.hybrid import HybridConfig
 from continuum_bench.control.mpc import MpcConfig, PredictiveController
 from continuum_bench.control.obstacle import ObstacleAwareController, ObstacleConfig
+from continuum_bench.control.probe import ProbeConfig
 
 
 class OracleController(ObstacleAwareController):
@@ -163,7 +164,8 @@ class OraclePredictiveController(PredictiveController):
     It is given callables, never the simulator: `rollout_fn(plans) -> (shapes, tips)`
     (envs/oracle.py `SimulatorRollout`) and `jacobian_fn(u) -> (J_s, J_p)` (`SimulatorJacobian`).
     Its predictions are exact, so they are used as they are (`MpcConfig.prediction = "absolute"`).
-    The in-position hold and the stall balance (control/hold.py, `hold`) apply as in node_mpc.
+    The in-position hold and the stall balance (control/hold.py, `hold`) apply as in node_mpc; the
+    stall probe (control/probe.py) does not: its Jacobians are the simulator's already.
     Slow: K·H simulated periods per step.
     """
 
@@ -181,7 +183,7 @@ class OraclePredictiveController(PredictiveController):
     ):
         self.jacobian_fn = jacobian_fn
         self.rollout_fn = rollout_fn
-        super().__init__(None, base_px, config, mpc, control_dt_s, hold=hold)
+        super().__init__(None, base_px, config, mpc, control_dt_s, hold=hold, probe=ProbeConfig(enabled=False))
 
     def jacobians(self, obs: dict) -> tuple[np.ndarray, np.ndarray]:
         _, _, u = self._state(obs)

@@ -64,8 +64,10 @@ results do not depend on which).
 
 At a static reference in a static scene, once reached, the command is held (`HoldConfig`,
 control/hold.py: an in-position band below the bars), before anything above is computed; where
-the law stalls outside the bars there, its tip weight is rebalanced against the shape's by their
-distances to the bars (control/hold.py "Stall balance").
+the law stalls outside the bars there, the robot's response is first probed input by input and the
+learned Jacobians corrected by what was measured (`ProbeConfig`, control/probe.py: with the probe
+commands predicted clear of the margin, at most twice per static phase), and then its tip weight is
+rebalanced against the shape's by their distances to the bars (control/hold.py "Stall balance").
 
 Readings taken: the obstacle's image radius comes from the encoder (`obstacle_radius_px`); a view
 where the obstacle was never seen counts as clear; a view where it was seen and is now hidden keeps
@@ -89,6 +91,7 @@ from continuum_bench.control.jacobians import damped_pinv
 from continuum_bench.control.mpc_candidates import HOLD, HYBRID, SEGMENT_SUBSETS
 from continuum_bench.control.obstacle import curve_weights
 from continuum_bench.control.obstacle_track import ObstacleTrack
+from continuum_bench.control.probe import ProbeConfig, StallProbe
 from continuum_bench.envs import bezier
 from continuum_bench.envs.reconstruction import image_scale_px_per_m, triangulate
 from continuum_bench.selfmodel.node import SelfModels
@@ -216,6 +219,7 @@ class PredictiveController(HybridController):
         detours: detour.DetourConfig = detour.DetourConfig(),
         null_space_config: null_space.NullSpaceConfig = null_space.NullSpaceConfig(),
         hold: HoldConfig = HoldConfig(),
+        probe: ProbeConfig = ProbeConfig(),
     ):
         super().__init__(models, config, control_dt_s)
         if models is not None and models.pair() is None:
@@ -230,6 +234,7 @@ class PredictiveController(HybridController):
         self._hold = InPositionHold(hold, config.use_shape, config.use_tip)  # at a static reference (control/hold.py)
         stacked_both = config.combine == "stacked" and config.use_shape and config.use_tip
         self._balance = StallBalance(hold, config.tip_weight_px_per_m, stacked_both)  # the stalled law's tip weight
+        self._probe = StallProbe(probe)  # the stalled law's Jacobians, measured (control/probe.py)
         if mpc.ramp_rate is not None and not config.lambda_s > 0:
             raise ValueError(
                 f"the ramp candidate needs HybridConfig.lambda_s > 0 (its goal is u + u̇/λ_s), got {config.lambda_s}"
@@ -250,6 +255,7 @@ class PredictiveController(HybridController):
         self._track.reset()
         self._hold.reset()
         self._balance.reset()
+        self._probe.reset()
 
     def _obstacle(self, obs: ControllerInput) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(centre (2, 2) px, velocity (2, 2) px per period, radius (2,) px); NaN where never seen."""
@@ -445,7 +451,7 @@ class PredictiveController(HybridController):
         action = self._decide(obs)
         self._last_du = action - u
         self._note_progress(obs)
-        law_sent = not (self.last_terms.get("avoid") or self.last_terms.get("hold"))
+        law_sent = not (self.last_terms.get("avoid") or self.last_terms.get("hold") or self.last_terms.get("probe"))
         self._balance.note(obs, self._last_du, law_sent, allowed=not self._track.moved)
         return action.astype(np.float32), state
 
@@ -475,17 +481,51 @@ class PredictiveController(HybridController):
             **extra,
         }
 
+    def _probe_command(self, obs: ControllerInput, u: np.ndarray, obstacle, static_scene: bool) -> np.ndarray | None:
+        """This period's stall-probe command (control/probe.py), or None: no probe running or due.
+        A probe starts once the stall balance has found the law stalled, with the probe commands
+        predicted clear of the obstacle's margin; it replaces the balance, which starts counting
+        again when the probe ends."""
+        p = self._probe
+        p.track(obs, allowed=static_scene)
+        if not p.probing:
+            if not (self._balance.active and p.can_start(obs) and self._probes_clear(obs, u, obstacle)):
+                return None
+            p.start(u)
+            self._balance.reset()
+        command = p.step(obs)
+        if command is None:  # the probe has ended: the learned Jacobians at u0 give the correction
+            p.finish(np.vstack(self.jacobians(obs)))
+        return command
+
+    def _probes_clear(self, obs: ControllerInput, u: np.ndarray, obstacle) -> bool:
+        """True when every probe command, held over the horizon, is predicted clear of the margin
+        (or no obstacle has been seen)."""
+        if not np.isfinite(obstacle[0]).all(axis=1).any():
+            return True
+        hold = np.repeat(u[None], self.mpc.horizon, axis=0)
+        plans = np.concatenate([np.stack([hold, hold]), self._probe.plans(u, self.mpc.horizon)])  # rows HYBRID, HOLD
+        scene = self._scene_3d(obs, obstacle)
+        ys, _ = self._rollout(obs, plans)
+        s = self._safety(ys, obstacle, scene)
+        return bool(s[2:].min() >= self._margins(scene)[0])
+
     def _decide(self, obs: ControllerInput) -> np.ndarray:
         c = self.mpc
         _, _, u = self._state(obs)
         obstacle = self._obstacle(obs)
         static_scene = not self._track.moved
         self._balance.tip_weight(obs, allowed=static_scene, holding=self._hold.holding)
+        probe = self._probe_command(obs, u, obstacle, static_scene)
+        if probe is not None:
+            self._plan = self._best = self._detour = None
+            self.last_terms = {"avoid": False, "mpc": False, "probe": True}
+            return probe
         if self._hold.update(obs, allowed=static_scene):  # at a static reference, in a static scene
             self._plan = self._best = self._detour = None
             self.last_terms = {"avoid": False, "mpc": False, "hold": True}
             return u.copy()
-        js, jp = self.jacobians(obs)
+        js, jp = self._probe.corrected(*self.jacobians(obs))
         du, terms = self.hybrid_rate(obs, js, jp)
         planning = bool(self.last_terms.get("avoid"))  # the last period planned (read before it is replaced)
         self.last_terms = {**terms, "avoid": False}

@@ -1,0 +1,145 @@
+"""node_mpc at a static reference: where the law stalls outside the bars, probe the robot's response.
+
+Where the learned Jacobians are wrong (e.g. at the edge of the exploration data), the hybrid law's
+fixed point lies where the *learned* J maps the error to no command change, outside the bars,
+while the simulator's Jacobian in the same law converges (docs/decisions.md §10f). Once the law
+has stalled (control/hold.py `StallBalance.active`: `HoldConfig.stall_periods` periods in which the
+law's own command moved less than `stall_du` with the errors outside the release band), the caller
+starts a probe of the robot at its present command u0 (`StallProbe.start`). For each input j in
+turn, u0 + δ_j e_j is held `settle_periods` periods, and the change of the measured y = [shape;
+tip] (27,) over them, divided by δ_j, is column j of a measured Jacobian; then u0 is held again
+`settle_periods` periods. δ_j = −`probe_du` · sign(u0_j) (toward the middle of the command range;
++`probe_du` at 0). A probe takes 2 · 6 · `settle_periods` periods (24 by default, 1.2 s).
+
+When it ends, C = J_measured − J_learned(u0) corrects the learned Jacobians for the rest of the
+static phase (`corrected`): J(u) = J_learned(u) + C, the measured response at u0 and the model's
+variation around it. At most `max_probes` probes per static phase. A new reference, a reference
+that moves, or a scene that moves (the caller's `allowed`) forgets the correction and the count.
+
+The caller checks that the probe commands are predicted clear of the obstacle before it starts one
+(control/mpc.py); this module keeps the probe's state only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM, ControllerInput, input_array
+from continuum_bench.control.hold import reference_is_static
+
+MEASURED_DIM = SHAPE_DIM + TIP_DIM  # y = [shape (24,) px; tip (3,) m]
+
+
+@dataclass(frozen=True, kw_only=True)
+class ProbeConfig:
+    """The stall probe (module docstring); `enabled=False` never probes. Its trigger is the stall
+    balance's stall detector, so `HoldConfig(enabled=False)` or `HoldConfig(balance=False)` also
+    turns it off."""
+
+    enabled: bool = True
+    probe_du: float = 0.05  # |δ_j|, command units
+    settle_periods: int = 2  # periods each probe command (and the return to u0) is held
+    max_probes: int = 2  # per static phase
+
+    def __post_init__(self):
+        if not 0 < self.probe_du <= 0.5:
+            raise ValueError(f"probe_du must be in (0, 0.5], got {self.probe_du}")
+        for name in ("settle_periods", "max_probes"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+
+
+def measured_vector(obs: ControllerInput) -> np.ndarray | None:
+    """y = [shape px; tip m] (27,), or None without a shape or a tip measurement."""
+    shape, tip = input_array(obs, "shape", SHAPE_DIM), input_array(obs, "tip", TIP_DIM)
+    if shape is None or tip is None:
+        return None
+    return np.concatenate([shape, tip])
+
+
+class StallProbe:
+    """The probe's state over an episode (module docstring)."""
+
+    def __init__(self, config: ProbeConfig = ProbeConfig()):
+        self.config = config
+        self.reset()
+
+    def reset(self) -> None:
+        self.correction: np.ndarray | None = None  # C (27, 6): px and m per command unit
+        self.count = 0  # probes started in this static phase
+        self._reference: np.ndarray | None = None  # the static phase's reference
+        self._u0: np.ndarray | None = None  # the command probed around; None: not probing
+        self._k = 0  # periods into the probe
+        self._y0: np.ndarray | None = None  # y before the present input's probe
+        self._measured = np.zeros((MEASURED_DIM, N_INPUTS))
+
+    @property
+    def probing(self) -> bool:
+        return self._u0 is not None
+
+    def deltas(self, u0: np.ndarray) -> np.ndarray:
+        """δ (6,): the probe step of each input (toward the middle of the range)."""
+        return np.where(np.asarray(u0) > 0, -self.config.probe_du, self.config.probe_du)
+
+    def plans(self, u0: np.ndarray, horizon: int) -> np.ndarray:
+        """(6, horizon, 6): each probe command held over the horizon (for the caller's clearance check)."""
+        commands = np.asarray(u0, dtype=np.float64)[None] + np.diag(self.deltas(u0))
+        return np.repeat(commands[:, None, :], horizon, axis=1)
+
+    def track(self, obs: ControllerInput, allowed: bool) -> None:
+        """Forget the correction and the count where the static phase ended: a moving or new
+        reference, or `allowed=False` (a moving scene)."""
+        refs = [
+            x for x in (input_array(obs, "shape_ref", SHAPE_DIM), input_array(obs, "tip_ref", TIP_DIM)) if x is not None
+        ]
+        if not (self.config.enabled and allowed and refs and reference_is_static(obs)):
+            self.reset()
+            return
+        key = np.concatenate(refs)
+        if self._reference is None or not np.array_equal(key, self._reference):
+            self.reset()
+            self._reference = key
+
+    def can_start(self, obs: ControllerInput) -> bool:
+        """True when a probe may start now: enabled, probes left, shape and tip measured."""
+        c = self.config
+        return c.enabled and not self.probing and self.count < c.max_probes and measured_vector(obs) is not None
+
+    def start(self, u0: np.ndarray) -> None:
+        self._u0 = np.asarray(u0, dtype=np.float64).copy()
+        self._k = 0
+        self._measured = np.zeros((MEASURED_DIM, N_INPUTS))
+        self.count += 1
+
+    def step(self, obs: ControllerInput) -> np.ndarray | None:
+        """This period's probe command (6,), or None when the probe has just ended; then
+        `finish(j_learned)` must be called with the learned Jacobian (27, 6) at the present obs."""
+        s = self.config.settle_periods
+        y = measured_vector(obs)
+        j, phase = divmod(self._k, 2 * s)
+        if j >= N_INPUTS:
+            return None
+        delta = self.deltas(self._u0)[j]
+        if phase == 0:
+            self._y0 = y
+        if phase == s and y is not None and self._y0 is not None:
+            self._measured[:, j] = (y - self._y0) / delta
+        self._k += 1
+        command = self._u0.copy()
+        if phase < s:
+            command[j] += delta
+        return command
+
+    def finish(self, j_learned: np.ndarray) -> None:
+        """End the probe: C = J_measured − J_learned(u0)."""
+        self.correction = self._measured - np.asarray(j_learned, dtype=np.float64)
+        self._u0 = None
+
+    def corrected(self, js: np.ndarray, jp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(J_s + C_s, J_p + C_p), or the inputs unchanged without a correction."""
+        if self.correction is None:
+            return js, jp
+        return js + self.correction[:SHAPE_DIM], jp + self.correction[SHAPE_DIM:]
