@@ -57,7 +57,8 @@ mean of the plans without a predicted contact (λ = `temperature` × their media
 command sent is the first step of the lowest-cost plan. Far from the obstacle (HYBRID's predicted
 s_k ≥ m over the whole horizon), and whenever no obstacle has been seen, the hybrid law's command is
 sent as it is (`hybrid_when_clear`): node_mpc equals the paper's law (control/hybrid.py) wherever
-the obstacle does not matter, but for the hold and the stall balance at a static reference (below).
+the obstacle does not matter, but for the hold, the stall probe and the stall balance at a static
+reference (below).
 The check rolls out HYBRID and HOLD alone, or, while the last period planned, is read from the
 batch's HYBRID row (one solve instead of two; the random plans drawn for it are given back, so the
 results do not depend on which).
@@ -235,6 +236,11 @@ class PredictiveController(HybridController):
         stacked_both = config.combine == "stacked" and config.use_shape and config.use_tip
         self._balance = StallBalance(hold, config.tip_weight_px_per_m, stacked_both)  # the stalled law's tip weight
         self._probe = StallProbe(probe)  # the stalled law's Jacobians, measured (control/probe.py)
+        if probe.enabled and probe.probe_du > mpc.max_du_per_step:
+            raise ValueError(
+                f"ProbeConfig.probe_du ({probe.probe_du}) exceeds the rate limit MpcConfig.max_du_per_step "
+                f"({mpc.max_du_per_step}): lower it"
+            )
         if mpc.ramp_rate is not None and not config.lambda_s > 0:
             raise ValueError(
                 f"the ramp candidate needs HybridConfig.lambda_s > 0 (its goal is u + u̇/λ_s), got {config.lambda_s}"
@@ -487,7 +493,8 @@ class PredictiveController(HybridController):
         predicted clear of the obstacle's margin; it replaces the balance, which starts counting
         again when the probe ends."""
         p = self._probe
-        p.track(obs, allowed=static_scene)
+        if p.track(obs, allowed=static_scene):  # a new static reference: the stall is counted afresh
+            self._balance.reset()
         if not p.probing:
             if not (self._balance.active and p.can_start(obs) and self._probes_clear(obs, u, obstacle)):
                 return None
@@ -499,8 +506,9 @@ class PredictiveController(HybridController):
         return command
 
     def _probes_clear(self, obs: ControllerInput, u: np.ndarray, obstacle) -> bool:
-        """True when every probe command, held over the horizon, is predicted clear of the margin
-        (or no obstacle has been seen)."""
+        """True when every probe command, held over the horizon, is predicted clear of the soft
+        margin in force (`_margins`: relaxed while the planner is stuck), or no obstacle has been
+        seen. Checked every period while the law has stalled and no probe runs (one 8-plan solve)."""
         if not np.isfinite(obstacle[0]).all(axis=1).any():
             return True
         hold = np.repeat(u[None], self.mpc.horizon, axis=0)

@@ -9,7 +9,10 @@ starts a probe of the robot at its present command u0 (`StallProbe.start`). For 
 turn, u0 + δ_j e_j is held `settle_periods` periods, and the change of the measured y = [shape;
 tip] (27,) over them, divided by δ_j, is column j of a measured Jacobian; then u0 is held again
 `settle_periods` periods. δ_j = −`probe_du` · sign(u0_j) (toward the middle of the command range;
-+`probe_du` at 0). A probe takes 2 · 6 · `settle_periods` periods (24 by default, 1.2 s).
++`probe_du` at 0). A probe takes 2 · 6 · `settle_periods` periods (24 by default, 1.2 s). A robot
+that has not settled within `settle_periods` reads less than its full response, and the part of one
+input's return still under way enters the next input's column. A column whose measurement is
+missing or stale (a view's encoding held, `shape_held`) keeps the learned one.
 
 When it ends, C = J_measured − J_learned(u0) corrects the learned Jacobians for the rest of the
 static phase (`corrected`): J(u) = J_learned(u) + C, the measured response at u0 and the model's
@@ -60,6 +63,12 @@ def measured_vector(obs: ControllerInput) -> np.ndarray | None:
     return np.concatenate([shape, tip])
 
 
+def _stale(obs: ControllerInput) -> bool:
+    """True when some view's shape is a held (stale) encoding this period."""
+    held = obs.get("shape_held")
+    return held is not None and bool(np.any(held))
+
+
 class StallProbe:
     """The probe's state over an episode (module docstring)."""
 
@@ -75,6 +84,7 @@ class StallProbe:
         self._k = 0  # periods into the probe
         self._y0: np.ndarray | None = None  # y before the present input's probe
         self._measured = np.zeros((MEASURED_DIM, N_INPUTS))
+        self._valid = np.zeros(N_INPUTS, dtype=bool)  # the columns measured from fresh encodings
 
     @property
     def probing(self) -> bool:
@@ -89,19 +99,22 @@ class StallProbe:
         commands = np.asarray(u0, dtype=np.float64)[None] + np.diag(self.deltas(u0))
         return np.repeat(commands[:, None, :], horizon, axis=1)
 
-    def track(self, obs: ControllerInput, allowed: bool) -> None:
+    def track(self, obs: ControllerInput, allowed: bool) -> bool:
         """Forget the correction and the count where the static phase ended: a moving or new
-        reference, or `allowed=False` (a moving scene)."""
+        reference, or `allowed=False` (a moving scene). True when a new static phase starts this
+        period (the caller restarts its stall detector then)."""
         refs = [
             x for x in (input_array(obs, "shape_ref", SHAPE_DIM), input_array(obs, "tip_ref", TIP_DIM)) if x is not None
         ]
         if not (self.config.enabled and allowed and refs and reference_is_static(obs)):
             self.reset()
-            return
+            return False
         key = np.concatenate(refs)
         if self._reference is None or not np.array_equal(key, self._reference):
             self.reset()
             self._reference = key
+            return True
+        return False
 
     def can_start(self, obs: ControllerInput) -> bool:
         """True when a probe may start now: enabled, probes left, shape and tip measured."""
@@ -109,9 +122,11 @@ class StallProbe:
         return c.enabled and not self.probing and self.count < c.max_probes and measured_vector(obs) is not None
 
     def start(self, u0: np.ndarray) -> None:
+        """Begin a probe around the command u0 (6,); `step` gives its commands."""
         self._u0 = np.asarray(u0, dtype=np.float64).copy()
         self._k = 0
         self._measured = np.zeros((MEASURED_DIM, N_INPUTS))
+        self._valid = np.zeros(N_INPUTS, dtype=bool)
         self.count += 1
 
     def step(self, obs: ControllerInput) -> np.ndarray | None:
@@ -123,10 +138,12 @@ class StallProbe:
         if j >= N_INPUTS:
             return None
         delta = self.deltas(self._u0)[j]
+        fresh = y is not None and not _stale(obs)
         if phase == 0:
-            self._y0 = y
-        if phase == s and y is not None and self._y0 is not None:
+            self._y0 = y if fresh else None
+        if phase == s and fresh and self._y0 is not None:
             self._measured[:, j] = (y - self._y0) / delta
+            self._valid[j] = True
         self._k += 1
         command = self._u0.copy()
         if phase < s:
@@ -134,12 +151,14 @@ class StallProbe:
         return command
 
     def finish(self, j_learned: np.ndarray) -> None:
-        """End the probe: C = J_measured − J_learned(u0)."""
-        self.correction = self._measured - np.asarray(j_learned, dtype=np.float64)
+        """End the probe: C = J_measured − J_learned(u0) (27, 6), zero in the columns whose
+        measurement was missing or stale (a view's encoding held, `shape_held`)."""
+        self.correction = np.where(self._valid[None], self._measured - np.asarray(j_learned, dtype=np.float64), 0.0)
         self._u0 = None
 
     def corrected(self, js: np.ndarray, jp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(J_s + C_s, J_p + C_p), or the inputs unchanged without a correction."""
+        """(J_s + C_s (24, 6) px, J_p + C_p (3, 6) m per command unit), or the inputs unchanged
+        without a correction."""
         if self.correction is None:
             return js, jp
         return js + self.correction[:SHAPE_DIM], jp + self.correction[SHAPE_DIM:]

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM
-from continuum_bench.control.hold import HoldConfig
 from continuum_bench.control.hybrid import HybridConfig
 from continuum_bench.control.mpc import MpcConfig
 from continuum_bench.control.probe import ProbeConfig, StallProbe
@@ -71,25 +70,49 @@ def test_a_law_stalled_by_a_wrong_jacobian_reaches_its_reference_once_probed(ena
         assert shape_px > 10.0  # the law never moves the input it cannot see
 
 
-def test_the_probe_measures_each_column_and_then_ends():
+def test_the_probe_measures_each_column_after_its_settle_periods_and_then_ends():
+    # A plant with a first-order lag (60 % of the way per period): a column read one period early
+    # would be 0.6 A, after the 2 settle periods it is (1 − 0.4²) A.
     s0, a, t0, c = _shape_map()
-    probe = StallProbe(ProbeConfig(probe_du=0.1, settle_periods=1))
+    probe = StallProbe(ProbeConfig(probe_du=0.1, settle_periods=2))
     u0 = np.array([0.3, -0.2, 0.0, 0.0, 0.0, 0.0])
+    steady = lambda u: np.concatenate([s0 + a @ u, t0 + c @ u])  # noqa: E731
+    y = steady(u0)
     probe.start(u0)
-    u, sent = u0.copy(), []
+    sent = []
     while True:
-        command = probe.step({"shape": s0 + a @ u, "tip": t0 + c @ u, "u": u})
+        command = probe.step({"shape": y[:SHAPE_DIM], "tip": y[SHAPE_DIM:], "u": u0})
         if command is None:
             break
         sent.append(command)
-        u = command
-    assert len(sent) == 2 * N_INPUTS  # a probe and a return per input
+        y = y + 0.6 * (steady(command) - y)
+    assert len(sent) == 2 * 2 * N_INPUTS  # each input: 2 periods out, 2 back
     np.testing.assert_allclose(sent[0] - u0, [-0.1, 0, 0, 0, 0, 0])  # toward the middle of the range
-    np.testing.assert_allclose(sent[2] - u0, [0, 0.1, 0, 0, 0, 0])
-    learned = np.zeros((SHAPE_DIM + TIP_DIM, N_INPUTS))
-    probe.finish(learned)
-    np.testing.assert_allclose(probe.correction, np.vstack([a, c]), atol=1e-9)
+    np.testing.assert_allclose(sent[2], u0)
+    np.testing.assert_allclose(sent[4] - u0, [0, 0.1, 0, 0, 0, 0])
+    probe.finish(np.zeros((SHAPE_DIM + TIP_DIM, N_INPUTS)))
+    expected = np.vstack([a, c])
+    # input 0's column (the later ones also carry what of the previous input's return has not settled)
+    np.testing.assert_allclose(probe.correction[:, 0], (1 - 0.4**2) * expected[:, 0], rtol=1e-6, atol=1e-9)
     assert not probe.probing
+
+
+def test_a_column_measured_on_a_held_view_is_left_to_the_model():
+    s0, a, t0, c = _shape_map()
+    probe = StallProbe(ProbeConfig(settle_periods=1))
+    u0 = np.zeros(N_INPUTS)
+    probe.start(u0)
+    u, k = u0.copy(), 0
+    while True:
+        obs = {"shape": s0 + a @ u, "tip": t0 + c @ u, "u": u, "shape_held": np.array([k == 1, False])}
+        command = probe.step(obs)  # period 1 reads input 0's response: view 1 is held then
+        if command is None:
+            break
+        u, k = command, k + 1
+    learned = np.full((SHAPE_DIM + TIP_DIM, N_INPUTS), 7.0)
+    probe.finish(learned)
+    assert np.all(probe.correction[:, 0] == 0.0)  # input 0: no fresh measurement, the model stays
+    np.testing.assert_allclose(probe.correction[:SHAPE_DIM, 1], a[:, 1] - 7.0, atol=1e-6)
 
 
 def test_a_new_or_moving_reference_forgets_the_correction():
@@ -115,11 +138,37 @@ def test_no_probe_is_started_with_a_probe_command_predicted_into_the_margin():
     s0, a, t0, c = _shape_map()
     u = np.zeros(N_INPUTS)
     obs = {"shape": s0 + a @ u, "tip": t0 + c @ u, "u": u, **_reference(0.5), "obstacle_radius_px": RADIUS_PX}
-    on_body = np.array([[128.0, 160.0], [128.0, 160.0]])  # on the straight body in both views
-    far = np.array([[20.0, 20.0], [20.0, 20.0]])
-    assert not ctl._probes_clear(obs, u, (on_body, np.zeros((2, 2)), RADIUS_PX))
-    assert ctl._probes_clear(obs, u, (far, np.zeros((2, 2)), RADIUS_PX))
-    assert ctl._probes_clear(obs, u, (NEVER_SEEN, np.zeros((2, 2)), np.full(2, np.nan)))
+    still = np.zeros((2, 2))
+    # view 1: 7 px clear of the held body's tip (margin 6 px), 5 px once input 0's probe bends it
+    # 2 px toward the obstacle; view 2: 3 px clear, on the side input 1's probe bends away from
+    near_tip = np.array([[128.0 + 14.5, 220.0], [128.0 - 10.5, 150.0]])
+    assert not ctl._probes_clear(obs, u, (near_tip, still, RADIUS_PX))
+    mirrored = near_tip.copy()
+    mirrored[0, 0] = 128.0 - 14.5  # input 0's probe bends view 1 away from it: every probe stays clear
+    assert ctl._probes_clear(obs, u, (mirrored, still, RADIUS_PX))
+    assert ctl._probes_clear(obs, u, (NEVER_SEEN, still, np.full(2, np.nan)))
+
+
+def test_a_probe_stops_when_the_reference_starts_to_move_and_a_new_reference_restarts_the_count():
+    ref = _reference(0.5)
+    ctl = BlindToInputZero(_LinearModels(), BASE_PX, HybridConfig(), MpcConfig(), control_dt_s=DT_S)
+    s0, a, t0, c = _shape_map()
+    u = np.zeros(N_INPUTS)
+
+    def obs_at(u, ref):
+        return {"shape": s0 + a @ u, "tip": t0 + c @ u, "u": u, **ref, "obstacle_px": NEVER_SEEN}
+
+    for _ in range(60):
+        if ctl._probe.probing:
+            break
+        u = np.asarray(ctl.predict(obs_at(u, ref))[0], dtype=np.float64)
+    assert ctl._probe.probing
+    moving = {**ref, "tip_ref_rate": np.full(TIP_DIM, 1e-3)}
+    u = np.asarray(ctl.predict(obs_at(u, moving))[0], dtype=np.float64)
+    assert not ctl._probe.probing and ctl._probe.correction is None and not ctl.last_terms.get("probe")
+    ctl._balance.active = True  # as if the law had stalled: a new static reference counts afresh
+    ctl.predict(obs_at(u, _reference(0.3)))
+    assert not ctl._probe.probing and not ctl._balance.active
 
 
 def test_probe_config_refuses_bad_values():
@@ -128,4 +177,5 @@ def test_probe_config_refuses_bad_values():
             ProbeConfig(**bad)
     with pytest.raises(ValueError):
         ProbeConfig(settle_periods=True)
-    assert HoldConfig().balance  # the probe's trigger is the balance's stall detector
+    with pytest.raises(ValueError, match="rate limit"):
+        BlindToInputZero(_LinearModels(), BASE_PX, HybridConfig(), MpcConfig(max_du_per_step=0.04), control_dt_s=DT_S)
