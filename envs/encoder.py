@@ -25,7 +25,7 @@ piece is at most the obstacle's diameter plus `bridge_slack_px`, and at least
 are joined (base piece first, its far end not treated as a tip) and fitted as one curve: the
 hidden stretch is the chord across the obstacle. `Encoding.bridged` says so. A second piece too
 small to count as a split (under `split_fraction`) is bridged the same way when the obstacle
-touches the robot and the piece has at least `bridge_min_piece_px` pixels: near the tip the far
+touches the robot and the piece has at least `bridge_min_piece_pixels` pixels: near the tip the far
 piece can be that small, and fitting the base piece alone would report a robot cut short at the
 obstacle as a valid encoding. Where such a piece fails the bridge's tests it is ignored as before.
 
@@ -72,7 +72,12 @@ class EncoderConfig:
     bridge_contact_px: int = 2  # both pieces come this close to obstacle pixels
     bridge_slack_px: float = 6.0  # the gap is at most the obstacle's diameter plus this
     bridge_cover_fraction: float = 0.5  # this fraction of the gap's chord lies on (or next to) the obstacle
-    bridge_min_piece_px: int = 4  # a second piece under `split_fraction` is bridged from this size on
+    bridge_min_piece_pixels: int = 4  # a second piece under `split_fraction` is bridged from this size on
+
+    def __post_init__(self):
+        v = self.bridge_min_piece_pixels
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"bridge_min_piece_pixels must be an integer >= 1, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -309,7 +314,7 @@ class ShapeEncoder:
                     area,
                     occluded,
                 )
-        elif occluded and second >= cfg.bridge_min_piece_px:  # a small far piece beyond the obstacle
+        elif occluded and second >= cfg.bridge_min_piece_pixels:  # a small far piece beyond the obstacle
             path = self._bridge(labels, order, areas, red, obstacle, base)
         if path is not None:
             bridged, area = True, area + second

@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from continuum_bench.envs.encoder import Encoding, ShapeEncoder
+from continuum_bench.envs.encoder import EncoderConfig, Encoding, ShapeEncoder
 from continuum_bench.envs.projection import projected_control_points
 
 BASE = {"view1": np.array([127.5, 67.7]), "view2": np.array([127.5, 67.7])}
@@ -69,6 +69,25 @@ def test_a_small_dark_blob_away_from_the_obstacle_is_ignored(encoder):
     e = encoder.encode("view1", img)
     assert e.ok and not e.bridged and e.occluded
     assert abs(e.control_points[-1, 1] - 140) < 2.0
+
+
+def test_a_small_piece_under_the_threshold_or_off_the_obstacle_is_ignored():
+    # a far piece of a few pixels past the obstacle: bridged at the default 4 px, ignored above its size
+    img = white()
+    cv2.line(img, (127, 68), (127, 164), (20, 20, 20), 4)
+    cv2.circle(img, (127, 155), 7, (215, 20, 20), -1)
+    assert ShapeEncoder(BASE).encode("view1", img).bridged
+    high = ShapeEncoder(BASE, EncoderConfig(bridge_min_piece_pixels=50)).encode("view1", img)
+    assert high.ok and not high.bridged and high.control_points[-1, 1] < 150  # the base piece alone
+    # a small dark piece the obstacle does not touch is not joined either (it is not an occlusion)
+    img = white()
+    cv2.line(img, (127, 68), (127, 140), (20, 20, 20), 4)
+    cv2.circle(img, (133, 137), 5, (215, 20, 20), -1)  # touches the base piece's end only
+    cv2.line(img, (127, 160), (127, 166), (20, 20, 20), 4)  # a far piece 20 px down the axis
+    e = ShapeEncoder(BASE).encode("view1", img)
+    assert e.ok and not e.bridged and e.control_points[-1, 1] < 145
+    with pytest.raises(ValueError, match="bridge_min_piece_pixels"):
+        EncoderConfig(bridge_min_piece_pixels=0)
 
 
 def test_a_gap_the_obstacle_does_not_cover_is_not_bridged(encoder):
