@@ -154,12 +154,20 @@ def plot_errors(rec: EpisodeRecord, path: Path) -> Path:
                 ax.axhline(bar[key] * 1e3, color="gray", ls=":", lw=1.0, label=f"bar {key} {bar[key] * 1e3:g} mm")
         ax.set_ylabel("tip error (mm)")
         ax.set_ylim(bottom=0)
-        ax.legend(fontsize=8, loc="upper right")
+        dt = float(rec.dt_s) if rec.dt_s else (float(np.median(np.diff(t))) if len(t) > 1 else 0.0)
+        extra = []  # the controller's modes at a static reference (node_mpc), where recorded
+        for mask, color, label in (
+            (rec.hold_active, "tab:green", "command held"),
+            (rec.probe_active, "tab:purple", "probing"),
+        ):
+            if mask is not None and np.any(mask):
+                _shade(ax, t, dt, np.asarray(mask, bool), color, 0.15)
+                extra.append(Patch(color=color, alpha=0.15, label=label))
+        ax.legend(handles=ax.get_legend_handles_labels()[0] + extra, fontsize=8, loc="upper right")
         ax.grid(alpha=0.3)
 
         if obstacle:
             ax = axes[2]
-            dt = float(rec.dt_s) if rec.dt_s else (float(np.median(np.diff(t))) if len(t) > 1 else 0.0)
             _shade(ax, t, dt, rec.avoid_active, "gold", 0.3)
             _shade(ax, t, dt, rec.contact, "red", 0.35)
             dist = np.asarray(rec.image_dist_px, dtype=float)

@@ -47,12 +47,18 @@ class EpisodeRecord:
     wall_s: float = 0.0
     snapshots: list[Snapshot] = field(default_factory=list)
     has_ground_truth: bool = True  # False on a real robot: tip_true is the tracker, backbone/contact unknown
+    hold_active: np.ndarray | None = None  # (T,) bool, the command held at a reached reference; None: not recorded
+    probe_active: np.ndarray | None = None  # (T,) bool, the robot probed where the law stalled; None: not recorded
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_name(path.name + ".npz")  # what np.savez_compressed writes
-        arrays = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "snapshots"}
+        arrays = {
+            f.name: getattr(self, f.name)
+            for f in fields(self)
+            if f.name != "snapshots" and getattr(self, f.name) is not None
+        }
         for i, s in enumerate(self.snapshots):
             for k in ("t_s", "images", "control_points", "reference_points", "obstacle_px"):
                 arrays[f"snap{i}_{k}"] = getattr(s, k)

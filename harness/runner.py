@@ -6,7 +6,8 @@ at the current time (`TaskInstance.observation_at(k)`), the obstacle's image cen
 the encoder found it (`obstacle_px` (2, 2) px, NaN where not seen) and, for a controller with
 `needs_images`, the camera images and the reference pose's images. It then steps the env with
 the controller's action and records observations, simulator truth (when there is one) and the
-controller's obstacle mode (`last_terms["avoid"]`) into an `EpisodeRecord`, with snapshots of both
+controller's obstacle mode (`last_terms["avoid"]`) and, for node_mpc, its hold and probe periods
+(`last_terms["hold"]`, `last_terms["probe"]`) into an `EpisodeRecord`, with snapshots of both
 views at fixed fractions of the episode and, with an obstacle, at the instant of minimum 3D clearance.
 """
 
@@ -126,7 +127,20 @@ def run_episode(
     snap_steps = sorted({min(n - 1, int(round(f * (n - 1)))) for f in SNAPSHOT_FRACTIONS})
     closest_m, closest = np.inf, None  # the snapshot at the minimum 3D clearance so far (obstacle tasks)
     rows: dict[str, list] = {
-        k: [] for k in ("shape", "tip", "tip_true", "u", "backbone", "contact", "clearance", "image_dist", "avoid")
+        k: []
+        for k in (
+            "shape",
+            "tip",
+            "tip_true",
+            "u",
+            "backbone",
+            "contact",
+            "clearance",
+            "image_dist",
+            "avoid",
+            "hold",
+            "probe",
+        )
     }
     snapshots = []
     video = None
@@ -171,6 +185,8 @@ def run_episode(
                     else image_distances(gt["backbone_m"], np.asarray(obst), gt["camera_matrix"], views)
                 )
             rows["avoid"].append(bool(controller.last_terms.get("avoid", False)))
+            rows["hold"].append(bool(controller.last_terms.get("hold", False)))
+            rows["probe"].append(bool(controller.last_terms.get("probe", False)))
             clearance = rows["clearance"][-1]
             closer = bool(np.isfinite(clearance) and clearance < closest_m)
             snap = (k in snap_steps or closer) and env.last_images() is not None
@@ -220,6 +236,8 @@ def run_episode(
         min_clearance_m=np.asarray(rows["clearance"], np.float64),
         image_dist_px=np.asarray(rows["image_dist"], np.float64),
         avoid_active=np.asarray(rows["avoid"], bool),
+        hold_active=np.asarray(rows["hold"], bool),
+        probe_active=np.asarray(rows["probe"], bool),
         wall_s=time.perf_counter() - t0,
         snapshots=snapshots,
         has_ground_truth=has_gt,

@@ -222,6 +222,25 @@ def test_record_save_load_roundtrip(tmp_path, records):
     assert json.dumps(metrics.episode_metrics(back)) == json.dumps(metrics.episode_metrics(rec))
 
 
+def test_hold_and_probe_periods_survive_save_load_and_are_shaded(tmp_path, records):
+    from dataclasses import replace
+
+    from continuum_bench.harness.figures import plot_errors
+
+    n = len(records[0].t_s)
+    hold = np.zeros(n, bool)
+    hold[n // 2 :] = True
+    probe = np.zeros(n, bool)
+    probe[n // 4 : n // 3] = True
+    rec = replace(records[0], hold_active=hold, probe_active=probe)
+    back = EpisodeRecord.load(rec.save(tmp_path / "regulation_00.npz"))
+    np.testing.assert_array_equal(back.hold_active, hold)
+    np.testing.assert_array_equal(back.probe_active, probe)
+    assert EpisodeRecord.load(records[0].save(tmp_path / "old.npz")).hold_active is None  # not recorded
+    for r in (rec, records[0]):
+        assert plot_errors(r, tmp_path / f"{r.name}_{r.hold_active is None}.png").stat().st_size > 0
+
+
 @pytest.mark.parametrize(
     "k, n, low, high",
     [
