@@ -101,6 +101,12 @@ def measured_errors(obs: ControllerInput, use_shape: bool = True, use_tip: bool 
     return shape_err, tip_err
 
 
+def shape_is_stale(obs: ControllerInput) -> bool:
+    """True when some view's shape is a held (stale) encoding this period (`shape_held`)."""
+    held = obs.get("shape_held")
+    return held is not None and bool(np.any(held))
+
+
 def both_terms(obs: ControllerInput) -> bool:
     """True when the shape and the tip are both measured and both have a reference."""
     keys = (("shape", SHAPE_DIM), ("shape_ref", SHAPE_DIM), ("tip", TIP_DIM), ("tip_ref", TIP_DIM))

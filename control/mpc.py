@@ -86,7 +86,7 @@ import torch
 from continuum_bench.contracts import N_INPUTS, N_VIEWS, SHAPE_DIM, TIP_DIM, ControllerInput, input_array
 from continuum_bench.control import clearance, detour, mpc_candidates, null_space
 from continuum_bench.control.clearance import CONTACT_COST
-from continuum_bench.control.hold import HoldConfig, InPositionHold, StallBalance, measured_errors
+from continuum_bench.control.hold import HoldConfig, InPositionHold, StallBalance, measured_errors, shape_is_stale
 from continuum_bench.control.hybrid import HybridConfig, HybridController
 from continuum_bench.control.jacobians import damped_pinv
 from continuum_bench.control.mpc_candidates import HOLD, HYBRID, SEGMENT_SUBSETS
@@ -306,8 +306,7 @@ class PredictiveController(HybridController):
         without calibrated cameras, before the obstacle has moved, or with it unseen in a view."""
         cams = obs.get("camera_matrices")
         centre_px, _, radius_px = obstacle
-        held = obs.get("shape_held")
-        stale = held is not None and bool(np.any(held))  # a stale view: only the image bound is trusted
+        stale = shape_is_stale(obs)  # a stale view: only the image bound is trusted
         if cams is not None and not self._track.moved and self.mpc.static_clearance == "epipolar" and not stale:
             return self._scene_static(np.asarray(cams, dtype=np.float64))
         if self.mpc.clearance_space != "3d" or cams is None or not self._track.moved:

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM, ControllerInput, input_array
-from continuum_bench.control.hold import reference_is_static
+from continuum_bench.control.hold import reference_is_static, shape_is_stale
 
 MEASURED_DIM = SHAPE_DIM + TIP_DIM  # y = [shape (24,) px; tip (3,) m]
 
@@ -61,12 +61,6 @@ def measured_vector(obs: ControllerInput) -> np.ndarray | None:
     if shape is None or tip is None:
         return None
     return np.concatenate([shape, tip])
-
-
-def _stale(obs: ControllerInput) -> bool:
-    """True when some view's shape is a held (stale) encoding this period."""
-    held = obs.get("shape_held")
-    return held is not None and bool(np.any(held))
 
 
 class StallProbe:
@@ -138,7 +132,7 @@ class StallProbe:
         if j >= N_INPUTS:
             return None
         delta = self.deltas(self._u0)[j]
-        fresh = y is not None and not _stale(obs)
+        fresh = y is not None and not shape_is_stale(obs)
         if phase == 0:
             self._y0 = y if fresh else None
         if phase == s and fresh and self._y0 is not None:
