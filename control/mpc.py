@@ -26,11 +26,14 @@ ensemble member integrating its own trajectory, and scored:
   The approach is rate-limited (A(s), for the image clearance too): inside the margin a plan may
   close at most `approach_rate` of its clearance above the hard margin per period (a discrete-time
   control-barrier condition, penalized with `approach_weight`: `clearance.approach_penalty`).
-  Two dead-end remedies: while the planner has held the command (largest change under `stuck_du`)
+  Three dead-end remedies: while the planner has held the command (largest change under `stuck_du`)
   with the shape more than `stuck_shape_px` off, the soft margin relaxes linearly to
-  `stuck_margin_mm` over `stuck_relax_periods`; and after `DetourConfig.stuck_periods` such
-  periods a command-space detour is searched on the models and followed while it stays predicted
-  clear (control/detour.py).
+  `stuck_margin_mm` over `stuck_relax_periods`; from `ramp_stuck_periods` such periods on, the tip
+  term's weight is `stuck_tip_factor` times its own (0: the shape alone, which fixes the pose and
+  so the tip; where the tip is on its reference in another pose, every plan that changes the pose
+  moves the tip away first and holding would stay cheapest); and after `DetourConfig.stuck_periods`
+  such periods a command-space detour is searched on the models and followed while it stays
+  predicted clear (control/detour.py).
 - Moving obstacle: its image centre is extrapolated with the velocity of its last two observations.
   Once it has moved (its unoccluded image centre 2 px from its reference; control/obstacle_track.py,
   latched for the episode) and the cameras are calibrated (`camera_matrices` in the input, the
@@ -67,7 +70,8 @@ At a static reference in a static scene, once reached, the command is held (`Hol
 control/hold.py: an in-position band below the bars), before anything above is computed; where
 the law stalls outside the bars there, the robot's response is first probed input by input and the
 learned Jacobians corrected by what was measured (`ProbeConfig`, control/probe.py: with the probe
-commands predicted clear of the margin, at most twice per static phase), and then its tip weight is
+commands predicted clear of the margin, at most twice per static phase; also where the law hunts
+near its reference without settling), and then its tip weight is
 rebalanced against the shape's by their distances to the bars (control/hold.py "Stall balance").
 
 Readings taken: the obstacle's image radius comes from the encoder (`obstacle_radius_px`); a view
@@ -149,6 +153,7 @@ class MpcConfig:
     stuck_margin_mm: float = 6.0  # ... down to this
     stuck_du: float = 0.01  # a period counts as stuck below this largest command change
     stuck_shape_px: float = 3.0  # ... while the shape error (largest control-point error) is above this
+    stuck_tip_factor: float = 0.0  # static obstacle, stuck ≥ ramp_stuck_periods: the tip term's weight × this
     body_step_cap: float | None = 0.05  # the tip-null-space body step's cap per period; None: the rate limit
     moving_body: str = "descent"  # moving obstacle: "descent" (control/null_space.py) or "plan" (module docstring)
     seed: int = 0
@@ -190,6 +195,7 @@ class MpcConfig:
             "shape_weight",
             "shape_weight_near_obstacle",
             "tip_weight",
+            "stuck_tip_factor",
             "ddu_weight",
             "du_weight",
             "barrier_weight",
@@ -411,12 +417,19 @@ class PredictiveController(HybridController):
             rate = input_array(obs, "tip_ref_rate", TIP_DIM, np.zeros(TIP_DIM))
             ref = input_array(obs, "tip_ref", TIP_DIM) + t * rate
             dist = np.linalg.norm(mean_p - ref[None], axis=-1)  # (K, H) m
-            other += c.tip_weight * _pseudo_huber(dist / c.tip_scale_m).sum(-1)
+            other += self._tip_weight() * _pseudo_huber(dist / c.tip_scale_m).sum(-1)
         du = np.diff(np.concatenate([np.broadcast_to(u, (len(plans), 1, N_INPUTS)), plans], axis=1), axis=1)
         other += c.du_weight * (du**2).sum((-1, -2))
         ddu = np.diff(np.concatenate([np.broadcast_to(self._last_du, (len(plans), 1, N_INPUTS)), du], axis=1), axis=1)
         other += c.ddu_weight * (ddu**2).sum((-1, -2))
         return shape_term, other
+
+    def _tip_weight(self) -> float:
+        """The tip term's weight in the cost: `tip_weight`, times `stuck_tip_factor` while the planner
+        is stuck at a static obstacle (module docstring, "Static obstacle")."""
+        c = self.mpc
+        stuck = not self._track.moved and self._stuck >= c.ramp_stuck_periods
+        return c.tip_weight * (c.stuck_tip_factor if stuck else 1.0)
 
     def _score(self, obs: ControllerInput, plans: np.ndarray, obstacle, scene: dict | None):
         """J (K,), every member's predicted shapes (E, K, H, 24) and s (K, H) of (K, H, 6) plans
@@ -458,6 +471,7 @@ class PredictiveController(HybridController):
         self._note_progress(obs)
         law_sent = not (self.last_terms.get("avoid") or self.last_terms.get("hold") or self.last_terms.get("probe"))
         self._balance.note(obs, self._last_du, law_sent, allowed=not self._track.moved)
+        self._probe.note(obs, law_sent)
         return action.astype(np.float32), state
 
     def _note_progress(self, obs: ControllerInput) -> None:
@@ -495,7 +509,8 @@ class PredictiveController(HybridController):
         if p.track(obs, allowed=static_scene):  # a new static reference: the stall is counted afresh
             self._balance.reset()
         if not p.probing:
-            if not (self._balance.active and p.can_start(obs) and self._probes_clear(obs, u, obstacle)):
+            due = self._balance.active or p.unsettled
+            if not (due and p.can_start(obs) and self._probes_clear(obs, u, obstacle)):
                 return None
             p.start(u)
             self._balance.reset()

@@ -8,9 +8,13 @@ not seen):
 - the radius: the last finite one;
 - `moved`, latched for the episode once a view's unoccluded image centre is `MOVED_PX` from its
   reference centre (`note_motion`). An observation whose radius is under `UNOCCLUDED_FRACTION` of
-  the largest seen is partly hidden by the robot, and its centre (of the visible part) is no
+  the full radius is partly hidden by the robot, and its centre (of the visible part) is no
   evidence of motion; the reference is the first sighting, replaced when a sighting's radius shows
-  that it was itself partly hidden.
+  that it was itself partly hidden. The full radius of a view is the largest it has seen or, with
+  calibrated cameras (`camera_matrices`), the larger of that and the radius the obstacle's size
+  implies there: the obstacle is a sphere, each sighting's radius over its image scale at the
+  triangulated centre bounds its size from below, and the largest bound times a view's scale is
+  its full radius (so a view that has only seen the obstacle partly hidden is recognized as such).
 It also holds `prev_centre_m`, the obstacle's triangulated centre (3,) m of the last period with a
 3D clearance, from which the 3D velocity follows (control/clearance.py `scene_3d`).
 """
@@ -22,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from continuum_bench.contracts import N_VIEWS
+from continuum_bench.envs.reconstruction import image_scale_px_per_m, triangulate
 
 MOVED_PX = 2.0  # the obstacle counts as moving once its unoccluded image centre has moved this far
 UNOCCLUDED_FRACTION = 0.9  # an image radius under this fraction of the largest seen: partly hidden
@@ -43,6 +48,8 @@ class ObstacleTrack:
         self._ref_centre_px = np.full((N_VIEWS, 2), np.nan)
         self._max_radius_px = np.full(N_VIEWS, np.nan)
         self._unoccluded_px = np.full((N_VIEWS, 2), np.nan)  # the last centre seen unoccluded
+        self._ref_radius_px = np.full(N_VIEWS, np.nan)  # the radius of the reference sighting
+        self._size_m = np.nan  # the largest lower bound on the obstacle's radius (m) a sighting has given
 
     def update(self, obs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Take this period's observation; (centre (2, 2) px, velocity (2, 2) px per period, radius (2,) px)."""
@@ -60,24 +67,42 @@ class ObstacleTrack:
             r = np.asarray(radius, dtype=np.float64).reshape(N_VIEWS)
             self._radius_px[np.isfinite(r)] = r[np.isfinite(r)]
             if seen is not None:
-                self.note_motion(seen, r)
+                self.note_motion(seen, r, obs.get("camera_matrices"))
         return self._last_px.copy(), velocity, self._radius_px.copy()
 
     def unoccluded(self) -> tuple[np.ndarray, np.ndarray]:
         """(centre (2, 2) px, radius (2,) px) per view: the last centre seen unoccluded (radius at least
-        `UNOCCLUDED_FRACTION` of the largest) and the largest radius seen; NaN where never seen."""
+        `UNOCCLUDED_FRACTION` of the full radius, `note_motion`) and the largest radius seen; NaN where
+        never seen."""
         return self._unoccluded_px.copy(), self._max_radius_px.copy()
 
-    def note_motion(self, centre: np.ndarray, radius: np.ndarray) -> None:
-        """Latch `moved` from one sighting: centre (2, 2) px and radius (2,) px per view (NaN: not seen)."""
+    def full_radius_px(self, centre: np.ndarray, radius: np.ndarray, cameras: np.ndarray | None) -> np.ndarray:
+        """(2,) px: each view's full (unhidden) image radius as known after this sighting (module
+        docstring); NaN where a view has no sighting yet. Updates the size bound."""
+        full = self._max_radius_px.copy()
+        seen = np.isfinite(centre).all(axis=1) & np.isfinite(radius)
+        if cameras is None or not seen.all():
+            return np.fmax(full, np.where(seen, radius, np.nan))
+        cams = np.asarray(cameras, dtype=np.float64)
+        x = triangulate(centre[:1], centre[1:], cams)[0]
+        scale = np.array([image_scale_px_per_m(cams[v], x) for v in range(N_VIEWS)])
+        self._size_m = float(np.fmax(self._size_m, np.max(radius / scale)))
+        return np.fmax(np.fmax(full, radius), self._size_m * scale)
+
+    def note_motion(self, centre: np.ndarray, radius: np.ndarray, cameras: np.ndarray | None = None) -> None:
+        """Latch `moved` from one sighting: centre (2, 2) px and radius (2,) px per view (NaN: not
+        seen); cameras (2, 3, 4) where calibrated (the full radius, module docstring)."""
+        centre = np.asarray(centre, dtype=np.float64).reshape(N_VIEWS, 2)
+        radius = np.asarray(radius, dtype=np.float64).reshape(N_VIEWS)
+        full = self.full_radius_px(centre, radius, cameras)
         for v in range(N_VIEWS):
             if not (np.isfinite(centre[v]).all() and np.isfinite(radius[v])):
                 continue
-            if not radius[v] * UNOCCLUDED_FRACTION <= self._max_radius_px[v]:  # first, or the reference was hidden
-                self._ref_centre_px[v] = centre[v]
-            elif radius[v] >= UNOCCLUDED_FRACTION * self._max_radius_px[v]:
-                if np.abs(centre[v] - self._ref_centre_px[v]).max() > MOVED_PX:
-                    self.moved = True
+            unoccluded = radius[v] >= UNOCCLUDED_FRACTION * full[v]
+            if not self._ref_radius_px[v] >= UNOCCLUDED_FRACTION * full[v]:  # first, or the reference was hidden
+                self._ref_centre_px[v], self._ref_radius_px[v] = centre[v], radius[v]
+            elif unoccluded and np.abs(centre[v] - self._ref_centre_px[v]).max() > MOVED_PX:
+                self.moved = True
             self._max_radius_px[v] = np.fmax(self._max_radius_px[v], radius[v])
-            if radius[v] >= UNOCCLUDED_FRACTION * self._max_radius_px[v]:
+            if unoccluded:
                 self._unoccluded_px[v] = centre[v]

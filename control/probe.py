@@ -14,6 +14,13 @@ that has not settled within `settle_periods` reads less than its full response, 
 input's return still under way enters the next input's column. A column whose measurement is
 missing or stale (a view's encoding held, `shape_held`) keeps the learned one.
 
+A second trigger (`unsettled_periods`): a law that hunts near its reference instead of stalling
+(its command keeps moving, so the stall detector never fires, and the hold never engages) is
+probed too, once its own command has been sent `unsettled_periods` consecutive periods with the
+measured errors near the static reference (largest control-point error ≤ `unsettled_shape_px`,
+tip ≤ `unsettled_tip_m`); a period of the planner, the hold or a probe, or one farther off,
+restarts the count (`note`).
+
 When it ends, C = J_measured − J_learned(u0) corrects the learned Jacobians for the rest of the
 static phase (`corrected`): J(u) = J_learned(u) + C, the measured response at u0 and the model's
 variation around it. At most `max_probes` probes per static phase. A new reference, a reference
@@ -30,21 +37,25 @@ from dataclasses import dataclass
 import numpy as np
 
 from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM, ControllerInput, input_array
-from continuum_bench.control.hold import reference_is_static, shape_is_stale
+from continuum_bench.control.hold import measured_errors, reference_is_static, shape_is_stale
 
 MEASURED_DIM = SHAPE_DIM + TIP_DIM  # y = [shape (24,) px; tip (3,) m]
 
 
 @dataclass(frozen=True, kw_only=True)
 class ProbeConfig:
-    """The stall probe (module docstring); `enabled=False` never probes. Its trigger is the stall
-    balance's stall detector, so `HoldConfig(enabled=False)` or `HoldConfig(balance=False)` also
-    turns it off."""
+    """The stall probe (module docstring); `enabled=False` never probes. Its first trigger is the
+    stall balance's stall detector, which `HoldConfig(enabled=False)` or `HoldConfig(balance=False)`
+    turns off; the second (`unsettled_periods`) is its own."""
 
     enabled: bool = True
     probe_du: float = 0.05  # |δ_j|, command units
     settle_periods: int = 2  # periods each probe command (and the return to u0) is held
     max_probes: int = 2  # per static phase
+    # a second trigger, for a law that hunts near its reference instead of stalling (module docstring)
+    unsettled_periods: int | None = 40  # consecutive law periods near the reference without the hold; None: off
+    unsettled_shape_px: float = 6.0  # "near": largest control-point error at most this ...
+    unsettled_tip_m: float = 4.5e-3  # ... and tip error at most this
 
     def __post_init__(self):
         if not 0 < self.probe_du <= 0.5:
@@ -53,6 +64,14 @@ class ProbeConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        v = self.unsettled_periods
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+            raise ValueError(f"unsettled_periods must be an integer >= 1 or None, got {v!r}")
+        if not (self.unsettled_shape_px > 0 and self.unsettled_tip_m > 0):
+            raise ValueError(
+                "unsettled_shape_px and unsettled_tip_m must be > 0, got "
+                f"{self.unsettled_shape_px}, {self.unsettled_tip_m}"
+            )
 
 
 def measured_vector(obs: ControllerInput) -> np.ndarray | None:
@@ -79,6 +98,7 @@ class StallProbe:
         self._y0: np.ndarray | None = None  # y before the present input's probe
         self._measured = np.zeros((MEASURED_DIM, N_INPUTS))
         self._valid = np.zeros(N_INPUTS, dtype=bool)  # the columns measured from fresh encodings
+        self._unsettled = 0  # consecutive periods the law ran near the reference without the hold
 
     @property
     def probing(self) -> bool:
@@ -110,6 +130,23 @@ class StallProbe:
             return True
         return False
 
+    def note(self, obs: ControllerInput, law_sent: bool) -> None:
+        """Count the periods in which the law's own command was sent (`law_sent`: not the planner's,
+        the hold's or a probe's) with the measured errors near a static reference
+        (`unsettled_shape_px`, `unsettled_tip_m`); any other period restarts the count."""
+        c = self.config
+        if c.unsettled_periods is None or self.probing:
+            return
+        shape_err, tip_err = measured_errors(obs)
+        near = shape_err <= c.unsettled_shape_px and tip_err <= c.unsettled_tip_m
+        self._unsettled = self._unsettled + 1 if (law_sent and near and reference_is_static(obs)) else 0
+
+    @property
+    def unsettled(self) -> bool:
+        """True once the law has run `unsettled_periods` periods near its reference without settling."""
+        n = self.config.unsettled_periods
+        return n is not None and self._unsettled >= n
+
     def can_start(self, obs: ControllerInput) -> bool:
         """True when a probe may start now: enabled, probes left, shape and tip measured."""
         c = self.config
@@ -121,6 +158,7 @@ class StallProbe:
         self._k = 0
         self._measured = np.zeros((MEASURED_DIM, N_INPUTS))
         self._valid = np.zeros(N_INPUTS, dtype=bool)
+        self._unsettled = 0
         self.count += 1
 
     def step(self, obs: ControllerInput) -> np.ndarray | None:

@@ -237,6 +237,38 @@ def test_a_partly_hidden_static_obstacle_does_not_count_as_moving():
     assert not track.moved
 
 
+def _two_cameras() -> np.ndarray:
+    """(2, 3, 4) pinhole cameras 1 m from the origin, along +z and along +x (500 px focal length)."""
+    k = np.array([[500.0, 0.0, 128.0], [0.0, 500.0, 128.0], [0.0, 0.0, 1.0]])
+    r2 = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    t = np.array([[0.0], [0.0], [1.0]])
+    return np.stack([k @ np.hstack([np.eye(3), t]), k @ np.hstack([r2, t])])
+
+
+def test_a_view_that_has_only_seen_the_obstacle_partly_hidden_gives_no_motion_with_cameras():
+    """A 10 mm sphere at the origin is 5 px in both images. View 2 first sees it partly hidden
+    (3.5 px, its visible centroid 3 px off), then less hidden (3.7 px, 0.5 px off): without cameras
+    the second sighting counts as unoccluded and the centroid's shift as motion; with the cameras the
+    size that view 1 shows (5 px) says view 2's sightings were both partly hidden."""
+    from continuum_bench.control.obstacle_track import ObstacleTrack
+
+    sightings = [
+        (np.array([[128.0, 128.0], [131.0, 128.0]]), np.array([5.0, 3.5])),
+        (np.array([[128.0, 128.0], [128.5, 128.0]]), np.array([5.0, 3.7])),
+        (np.array([[128.0, 128.0], [128.0, 128.0]]), np.array([5.0, 5.0])),  # fully seen, where it always was
+    ]
+    blind = ObstacleTrack()
+    for centre, r in sightings[:2]:
+        blind.note_motion(centre, r)
+    assert blind.moved  # the old reading: a partly hidden view's centroid taken for motion
+    track = ObstacleTrack()
+    for centre, r in sightings:
+        track.note_motion(centre, r, _two_cameras())
+        assert not track.moved
+    track.note_motion(np.array([[128.0, 128.0], [125.0, 128.0]]), np.array([5.0, 5.0]), _two_cameras())
+    assert track.moved  # it moved 3 px in view 2, fully seen
+
+
 def test_overlap_in_both_views_is_not_contact_for_the_epipolar_clearance():
     """An obstacle off the body diagonally to both cameras overlaps it in both images while the
     3D gap is 4 mm: the image measure says contact, the epipolar one measures the gap."""
@@ -327,6 +359,28 @@ def test_the_planner_offers_the_ramp_only_once_it_is_stuck():
     goal = u + du / HybridConfig().lambda_s  # the law's Gauss-Newton goal
     assert goal[0] == pytest.approx(0.5, abs=0.01)  # J†e: the reference's command on this linear robot
     np.testing.assert_allclose(plans[-1], mpc_candidates.ramp(u, goal, MpcConfig().horizon, MpcConfig().ramp_rate))
+
+
+def test_a_planner_stuck_at_a_static_obstacle_scores_the_shape_alone():
+    """With the tip on its reference and the body off, holding is the cheapest plan of a short
+    horizon wherever the way to the body's reference moves the tip first; once stuck, the planner's
+    tip term is scaled by `stuck_tip_factor` (0 here: the shape alone, which fixes the tip too)."""
+    s0, a, t0, c = _shape_map()
+    cfg = MpcConfig(stuck_tip_factor=0.0)
+    ctl = LinearMpc(_LinearModels(), BASE_PX, HybridConfig(), cfg, control_dt_s=DT_S)
+    obs = {"shape": s0, "tip": t0, "u": np.zeros(N_INPUTS), "shape_ref": s0, "tip_ref": t0 + [0.01, 0.0, 0.0]}
+    plans = np.zeros((1, cfg.horizon, N_INPUTS))  # hold: no command change, 10 mm of tip error
+
+    def tip_cost() -> float:
+        ys, yp = ctl._rollout(obs, plans)
+        return float(ctl._tracking_costs(obs, plans, ys, yp)[1][0])
+
+    free = tip_cost()
+    assert free > 0
+    ctl._stuck = cfg.ramp_stuck_periods
+    assert tip_cost() == 0.0
+    ctl._track.moved = True  # a moving obstacle: the tip is what self-motion holds
+    assert tip_cost() == pytest.approx(free)
 
 
 class _LinearPredict(_LinearMixin):

@@ -179,3 +179,55 @@ def test_probe_config_refuses_bad_values():
         ProbeConfig(settle_periods=True)
     with pytest.raises(ValueError, match="rate limit"):
         BlindToInputZero(_LinearModels(), BASE_PX, HybridConfig(), MpcConfig(max_du_per_step=0.04), control_dt_s=DT_S)
+
+
+class TooWeakOnInputZero(LinearMpc):
+    """The learned Jacobians see a fifth of input 0's effect: the law overshoots on it every period."""
+
+    def jacobians(self, obs):
+        js, jp = super().jacobians(obs)
+        js, jp = js.copy(), jp.copy()
+        js[:, 0] *= 0.2
+        jp[:, 0] *= 0.2
+        return js, jp
+
+
+@pytest.mark.parametrize("unsettled_periods", [None, 40])
+def test_a_law_that_hunts_near_its_reference_is_probed_after_the_unsettled_periods(unsettled_periods):
+    from continuum_bench.harness.metrics import chatter_periods
+
+    ref = _reference(0.5)
+    probe = ProbeConfig(unsettled_periods=unsettled_periods)
+    ctl = TooWeakOnInputZero(_LinearModels(), BASE_PX, HybridConfig(), MpcConfig(), control_dt_s=DT_S, probe=probe)
+    u, commands = _run(ctl, ref, 160)
+    tail = np.asarray(commands[-40:])
+    if unsettled_periods is None:
+        assert ctl._probe.count == 0  # it never stalls: the stall trigger alone does not fire
+        assert chatter_periods(tail) >= 30  # input 0 alternates to the end
+    else:
+        assert ctl._probe.count == 1
+        assert chatter_periods(tail) == 0
+        shape_px, tip_m = _errors(u, ref)
+        assert shape_px <= 1.0 and tip_m <= 1.0e-3  # settled in the hold band
+
+
+def test_the_unsettled_count_needs_the_law_sent_near_a_static_reference():
+    probe = StallProbe(ProbeConfig(unsettled_periods=3))
+    ref = _reference(0.5)
+    s0, a, t0, c = _shape_map()
+    u = np.zeros(N_INPUTS)
+    u[0] = 0.49  # 0.01 short of the reference: near
+    near = {"shape": s0 + a @ u, "tip": t0 + c @ u, "u": u, **ref}
+    for _ in range(2):
+        probe.note(near, law_sent=True)
+    probe.note(near, law_sent=False)  # the planner's or the hold's period: the count restarts
+    for _ in range(2):
+        probe.note(near, law_sent=True)
+    assert not probe.unsettled
+    probe.note(near, law_sent=True)
+    assert probe.unsettled
+    far = {**near, "tip": near["tip"] + 0.01}  # 10 mm off: not near
+    probe.note(far, law_sent=True)
+    assert not probe.unsettled
+    with pytest.raises(ValueError, match="unsettled_periods"):
+        ProbeConfig(unsettled_periods=0)
