@@ -17,8 +17,11 @@ the null space of the tip Jacobian (`descend`):
    g_i = (J(+b_i) − J(−b_i)) / 2 give the descent direction d = −Σ g_i b_i, to which
    `direction_memory` times the last direction (projected onto the current null space) is added,
    so the body keeps moving one way instead of following each period's noise.
-4. Step length: the minimizer over [0, 1] of the parabola through the costs of 0, ½ and 1 times
-   the normalized direction (as ramps again), times the cap.
+4. Step length (`line_search`): the minimizer over [0, 1] of the parabola through the costs of 0,
+   ½ and 1 times the normalized direction (as ramps again), times the cap. Where that is no step
+   (under ¼) and `two_sided`, the same along the opposite direction, taken when it gives a step
+   and a ramp that costs less than the tip plan alone: central differences of a noisy predicted
+   clearance can point uphill, and a body that stops while the obstacle comes on is hit.
 
 Why these readings, with measurements: docs/decisions.md §10c.
 """
@@ -43,6 +46,7 @@ class NullSpaceConfig:
     decay: float = 0.95  # per period: the correction fades away from where it was measured
     min_du: float = 0.01  # steps below this (largest |Δu|) carry no information about the Jacobian
     direction_memory: float = 1.5  # weight of last period's body direction against this period's descent
+    two_sided: bool = True  # where the step along the direction is 0, also try the opposite direction
 
     def __post_init__(self):
         if not 0.0 <= self.jacobian_gain <= 1.0:
@@ -92,6 +96,24 @@ def _parabola_argmin(j0: float, jh: float, j1: float) -> float:
     return float(np.clip((3.0 * j0 + j1 - 4.0 * jh) / (4.0 * curvature), 0.0, 1.0))
 
 
+def line_search(costs, d: np.ndarray, two_sided: bool):
+    """The body step along d (6,): (direction, α ∈ [0, 1], what `costs` gave for its ramps).
+    `costs(directions (2, 6))` returns (J (K,), predicted shapes, clearances) with rows HYBRID (the
+    tip plan alone), HOLD, then the ramps along ½ and 1 times each direction. α minimizes the
+    parabola through the costs at 0, ½ and 1 (`_parabola_argmin`). With `two_sided`, where that
+    step is under ¼ the same is done along −d, which is taken when its step is at least ¼ and one
+    of its ramps costs less than the tip plan alone."""
+    out = costs(np.stack([0.5 * d, d]))
+    alpha = _parabola_argmin(out[0][HYBRID], out[0][2], out[0][3])
+    if two_sided and alpha < 0.25:
+        back = costs(np.stack([-0.5 * d, -d]))
+        j = back[0]
+        alpha_back = _parabola_argmin(j[HYBRID], j[2], j[3])
+        if alpha_back >= 0.25 and min(j[2], j[3]) < out[0][HYBRID]:
+            return -d, alpha_back, back
+    return d, alpha, out
+
+
 def descend(
     ctrl, obs: ControllerInput, u: np.ndarray, hold: np.ndarray, jp: np.ndarray, obstacle, scene: dict
 ) -> np.ndarray:
@@ -124,8 +146,7 @@ def descend(
     alpha, plan_shape, clear = 0.0, ys[HYBRID], s[HYBRID]
     if norm > 0:
         d = d / norm
-        jl, ys_l, s_l = costs(np.stack([0.5 * d, d]))
-        alpha = _parabola_argmin(jl[HYBRID], jl[2], jl[3])
+        d, alpha, (jl, ys_l, s_l) = line_search(costs, d, ns.two_sided)
         k = HYBRID if alpha < 0.25 else (2 if alpha < 0.75 else 3)  # the probed plan nearest the step sent
         plan_shape, clear = ys_l[k], s_l[k]
     ctrl._body_direction = d if norm > 0 else None

@@ -6,7 +6,13 @@ import pytest
 
 from continuum_bench.control.jacobians import damped_pinv
 from continuum_bench.control.mpc import PredictiveController
-from continuum_bench.control.null_space import NullSpaceConfig, TipJacobianCorrection, _parabola_argmin, descend
+from continuum_bench.control.null_space import (
+    NullSpaceConfig,
+    TipJacobianCorrection,
+    _parabola_argmin,
+    descend,
+    line_search,
+)
 
 
 def _tip_law_errors(j_true: np.ndarray, j_model: np.ndarray, correct: bool, periods: int = 40) -> np.ndarray:
@@ -97,3 +103,27 @@ def test_the_body_steps_down_the_cost_in_the_tips_null_space_within_the_cap():
     step = _descend_once(ctrl, jp, u) - u
     assert 0.0 < np.abs(step).max() < 0.5 * cap
     assert step @ ctrl.goal > 0
+
+
+def _quadratic_costs(best_step: float):
+    """`costs` for line_search: rows [tip plan, hold, ramps]; J of a ramp a·d is (a − best_step)²."""
+
+    def costs(directions: np.ndarray):
+        scale = directions[:, 0]  # d = e_0 below: the ramp's signed length along it
+        j = np.concatenate([[best_step**2, 99.0], (scale - best_step) ** 2])
+        return j, np.zeros((len(j), 1, 1)), np.zeros((len(j), 1))
+
+    return costs
+
+
+@pytest.mark.parametrize("two_sided", [False, True])
+def test_the_line_search_turns_round_only_when_two_sided_and_the_other_way_is_downhill(two_sided):
+    d = np.eye(6)[0]
+    direction, alpha, _ = line_search(_quadratic_costs(0.8), d, two_sided)
+    assert np.array_equal(direction, d) and alpha == pytest.approx(0.8)  # downhill ahead: as before
+    direction, alpha, (j, _, _) = line_search(_quadratic_costs(-0.6), d, two_sided)
+    if two_sided:  # the central differences pointed uphill: the step goes the other way
+        assert np.array_equal(direction, -d) and alpha == pytest.approx(0.6)
+        assert j[2] == pytest.approx((-0.5 + 0.6) ** 2)  # the costs of the ramps taken
+    else:
+        assert np.array_equal(direction, d) and alpha == 0.0
