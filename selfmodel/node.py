@@ -215,6 +215,7 @@ class PairSolver:
         self.shape, self.tip = shape, tip
         self._key = None
         self._folded = None
+        self._logistic = None
 
     @staticmethod
     def compatible(shape: NodeModel, tip: NodeModel) -> bool:
@@ -250,8 +251,14 @@ class PairSolver:
                 torch.cat([s[6], _pad_cols(t[6], n)]),
                 wprev,
             )
+            self._logistic = VectorField.logistic(self._folded)
             self._key = key
         return self._folded
+
+    def logistic(self) -> tuple:
+        """`folded` in `VectorField.logistic` form (the predictive controller's rollouts, `rollout`)."""
+        self.folded()
+        return self._logistic
 
     def _x0(self, x_s: torch.Tensor, x_p: torch.Tensor, rows: int) -> torch.Tensor:
         e, n = self.shape.n_ensemble, self.shape.n_x
@@ -280,13 +287,13 @@ class PairSolver:
             uncertainty).
         """
         k, h, m = u_seq.shape
-        folded = self.folded()
+        folded = self.logistic()
         x = self._x0(x_s, x_p, k)
         prev = u_prev.reshape(1, m).expand(k, m)
         e, out = self.shape.n_ensemble, []
         for step in range(h):
             p = VectorField.hold(folded, u_seq[:, step], prev if self.shape.uses_prev_u else None)
-            x = self.shape._solve(lambda t, y, p=p: VectorField.rate(p, t, y), x, self.shape.config.solver)
+            x = self.shape._solve(lambda t, y, p=p: VectorField.rate_logistic(p, t, y), x, self.shape.config.solver)
             out.append(x)
             prev = u_seq[:, step]
         y = torch.stack(out, dim=2)  # (2E, K, H, 24)

@@ -29,6 +29,13 @@ The two agree to float32 round-off (tests/test_selfmodel.py). Training uses "tor
 control-time solves "rk4" by default (`NodeConfig.solver`, `train_solver`); why:
 docs/decisions.md §5.
 
+Logistic form (`VectorField.logistic`, `rate_logistic`): tanh(a) = 2σ(2a) − 1, so the same net is
+evaluated with the logistic σ in place of tanh once the weights absorb the affine maps: the first
+layer's and every hidden layer's pre-activation doubled (a hidden layer also shifted by its input's
+−1, W ↦ 4W, b ↦ 2(b − 1ᵀW)), the last layer W ↦ 2W, b ↦ b − 1ᵀW. It equals the tanh form to
+float32 round-off and is about a third cheaper on CPU, where torch's float32 tanh costs about three
+times its σ (docs/decisions.md §5); `PairSolver.rollout` (the predictive controller's plans) uses it.
+
 `VectorField.rate_with_tangent` also returns the derivative of the field along u,
 ∂f/∂x · S + ∂f/∂u for S = ∂x/∂u, so that integrating (x, S) with the same RK4 steps gives the
 exact Jacobian of the discrete solve (`NodeModel.jacobian_forward`).
@@ -147,6 +154,23 @@ class VectorField(nn.Module):
         h = torch.tanh(torch.baddbmm(torch.add(c, wt, alpha=float(t)), x, wz))
         for w, b in hid:
             h = torch.tanh(torch.baddbmm(b, h, w))
+        return torch.baddbmm(bl, h, wl)
+
+    @staticmethod
+    def logistic(folded: tuple) -> tuple:
+        """The weights of `folded` for `rate_logistic` (module docstring, "Logistic form"); `hold` takes them."""
+        wz, b0, wt, wu, hid, wl, bl, wprev = folded
+        hid = [(4.0 * w, 2.0 * (b - w.sum(-2, keepdim=True))) for w, b in hid]
+        wprev = None if wprev is None else 2.0 * wprev
+        return 2.0 * wz, 2.0 * b0, 2.0 * wt, 2.0 * wu, hid, 2.0 * wl, bl - wl.sum(-2, keepdim=True), wprev
+
+    @staticmethod
+    def rate_logistic(p: tuple, t, x: torch.Tensor) -> torch.Tensor:
+        """`rate` for the constants of `hold` on `logistic` weights: the same dx/dτ (E, B, n_x) with σ for tanh."""
+        wz, c, wt, _, hid, wl, bl = p
+        h = torch.baddbmm(torch.add(c, wt, alpha=float(t)), x, wz).sigmoid_()
+        for w, b in hid:
+            h = torch.baddbmm(b, h, w).sigmoid_()
         return torch.baddbmm(bl, h, wl)
 
     @staticmethod

@@ -107,6 +107,38 @@ def test_handwritten_rk4_matches_torchdiffeq(steps):
     assert float(y1) == pytest.approx((1 + h + h**2 / 2 + h**3 / 6 + h**4 / 24) ** steps, rel=1e-12)
 
 
+@pytest.mark.parametrize("layers,prev", [(2, True), (3, False)])
+def test_logistic_form_is_the_same_vector_field(layers, prev):
+    # tanh(a) = 2σ(2a) − 1 folded into the weights: the same dx/dτ to float32 round-off
+    m = _random_model(24, n_ensemble=3, n_hidden_layers=layers, prev_u_input=prev)
+    x = (torch.randn(3, 7, 24) * 20 + 120).float()
+    u = torch.rand(7, 6) * 2 - 1
+    up = torch.rand(7, 6) * 2 - 1 if prev else None
+    with torch.no_grad():
+        folded = m.field.folded()
+        for t in (0.0, 0.4, 1.0):
+            ref = ode.VectorField.rate(ode.VectorField.hold(folded, u, up), t, x)
+            got = ode.VectorField.rate_logistic(ode.VectorField.hold(ode.VectorField.logistic(folded), u, up), t, x)
+            torch.testing.assert_close(got, ref, rtol=0, atol=1e-5 * float(ref.abs().max()))
+
+
+def test_pair_rollout_matches_each_models_step_by_step_solve():
+    shape, tip = _random_model(24, seed=1, n_ensemble=3), _random_model(3, seed=2, n_ensemble=3)
+    pair = node.PairSolver(shape, tip)
+    x_s, x_p = torch.randn(24) * 20 + 120, torch.randn(3) * 20 + 120
+    plans = torch.rand(5, 4, 6) * 2 - 1  # K = 5 sequences over H = 4 periods
+    u0 = torch.rand(6) * 2 - 1
+    with torch.no_grad():
+        ys, yp = pair.rollout(x_s, x_p, plans, u0)
+        assert ys.shape == (3, 5, 4, 24) and yp.shape == (3, 5, 4, 3)
+        for model, x0, got in ((shape, x_s, ys), (tip, x_p, yp)):
+            x, prev = x0.expand(5, -1), u0.expand(5, -1)
+            for k in range(4):  # each member integrates its own trajectory
+                x = model.members(x, plans[:, k], u_prev=prev)
+                prev = plans[:, k]
+                torch.testing.assert_close(got[:, :, k], x, rtol=0, atol=1e-5 * float(x.abs().max()))
+
+
 def test_ensemble_shapes_and_mean():
     m = _random_model(3, n_ensemble=5, hidden=16, prev_u_input=False)
     assert [tuple(w.shape) for w in m.field.weights] == [(5, 3 + 6 + 1, 16), (5, 16, 16), (5, 16, 3)]
