@@ -8,7 +8,11 @@ the null space of the tip Jacobian (`descend`):
    B ← B + γ (Δx − (J + B) Δu) Δuᵀ / ‖Δu‖² after every sent step whose largest change is at least
    `min_du`, and B ← `decay` · B every period, so it corrects the model where the robot is now and
    forgets poses it has left. Where the learned Jacobian is several times too small (a tip law that
-   overshoots every period), the corrected one stops the swing within a few periods.
+   overshoots every period), the corrected one stops the swing within a few periods. Its singular
+   values are kept at least `min_singular_fraction` of the learned Jacobian's least one (the
+   singular vectors, and so the null space, unchanged): a step that the tip did not follow (the
+   cables' dry friction holding it) otherwise drives one singular value toward zero, and the tip
+   law's pseudo-inverse then sends steps of 0.1 per period along it.
 2. The tip law (control/hybrid.py's position controller) on the corrected Jacobian: u_tip.
 3. Body direction: plans that ramp the command along each basis vector b_i of the corrected
    Jacobian's null space at ± `body_step_cap` per period on top of the tip law's plan (the tip
@@ -47,12 +51,16 @@ class NullSpaceConfig:
     min_du: float = 0.01  # steps below this (largest |Δu|) carry no information about the Jacobian
     direction_memory: float = 1.5  # weight of last period's body direction against this period's descent
     two_sided: bool = True  # where the step along the direction is 0, also try the opposite direction
+    min_singular_fraction: float | None = 0.5  # corrected Jacobian's singular values ≥ this × the learned one's least
 
     def __post_init__(self):
         if not 0.0 <= self.jacobian_gain <= 1.0:
             raise ValueError(f"jacobian_gain must be in [0, 1], got {self.jacobian_gain}")
         if not 0.0 <= self.decay <= 1.0:
             raise ValueError(f"decay must be in [0, 1], got {self.decay}")
+        f = self.min_singular_fraction
+        if f is not None and not 0.0 < f <= 1.0:
+            raise ValueError(f"min_singular_fraction must be in (0, 1] or None, got {f}")
         if not (self.min_du > 0 and self.direction_memory >= 0):
             raise ValueError(
                 f"min_du must be > 0 and direction_memory >= 0, got {self.min_du}, {self.direction_memory}"
@@ -81,7 +89,12 @@ class TipJacobianCorrection:
                 self.correction = self.correction + c.jacobian_gain * np.outer(residual, du) / nn
         self.correction = self.correction * c.decay
         self._sent = None
-        return jp + self.correction
+        corrected = jp + self.correction
+        if c.min_singular_fraction is None:
+            return corrected
+        floor = c.min_singular_fraction * float(np.linalg.svd(jp, compute_uv=False)[-1])
+        u, sv, vt = np.linalg.svd(corrected, full_matrices=False)
+        return corrected if sv[-1] >= floor else (u * np.maximum(sv, floor)) @ vt
 
     def sent(self, tip: np.ndarray | None, du: np.ndarray) -> None:
         """Record the step sent from the measured tip (None: no tip, no update next period)."""

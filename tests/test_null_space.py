@@ -56,8 +56,35 @@ def test_the_step_length_is_the_parabolas_minimizer_within_the_cap(best):
     assert _parabola_argmin(3.0, 1.0, 0.0) == 1.0  # descending all the way: the full cap
 
 
+@pytest.mark.parametrize("fraction", [None, 0.5])
+def test_a_step_the_tip_did_not_follow_leaves_the_corrected_jacobian_well_conditioned(fraction):
+    rng = np.random.default_rng(2)
+    j = rng.normal(0.0, 0.05, (3, 6))
+    fix = TipJacobianCorrection(NullSpaceConfig(jacobian_gain=1.0, decay=1.0, min_singular_fraction=fraction))
+    du = np.linalg.svd(j)[2][2] * 0.05  # a step along the least-sensitive direction ...
+    fix.corrected(j, np.zeros(3))
+    fix.sent(np.zeros(3), du)
+    corrected = fix.corrected(j, np.zeros(3))  # ... that the tip did not follow (stiction)
+    least = np.linalg.svd(j, compute_uv=False)[-1]
+    got = np.linalg.svd(corrected, compute_uv=False)
+    if fraction is None:  # the rank-one update cancels that direction: the tip law would divide by ~0
+        assert got[-1] < 1e-6 * least
+    else:
+        assert got[-1] == pytest.approx(fraction * least)
+        assert got[:2] == pytest.approx(np.linalg.svd(j + fix.correction, compute_uv=False)[:2])
+        # the same null space: what the body may move without moving the tip
+        null = np.linalg.svd(j + fix.correction)[2][3:]
+        np.testing.assert_allclose(corrected @ null.T, 0.0, atol=1e-12)
+
+
 def test_null_space_config_refuses_bad_values():
-    for bad in ({"jacobian_gain": 1.5}, {"decay": 1.5}, {"min_du": 0.0}, {"direction_memory": -1.0}):
+    for bad in (
+        {"jacobian_gain": 1.5},
+        {"decay": 1.5},
+        {"min_du": 0.0},
+        {"direction_memory": -1.0},
+        {"min_singular_fraction": 0.0},
+    ):
         with pytest.raises(ValueError):
             NullSpaceConfig(**bad)
 
