@@ -140,7 +140,7 @@ class MpcConfig:
     # a moving obstacle (module docstring, "Moving obstacle")
     clearance_space: str = "3d"  # "3d": triangulated clearance where the cameras are calibrated; "image": never
     clearance_margin_mm: float = 20.0  # m of the barrier in 3D, mm between the surfaces
-    hard_margin_mm: float = 5.0  # plans predicted closer in 3D are refused (covers the reconstruction error)
+    hard_margin_mm: float = 7.0  # plans predicted closer in 3D are refused (covers the reconstruction error)
     robot_radius_m: float = 0.009  # the spacer disks' radius (assets/robot.xml)
     reconstruction_points: int = 6  # view-1 samples per Bézier segment of the triangulated curves
     # a static obstacle with calibrated cameras (module docstring, "Static obstacle")
