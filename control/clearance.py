@@ -16,8 +16,8 @@ Image clearance (`image_clearance`, px)
 3D clearance (`scene_3d`, then `clearance_3d`, mm)
     For calibrated cameras. `scene_3d` takes, once per period, the correspondence of the measured
     shape's two views (epipolar matching, envs/reconstruction.py) and the obstacle triangulated
-    from its two image centres (velocity: against its previous triangulated centre; radius: its
-    image radius over the image scale there, mean of the views). `clearance_3d` matches the
+    from its two image centres (velocity: the least-squares slope of its last triangulated centres;
+    radius: its image radius over the image scale there, mean of the views). `clearance_3d` matches the
     predicted curves of both views point to point with that correspondence, triangulates them, and
     returns s_k = min distance to the extrapolated centre − obstacle radius − the robot's radius.
     Two overlapping views do not mean contact (docs/decisions.md §10a).
@@ -104,7 +104,7 @@ def scene_3d(
     base_px: np.ndarray,
     centre_px: np.ndarray,
     radius_px: np.ndarray,
-    prev_centre_m: np.ndarray | None,
+    prev_centres_m: np.ndarray,
     samples_per_segment: int,
 ) -> dict:
     """What `clearance_3d` needs this period (module docstring).
@@ -113,7 +113,9 @@ def scene_3d(
         shape: (24,) px, the measured shape vector.
         cameras: (2, 3, 4) the views' projection matrices (m to px).
         centre_px, radius_px: (2, 2) and (2,) px, the obstacle in both views (finite).
-        prev_centre_m: (3,) m, the obstacle's triangulated centre a period ago, or None.
+        prev_centres_m: (n, 3) m, the obstacle's triangulated centres of the n periods before this
+            one, oldest first (n = 0: none). The velocity is the least-squares slope of the n + 1
+            centres over the periods (n = 1: the difference of the last two).
         samples_per_segment: view-1 samples per Bézier segment of the triangulated curves.
     Returns:
         {"cameras", "w1", "w2" (Bézier weights of the matched points per view), "centre_m" (3,),
@@ -124,7 +126,7 @@ def scene_3d(
     n1 = len(rec.points_m)
     t1 = np.linspace(0.0, 1.0, n1)
     centre = triangulate(centre_px[:1], centre_px[1:], geometry.cameras)[0]
-    velocity = np.zeros(3) if prev_centre_m is None else centre - prev_centre_m
+    velocity = centre_velocity(np.vstack([np.reshape(prev_centres_m, (-1, 3)), centre[None]]))
     radius = float(np.mean([radius_px[v] / image_scale_px_per_m(geometry.cameras[v], centre) for v in range(N_VIEWS)]))
     return {
         "cameras": geometry.cameras,
@@ -134,6 +136,18 @@ def scene_3d(
         "velocity_m": velocity,
         "radius_m": radius,
     }
+
+
+def centre_velocity(centres_m: np.ndarray) -> np.ndarray:
+    """(3,) m per period: the least-squares slope of centres (n, 3) m over consecutive periods
+    (oldest first); 0 for n < 2, the difference of the two for n = 2."""
+    n = len(centres_m)
+    if n < 2:
+        return np.zeros(3)
+    if n == 2:
+        return centres_m[1] - centres_m[0]
+    k = np.arange(n) - (n - 1) / 2.0
+    return k @ (centres_m - centres_m.mean(0)) / float(k @ k)
 
 
 def clearance_3d(

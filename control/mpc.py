@@ -41,6 +41,9 @@ ensemble member integrating its own trajectory, and scored:
   * the clearance is measured in 3D (the predicted curves and the obstacle triangulated), less
     `robot_radius_m`, with `clearance_margin_mm` and `hard_margin_mm`: two overlapping views do not
     mean contact (docs/decisions.md §10a), and a 20 mm margin starts the body moving early and slowly;
+    the obstacle is extrapolated with the least-squares slope of its triangulated centres over the
+    last `velocity_periods` periods (a triangulation jump of 1 mm in one period, extrapolated over
+    the horizon, would otherwise move the predicted obstacle by 10 mm);
   * the command sent (`moving_body="descent"`, control/null_space.py) is the tip law's step on a
     tip Jacobian corrected online from the measured response (Broyden), plus a body step in that
     Jacobian's null space down the predicted cost (central differences of ramped plans, with the
@@ -142,6 +145,7 @@ class MpcConfig:
     clearance_margin_mm: float = 20.0  # m of the barrier in 3D, mm between the surfaces
     hard_margin_mm: float = 7.0  # plans predicted closer in 3D are refused (covers the reconstruction error)
     robot_radius_m: float = 0.009  # the spacer disks' radius (assets/robot.xml)
+    velocity_periods: int = 4  # the 3D velocity: least-squares slope over this many periods (1: the last two centres)
     reconstruction_points: int = 6  # view-1 samples per Bézier segment of the triangulated curves
     # a static obstacle with calibrated cameras (module docstring, "Static obstacle")
     static_clearance: str = "epipolar"  # "epipolar": the image bound or the curves' own epipolar 3D bound; "image"
@@ -159,9 +163,11 @@ class MpcConfig:
     seed: int = 0
 
     def __post_init__(self):
-        ints = {k: getattr(self, k) for k in ("horizon", "samples", "iterations", "curve_points")}
+        ints = {k: getattr(self, k) for k in ("horizon", "samples", "iterations", "curve_points", "velocity_periods")}
         if any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in ints.values()):
-            raise ValueError(f"horizon, samples, iterations and curve_points must be integers >= 1, got {ints}")
+            raise ValueError(
+                f"horizon, samples, iterations, curve_points and velocity_periods must be integers >= 1, got {ints}"
+            )
         r = self.ramp_stuck_periods
         if isinstance(r, bool) or not isinstance(r, int) or r < 0:
             raise ValueError(f"ramp_stuck_periods must be an integer >= 0, got {r!r}")
@@ -321,9 +327,9 @@ class PredictiveController(HybridController):
             return None
         shape, _, _ = self._state(obs)
         scene = clearance.scene_3d(
-            shape, cams, self.base_px, centre_px, radius_px, self._track.prev_centre_m, self.mpc.reconstruction_points
+            shape, cams, self.base_px, centre_px, radius_px, self._track.centres_m, self.mpc.reconstruction_points
         )
-        self._track.prev_centre_m = scene["centre_m"]
+        self._track.note_centre_m(scene["centre_m"], self.mpc.velocity_periods)
         return scene
 
     def _scene_static(self, cams: np.ndarray) -> dict | None:

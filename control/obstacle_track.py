@@ -15,8 +15,9 @@ not seen):
   implies there: the obstacle is a sphere, each sighting's radius over its image scale at the
   triangulated centre bounds its size from below, and the largest bound times a view's scale is
   its full radius (so a view that has only seen the obstacle partly hidden is recognized as such).
-It also holds `prev_centre_m`, the obstacle's triangulated centre (3,) m of the last period with a
-3D clearance, from which the 3D velocity follows (control/clearance.py `scene_3d`).
+It also holds `centres_m`, the obstacle's triangulated centres (n, 3) m of the last periods with a
+3D clearance, oldest first (`note_centre_m`), from which the 3D velocity follows (control/clearance.py
+`scene_3d`).
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ class ObstacleTrack:
         self._last_px = np.full((N_VIEWS, 2), np.nan)
         self._prev_px = np.full((N_VIEWS, 2), np.nan)
         self._radius_px = np.full(N_VIEWS, np.nan)
-        self.prev_centre_m: np.ndarray | None = None
+        self.centres_m = np.zeros((0, 3))  # the last periods' triangulated centres, oldest first
         self.moved = False  # latched: the obstacle's image centre has moved this episode
         self._ref_centre_px = np.full((N_VIEWS, 2), np.nan)
         self._max_radius_px = np.full(N_VIEWS, np.nan)
@@ -69,6 +70,10 @@ class ObstacleTrack:
             if seen is not None:
                 self.note_motion(seen, r, obs.get("camera_matrices"))
         return self._last_px.copy(), velocity, self._radius_px.copy()
+
+    def note_centre_m(self, centre_m: np.ndarray, keep: int) -> None:
+        """Append this period's triangulated centre (3,) m to `centres_m`, keeping the last `keep`."""
+        self.centres_m = np.vstack([self.centres_m, np.asarray(centre_m, dtype=np.float64).reshape(1, 3)])[-keep:]
 
     def unoccluded(self) -> tuple[np.ndarray, np.ndarray]:
         """(centre (2, 2) px, radius (2,) px) per view: the last centre seen unoccluded (radius at least

@@ -498,3 +498,29 @@ def test_a_stalled_law_is_rebalanced_toward_the_term_outside_its_bar(balance):
         assert ctl._balance.weight > HybridConfig().tip_weight_px_per_m
     else:
         assert shape_px < 1.0 and tip_m > 2.0e-3  # the fixed weight's compromise: the tip outside its bar
+
+
+def test_the_moving_obstacles_velocity_is_the_slope_over_its_last_centres():
+    from continuum_bench.control.clearance import centre_velocity
+    from continuum_bench.control.obstacle_track import ObstacleTrack
+
+    rng = np.random.default_rng(0)
+    v_true = np.array([0.5e-3, -0.4e-3, 0.2e-3])  # m per period
+    centres = np.array([-0.06, 0.0, 0.24]) + np.arange(6)[:, None] * v_true
+    assert np.allclose(centre_velocity(centres[-2:]), v_true)  # two centres: their difference
+    assert np.allclose(centre_velocity(centres), v_true)  # a straight track: its own velocity, any window
+    assert np.array_equal(centre_velocity(centres[:1]), np.zeros(3))  # one centre: no velocity yet
+    # a 1 mm triangulation jump in the last centre: the difference takes all of it, a 4-period slope a fifth
+    jumped = centres.copy()
+    jumped[-1, 0] += 1e-3
+    assert centre_velocity(jumped[-2:])[0] - v_true[0] == pytest.approx(1e-3)
+    assert centre_velocity(jumped[-5:])[0] - v_true[0] == pytest.approx(0.2e-3)
+    noisy = centres + rng.normal(0.0, 0.5e-3, centres.shape)
+    track = ObstacleTrack()
+    for c in noisy:
+        track.note_centre_m(c, keep=4)
+    assert track.centres_m.shape == (4, 3) and np.array_equal(track.centres_m, noisy[-4:])
+    track.reset()
+    assert track.centres_m.shape == (0, 3)
+    with pytest.raises(ValueError, match="velocity_periods"):
+        MpcConfig(velocity_periods=0)
