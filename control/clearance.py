@@ -58,10 +58,33 @@ def _pessimistic(d: np.ndarray, risk_std: float) -> np.ndarray:
     return d.mean(0) - risk_std * (d.std(0) if d.shape[0] > 1 else 0.0)
 
 
+def _points(cps: np.ndarray, base_px: np.ndarray, weights: np.ndarray, v: int, origin=None) -> np.ndarray:
+    """(P, E, K, H, 2) px: the points Σ_j w_pj (p_j − origin) of the discretized curves of view v.
+
+    `cps`: (E, K, H, 2, 6, 2) predicted p1..p6 (p0 = `base_px[v]`); `weights`: (P, 7) Bézier
+    weights; `origin`: (H, 2) px per period, or None (0). One matrix product over all curves, with
+    the point index first (it is what the minimum over the curve runs along).
+    """
+    e, k, h = cps.shape[:3]
+    rel = np.empty((7, e, k, h, 2))
+    rel[0] = base_px[v] if origin is None else base_px[v] - origin
+    moved = np.moveaxis(cps[..., v, :, :], -2, 0)  # (6, E, K, H, 2)
+    if origin is None:
+        rel[1:] = moved
+    else:
+        np.subtract(moved, origin, out=rel[1:])
+    return (weights @ rel.reshape(7, -1)).reshape(len(weights), e, k, h, 2)
+
+
 def _curve(cps: np.ndarray, base_px: np.ndarray, v: int) -> np.ndarray:
     """(E, K, H, 7, 2) control points p0..p6 of view v, from (E, K, H, 2, 6, 2) predicted p1..p6."""
     e, k, h = cps.shape[:3]
     return np.concatenate([np.broadcast_to(base_px[v], (e, k, h, 1, 2)), cps[..., v, :, :]], axis=-2)
+
+
+def _sq_norm(x: np.ndarray) -> np.ndarray:
+    """Σ over the last axis (of length 2) of x²."""
+    return x[..., 0] ** 2 + x[..., 1] ** 2
 
 
 def image_clearance(
@@ -88,10 +111,9 @@ def image_clearance(
     for v in range(N_VIEWS):
         if not np.isfinite(centre[v]).all():
             continue
-        full = _curve(cps, base_px, v)
         obstacle = centre[v] + steps * velocity[v]  # (H, 2)
-        rel = np.matmul(weights, full - obstacle[None, None, :, None, :])  # (E, K, H, P, 2); Σ weights = 1
-        dist = np.sqrt(np.einsum("ekhpd,ekhpd->ekhp", rel, rel).min(-1))  # (E, K, H)
+        rel = _points(cps, base_px, weights, v, obstacle)  # (P, E, K, H, 2) from the obstacle; Σ weights = 1
+        dist = np.sqrt(_sq_norm(rel).min(0))  # (E, K, H)
         r = radius[v] if np.isfinite(radius[v]) else 0.0
         d = dist - r - half_width_px
         per_view[..., v] = _pessimistic(d, risk_std)
@@ -157,8 +179,8 @@ def clearance_3d(
     obstacle sphere of `scene` (from `scene_3d`), less the robot's radius."""
     cps = bezier.split_shape_vector(shapes)  # (E, K, H, 2, 6, 2)
     h = shapes.shape[2]
-    x1 = np.matmul(scene["w1"], _curve(cps, base_px, 0))  # (E, K, H, P, 2)
-    x2 = np.matmul(scene["w2"], _curve(cps, base_px, 1))
+    x1 = np.moveaxis(_points(cps, base_px, scene["w1"], 0), 0, -2)  # (E, K, H, P, 2)
+    x2 = np.moveaxis(_points(cps, base_px, scene["w2"], 1), 0, -2)
     pts = triangulate_batch(x1, x2, scene["cameras"])  # (E, K, H, P, 3)
     steps = np.arange(1, h + 1)[:, None]
     centre = scene["centre_m"] + steps * scene["velocity_m"]  # (H, 3)
