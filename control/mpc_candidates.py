@@ -38,9 +38,9 @@ def feasible(u0: np.ndarray, plans: np.ndarray, max_du: float) -> np.ndarray:
     """Project (K, H, 6) plans onto the rate limit `max_du` and the bounds, period by period from u0."""
     out = np.empty_like(plans)
     prev = np.broadcast_to(u0, plans[:, 0].shape)
-    for k in range(plans.shape[1]):
-        prev = np.clip(prev + np.clip(plans[:, k] - prev, -max_du, max_du), -1.0, 1.0)
-        out[:, k] = prev
+    for k in range(plans.shape[1]):  # np.clip(x, lo, hi), written as the ufuncs it is (they are cheaper to call)
+        step = np.minimum(np.maximum(plans[:, k] - prev, -max_du), max_du)
+        prev = np.minimum(np.maximum(prev + step, -1.0), 1.0, out=out[:, k])
     return out
 
 
