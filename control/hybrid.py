@@ -136,16 +136,27 @@ class HybridController:
         return v_s, v_p
 
     def hybrid_rate(
-        self, obs: dict, js: np.ndarray, jp: np.ndarray, tip_weight_px_per_m: float | None = None
+        self,
+        obs: dict,
+        js: np.ndarray,
+        jp: np.ndarray,
+        tip_weight_px_per_m: float | None = None,
+        *,
+        velocities: tuple | None = None,
+        with_terms: bool = True,
     ) -> tuple[np.ndarray, dict]:
         """The shape-position command rate by `config.combine`, and the terms for `last_terms`:
         du_s and du_p, the paper's shape and position controllers' rates (each on its own).
-        `tip_weight_px_per_m` replaces the config's weight of the tip rows ("stacked") when given."""
+        `tip_weight_px_per_m` replaces the config's weight of the tip rows ("stacked") when given;
+        `velocities` is `task_velocities(obs)` where the caller has it already; with `with_terms`
+        False the terms are {} unless "sum" needs them (the rate is the same)."""
         c = self.config
-        v_s, v_p = self.task_velocities(obs)
-        du_s = np.zeros(N_INPUTS) if v_s is None else damped_pinv(js, c.pinv_damping_shape_px) @ v_s
-        du_p = np.zeros(N_INPUTS) if v_p is None else damped_pinv(jp, c.pinv_damping_tip_m) @ v_p
-        terms = {"du_s": du_s, "du_p": du_p}
+        v_s, v_p = self.task_velocities(obs) if velocities is None else velocities
+        terms = {}
+        if with_terms or c.combine == "sum":
+            du_s = np.zeros(N_INPUTS) if v_s is None else damped_pinv(js, c.pinv_damping_shape_px) @ v_s
+            du_p = np.zeros(N_INPUTS) if v_p is None else damped_pinv(jp, c.pinv_damping_tip_m) @ v_p
+            terms = {"du_s": du_s, "du_p": du_p}
         if c.combine == "sum":
             return du_s + du_p, terms
         w = c.tip_weight_px_per_m if tip_weight_px_per_m is None else tip_weight_px_per_m

@@ -287,8 +287,10 @@ class PredictiveController(HybridController):
         the planner is stuck (`ramp_stuck_periods`), the ramp. `du`: the hybrid law's rate (1/s)."""
         c = self.mpc
 
+        velocities = self.task_velocities(obs)
+
         def step(mask: np.ndarray) -> np.ndarray:  # the hybrid law on the masked inputs only
-            du, _ = self.hybrid_rate(obs, js * mask, jp * mask)
+            du, _ = self.hybrid_rate(obs, js * mask, jp * mask, velocities=velocities, with_terms=False)
             return self.integrate(u, du * mask)
 
         u_hybrid = self.integrate(u, du)
@@ -463,11 +465,11 @@ class PredictiveController(HybridController):
 
     # -- control -----------------------------------------------------------------------------
     def hybrid_rate(
-        self, obs: dict, js: np.ndarray, jp: np.ndarray, tip_weight_px_per_m: float | None = None
+        self, obs: dict, js: np.ndarray, jp: np.ndarray, tip_weight_px_per_m: float | None = None, **kwargs
     ) -> tuple[np.ndarray, dict]:
         """The hybrid law's rate (control/hybrid.py) with the stall balance's tip weight (control/hold.py)."""
         w = self._balance.weight if tip_weight_px_per_m is None else tip_weight_px_per_m
-        return super().hybrid_rate(obs, js, jp, w)
+        return super().hybrid_rate(obs, js, jp, w, **kwargs)
 
     def predict(self, obs: ControllerInput, state=None, episode_start=None, deterministic: bool = True):
         """SB3-style (action, state): the first command of the best predicted plan (module docstring)."""
