@@ -58,33 +58,21 @@ def _pessimistic(d: np.ndarray, risk_std: float) -> np.ndarray:
     return d.mean(0) - risk_std * (d.std(0) if d.shape[0] > 1 else 0.0)
 
 
-def _points(cps: np.ndarray, base_px: np.ndarray, weights: np.ndarray, v: int, origin=None) -> np.ndarray:
-    """(P, E, K, H, 2) px: the points Σ_j w_pj (p_j − origin) of the discretized curves of view v.
+def _coords(cps: np.ndarray, base_px: np.ndarray, weights: np.ndarray, v: int, origin=None):
+    """(x, y), each (E, K, H, P) px: the coordinates of the points Σ_j w_pj (p_j − origin) of the
+    discretized curves of view v.
 
     `cps`: (E, K, H, 2, 6, 2) predicted p1..p6 (p0 = `base_px[v]`); `weights`: (P, 7) Bézier
-    weights; `origin`: (H, 2) px per period, or None (0). One matrix product over all curves, with
-    the point index first (it is what the minimum over the curve runs along).
+    weights; `origin`: (H, 2) px per period, or None (0). One matrix product per coordinate.
     """
     e, k, h = cps.shape[:3]
-    rel = np.empty((7, e, k, h, 2))
-    rel[0] = base_px[v] if origin is None else base_px[v] - origin
-    moved = np.moveaxis(cps[..., v, :, :], -2, 0)  # (6, E, K, H, 2)
-    if origin is None:
-        rel[1:] = moved
-    else:
-        np.subtract(moved, origin, out=rel[1:])
-    return (weights @ rel.reshape(7, -1)).reshape(len(weights), e, k, h, 2)
-
-
-def _curve(cps: np.ndarray, base_px: np.ndarray, v: int) -> np.ndarray:
-    """(E, K, H, 7, 2) control points p0..p6 of view v, from (E, K, H, 2, 6, 2) predicted p1..p6."""
-    e, k, h = cps.shape[:3]
-    return np.concatenate([np.broadcast_to(base_px[v], (e, k, h, 1, 2)), cps[..., v, :, :]], axis=-2)
-
-
-def _sq_norm(x: np.ndarray) -> np.ndarray:
-    """Σ over the last axis (of length 2) of x²."""
-    return x[..., 0] ** 2 + x[..., 1] ** 2
+    out = []
+    for i in range(2):
+        c = np.empty((e, k, h, 7))
+        c[..., 0] = base_px[v, i] if origin is None else base_px[v, i] - origin[:, i]
+        c[..., 1:] = cps[..., v, :, i] if origin is None else cps[..., v, :, i] - origin[:, i, None]
+        out.append(c @ weights.T)
+    return out[0], out[1]
 
 
 def image_clearance(
@@ -112,8 +100,8 @@ def image_clearance(
         if not np.isfinite(centre[v]).all():
             continue
         obstacle = centre[v] + steps * velocity[v]  # (H, 2)
-        rel = _points(cps, base_px, weights, v, obstacle)  # (P, E, K, H, 2) from the obstacle; Σ weights = 1
-        dist = np.sqrt(_sq_norm(rel).min(0))  # (E, K, H)
+        dx, dy = _coords(cps, base_px, weights, v, obstacle)  # (E, K, H, P) px from the obstacle; Σ weights = 1
+        dist = np.sqrt((dx**2 + dy**2).min(-1))  # (E, K, H)
         r = radius[v] if np.isfinite(radius[v]) else 0.0
         d = dist - r - half_width_px
         per_view[..., v] = _pessimistic(d, risk_std)
@@ -179,8 +167,8 @@ def clearance_3d(
     obstacle sphere of `scene` (from `scene_3d`), less the robot's radius."""
     cps = bezier.split_shape_vector(shapes)  # (E, K, H, 2, 6, 2)
     h = shapes.shape[2]
-    x1 = np.moveaxis(_points(cps, base_px, scene["w1"], 0), 0, -2)  # (E, K, H, P, 2)
-    x2 = np.moveaxis(_points(cps, base_px, scene["w2"], 1), 0, -2)
+    x1 = np.stack(_coords(cps, base_px, scene["w1"], 0), axis=-1)  # (E, K, H, P, 2)
+    x2 = np.stack(_coords(cps, base_px, scene["w2"], 1), axis=-1)
     pts = triangulate_batch(x1, x2, scene["cameras"])  # (E, K, H, P, 3)
     steps = np.arange(1, h + 1)[:, None]
     centre = scene["centre_m"] + steps * scene["velocity_m"]  # (H, 3)
@@ -237,11 +225,8 @@ def epipolar_clearance(
     centre_px = np.stack([(c @ np.append(centre_m, 1.0))[:2] / (c @ np.append(centre_m, 1.0))[2] for c in cams])
     radius_px = scene["radius_m"] * 1e3 * scale
     cps = bezier.split_shape_vector(shapes)  # (E, K, H, 2, 6, 2)
-    x = [np.matmul(weights, _curve(cps, base_px, v)) for v in range(N_VIEWS)]  # (E, K, H, P, 2) per view
-    img = [
-        np.hypot(x[v][..., 0] - centre_px[v, 0], x[v][..., 1] - centre_px[v, 1]) - radius_px[v] - half_width_px
-        for v in range(N_VIEWS)
-    ]
+    xy = [_coords(cps, base_px, weights, v) for v in range(N_VIEWS)]  # (x, y) per view, each (E, K, H, P) px
+    img = [np.hypot(x - centre_px[v, 0], y - centre_px[v, 1]) - radius_px[v] - half_width_px for v, (x, y) in enumerate(xy)]
     image_mm = np.max([img[v].min(-1) / scale[v] for v in range(N_VIEWS)], axis=0)  # (E, K, H)
     view1_mm = img[0] / scale[0]  # (E, K, H, P)
     # view-1 points that may be near the obstacle, on curves that no view's image bound clears
@@ -257,20 +242,31 @@ def epipolar_clearance(
     n_curves, n_pts = int(np.prod(near.shape[:3])), near.shape[-1]
     points = np.flatnonzero(near)  # the near view-1 points, flat over (E, K, H, P)
     if len(points):
-        x1 = x[0].reshape(-1, 2)[points]
+        x1 = np.stack([xy[0][0].reshape(-1)[points], xy[0][1].reshape(-1)[points]], axis=-1)
         rays = x1 @ m1_inv[:, :2].T + m1_inv[:, 2]  # (M, 3) their viewing rays
         b = rays @ p2[:, :3].T  # (M, 3) each ray's direction imaged in view 2 (homogeneous)
         lines = np.cross(e2, b)  # their epipolar lines in view 2
         lines /= np.maximum(np.linalg.norm(lines[:, :2], axis=-1, keepdims=True), 1e-12)
         curve = points // n_pts  # (M,) flat (E, K, H) index of each point's curve
-        poly = x[1].reshape(n_curves, n_pts, 2)[curve]  # (M, P, 2) the view-2 polyline of each point's curve
+        # each curve's near view-2 segments lie in a window of `width` segments from `start`: only
+        # the window's vertices are tested (the others belong to segments that are not near)
+        segs = seg_near.reshape(n_curves, -1)
+        any_near = segs.any(-1)
+        first = np.where(any_near, segs.argmax(-1), 0)
+        last = np.where(any_near, n_pts - 2 - segs[:, ::-1].argmax(-1), 0)
+        width = max(int((last - first).max()) + 1, 1)
+        start = np.minimum(first, n_pts - 1 - width)[curve]  # (M,)
+        vertex = (curve * n_pts + start)[:, None] + np.arange(width + 1)  # (M, width + 1) flat vertex indices
+        vx, vy = xy[1][0].reshape(-1), xy[1][1].reshape(-1)  # the view-2 vertices' coordinates
         # px of every vertex from the point's epipolar line; a near segment whose ends lie on both sides is crossed
-        side = lines[:, None, 0] * poly[..., 0] + lines[:, None, 1] * poly[..., 1] + lines[:, None, 2]
-        crossed = seg_near.reshape(n_curves, -1)[curve] & (side[:, :-1] * side[:, 1:] <= 0.0)  # (M, P-1)
+        side = lines[:, None, 0] * vx[vertex] + lines[:, None, 1] * vy[vertex] + lines[:, None, 2]  # (M, width + 1)
+        window = segs.reshape(-1)[vertex[:, :-1] - curve[:, None]]  # seg_near of the window's segments
+        crossed = window & (side[:, :-1] * side[:, 1:] <= 0.0)  # (M, width)
         m, q = np.nonzero(crossed)
         if len(m):
             s0, s1 = side[m, q], side[m, q + 1]
-            q0, q1 = poly[m, q], poly[m, q + 1]  # the crossed view-2 segments
+            v0 = vertex[m, q]  # the crossed view-2 segments run from v0 to v0 + 1
+            q0, q1 = np.stack([vx[v0], vy[v0]], axis=-1), np.stack([vx[v0 + 1], vy[v0 + 1]], axis=-1)
             frac = (s0 / np.where(s0 != s1, s0 - s1, 1.0))[:, None]
             x2 = q0 + frac * (q1 - q0)  # the crossings
             a = b[m, :2] - x2 * b[m, 2:3]  # depth λ on ray 1: x₂ ≃ e₂ + λ b (least squares)
@@ -280,7 +276,7 @@ def epipolar_clearance(
             flat = epi.reshape(-1)
             np.minimum.at(flat, curve[m], d_mm)
             epi = flat.reshape(epi.shape)
-    tips = triangulate_batch(x[0][..., -1, :], x[1][..., -1, :], cams)  # (E, K, H, 3)
+    tips = triangulate_batch(*(np.stack([x[..., -1], y[..., -1]], axis=-1) for x, y in xy), cams)  # (E, K, H, 3)
     tip_mm = (np.linalg.norm(tips - centre_m, axis=-1) - scene["radius_m"] - robot_radius_m) * 1e3
     epi = np.minimum(epi, tip_mm)
     return _pessimistic(np.minimum(np.maximum(image_mm, epi), 1e3), risk_std)  # 1 m: finite where no point matched
