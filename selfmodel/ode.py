@@ -29,7 +29,7 @@ The two agree to float32 round-off (tests/test_selfmodel.py). Training uses "tor
 control-time solves "rk4" by default (`NodeConfig.solver`, `train_solver`); why:
 docs/decisions.md §5.
 
-Logistic form (`VectorField.logistic`, `rate_logistic`): tanh(a) = 2σ(2a) − 1, so the same net is
+Logistic form (`VectorField.logistic`, then `rate` with torch.sigmoid): tanh(a) = 2σ(2a) − 1, so the same net is
 evaluated with the logistic σ in place of tanh once the weights absorb the affine maps: the first
 layer's and every hidden layer's pre-activation doubled (a hidden layer also shifted by its input's
 −1, W ↦ 4W, b ↦ 2(b − 1ᵀW)), the last layer W ↦ 2W, b ↦ b − 1ᵀW. It equals the tanh form to
@@ -148,30 +148,24 @@ class VectorField(nn.Module):
         return self.hold(self.folded(), u, u_prev)
 
     @staticmethod
-    def rate(p: tuple, t, x: torch.Tensor) -> torch.Tensor:
-        """dx/dτ (E, B, n_x) at states x (E, B, n_x), for the constants p of `hold`."""
+    def rate(p: tuple, t, x: torch.Tensor, activation=torch.tanh) -> torch.Tensor:
+        """dx/dτ (E, B, n_x) at states x (E, B, n_x), for the constants p of `hold`.
+
+        `activation`: torch.tanh for the weights of `folded`, torch.sigmoid for those of `logistic`
+        (the same dx/dτ to float32 round-off; module docstring, "Logistic form")."""
         wz, c, wt, _, hid, wl, bl = p
-        h = torch.tanh(torch.baddbmm(torch.add(c, wt, alpha=float(t)), x, wz))
+        h = activation(torch.baddbmm(torch.add(c, wt, alpha=float(t)), x, wz))
         for w, b in hid:
-            h = torch.tanh(torch.baddbmm(b, h, w))
+            h = activation(torch.baddbmm(b, h, w))
         return torch.baddbmm(bl, h, wl)
 
     @staticmethod
     def logistic(folded: tuple) -> tuple:
-        """The weights of `folded` for `rate_logistic` (module docstring, "Logistic form"); `hold` takes them."""
+        """The weights of `folded` for `rate` with torch.sigmoid (module docstring, "Logistic form"); `hold` takes them."""
         wz, b0, wt, wu, hid, wl, bl, wprev = folded
         hid = [(4.0 * w, 2.0 * (b - w.sum(-2, keepdim=True))) for w, b in hid]
         wprev = None if wprev is None else 2.0 * wprev
         return 2.0 * wz, 2.0 * b0, 2.0 * wt, 2.0 * wu, hid, 2.0 * wl, bl - wl.sum(-2, keepdim=True), wprev
-
-    @staticmethod
-    def rate_logistic(p: tuple, t, x: torch.Tensor) -> torch.Tensor:
-        """`rate` for the constants of `hold` on `logistic` weights: the same dx/dτ (E, B, n_x) with σ for tanh."""
-        wz, c, wt, _, hid, wl, bl = p
-        h = torch.baddbmm(torch.add(c, wt, alpha=float(t)), x, wz).sigmoid_()
-        for w, b in hid:
-            h = torch.baddbmm(b, h, w).sigmoid_()
-        return torch.baddbmm(bl, h, wl)
 
     @staticmethod
     def rate_with_tangent(p: tuple, t, x: torch.Tensor, s: torch.Tensor):
