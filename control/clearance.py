@@ -226,7 +226,9 @@ def epipolar_clearance(
     radius_px = scene["radius_m"] * 1e3 * scale
     cps = bezier.split_shape_vector(shapes)  # (E, K, H, 2, 6, 2)
     xy = [_coords(cps, base_px, weights, v) for v in range(N_VIEWS)]  # (x, y) per view, each (E, K, H, P) px
-    img = [np.hypot(x - centre_px[v, 0], y - centre_px[v, 1]) - radius_px[v] - half_width_px for v, (x, y) in enumerate(xy)]
+    img = [
+        np.hypot(x - centre_px[v, 0], y - centre_px[v, 1]) - radius_px[v] - half_width_px for v, (x, y) in enumerate(xy)
+    ]
     image_mm = np.max([img[v].min(-1) / scale[v] for v in range(N_VIEWS)], axis=0)  # (E, K, H)
     view1_mm = img[0] / scale[0]  # (E, K, H, P)
     # view-1 points that may be near the obstacle, on curves that no view's image bound clears

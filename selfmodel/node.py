@@ -293,7 +293,9 @@ class PairSolver:
         e, out = self.shape.n_ensemble, []
         for step in range(h):
             p = VectorField.hold(folded, u_seq[:, step], prev if self.shape.uses_prev_u else None)
-            x = self.shape._solve(lambda t, y, p=p: VectorField.rate(p, t, y, torch.sigmoid), x, self.shape.config.solver)
+            x = self.shape._solve(
+                lambda t, y, p=p: VectorField.rate(p, t, y, torch.sigmoid), x, self.shape.config.solver
+            )
             out.append(x)
             prev = u_seq[:, step]
         y = torch.stack(out, dim=2)  # (2E, K, H, 24)

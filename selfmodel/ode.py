@@ -161,7 +161,9 @@ class VectorField(nn.Module):
 
     @staticmethod
     def logistic(folded: tuple) -> tuple:
-        """The weights of `folded` for `rate` with torch.sigmoid (module docstring, "Logistic form"); `hold` takes them."""
+        """The weights of `folded` for `rate` with torch.sigmoid (module docstring, "Logistic form").
+
+        `hold` takes them."""
         wz, b0, wt, wu, hid, wl, bl, wprev = folded
         hid = [(4.0 * w, 2.0 * (b - w.sum(-2, keepdim=True))) for w, b in hid]
         wprev = None if wprev is None else 2.0 * wprev

@@ -118,7 +118,9 @@ def test_logistic_form_is_the_same_vector_field(layers, prev):
         folded = m.field.folded()
         for t in (0.0, 0.4, 1.0):
             ref = ode.VectorField.rate(ode.VectorField.hold(folded, u, up), t, x)
-            got = ode.VectorField.rate(ode.VectorField.hold(ode.VectorField.logistic(folded), u, up), t, x, torch.sigmoid)
+            got = ode.VectorField.rate(
+                ode.VectorField.hold(ode.VectorField.logistic(folded), u, up), t, x, torch.sigmoid
+            )
             torch.testing.assert_close(got, ref, rtol=0, atol=1e-5 * float(ref.abs().max()))
 
 
