@@ -7,6 +7,9 @@ ensemble member integrating its own trajectory, and scored:
     J(U) = Σ_k [ w_s ρ(ē_s,k / σ_s) + w_p ρ(‖x̂_p,k − x_p^d(t_k)‖ / σ_p) + B(s_k) ]
            + w_Δ Σ_k ‖Δu_k‖² + w_ΔΔ Σ_k ‖Δu_k − Δu_{k−1}‖² [+ A(s)],   ρ(x) = √(1 + x²) − 1
 
+- The rollouts take `rollout_rk4_steps` RK4 steps per period (1), where the models were trained
+  with and the hybrid law's Jacobians use 2: half the planning step's time, predictions within
+  about 2 % of the predicted change (docs/decisions.md §5).
 - Predictions in "delta" form (`prediction`): the measured state plus the plan's predicted change
   against holding the current command, x̃_k(U) = x + x̂_k(U) − x̂_k(hold). The models' absolute
   one-period predictions carry a bias of the order of their held-out error (mm for the tip) that
@@ -115,6 +118,7 @@ class MpcConfig:
     """Gains and budget of the predictive controller (see the module docstring for the cost)."""
 
     horizon: int = 10  # H control periods
+    rollout_rk4_steps: int | None = 1  # RK4 steps per period in the plans' rollouts; None: the models' own (2)
     samples: int = 32  # K sequences per iteration (21 fixed candidates, 22 with the ramp; the rest random)
     iterations: int = 1
     noise_std: float = 0.07  # std of the per-period command-change perturbation
@@ -168,6 +172,9 @@ class MpcConfig:
             raise ValueError(
                 f"horizon, samples, iterations, curve_points and velocity_periods must be integers >= 1, got {ints}"
             )
+        n = self.rollout_rk4_steps
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+            raise ValueError(f"rollout_rk4_steps must be an integer >= 1 or None, got {n!r}")
         r = self.ramp_stuck_periods
         if isinstance(r, bool) or not isinstance(r, int) or r < 0:
             raise ValueError(f"ramp_stuck_periods must be an integer >= 0, got {r!r}")
@@ -394,6 +401,7 @@ class PredictiveController(HybridController):
                 torch.as_tensor(tip_in, dtype=torch.float32),
                 torch.as_tensor(plans, dtype=torch.float32),
                 torch.as_tensor(u, dtype=torch.float32),
+                rk4_steps=self.mpc.rollout_rk4_steps,
             )
         return ys.numpy().astype(np.float64), yp.numpy().astype(np.float64)
 

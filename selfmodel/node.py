@@ -272,7 +272,12 @@ class PairSolver:
 
     @torch.no_grad()
     def rollout(
-        self, x_s: torch.Tensor, x_p: torch.Tensor, u_seq: torch.Tensor, u_prev: torch.Tensor
+        self,
+        x_s: torch.Tensor,
+        x_p: torch.Tensor,
+        u_seq: torch.Tensor,
+        u_prev: torch.Tensor,
+        rk4_steps: int | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Every member's open-loop prediction of K command sequences over H periods, in one batch.
 
@@ -280,6 +285,9 @@ class PairSolver:
             x_s: (24,) px, x_p: (3,) m: the current state.
             u_seq: (K, H, 6) commands, u_seq[:, k] held over period k.
             u_prev: (6,) the command held over the period before the first (obs["u"]).
+            rk4_steps: RK4 steps per period; None: the models' own
+                (`NodeConfig.rk4_steps`). Fewer steps are cheaper and less accurate (the predictive
+                controller's reading: control/mpc.py, `MpcConfig.rollout_rk4_steps`).
 
         Returns:
             (shape (E, K, H, 24) px, tip (E, K, H, 3) m): each member's state at the end of every
@@ -287,15 +295,17 @@ class PairSolver:
             uncertainty).
         """
         k, h, m = u_seq.shape
+        n_steps = self.shape.config.rk4_steps if rk4_steps is None else rk4_steps
+        if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 1:
+            raise ValueError(f"rk4_steps must be an integer >= 1 or None, got {rk4_steps!r}")
         folded = self.logistic()
         x = self._x0(x_s, x_p, k)
         prev = u_prev.reshape(1, m).expand(k, m)
         e, out = self.shape.n_ensemble, []
         for step in range(h):
             p = VectorField.hold(folded, u_seq[:, step], prev if self.shape.uses_prev_u else None)
-            x = self.shape._solve(
-                lambda t, y, p=p: VectorField.rate(p, t, y, torch.sigmoid), x, self.shape.config.solver
-            )
+            rate = lambda t, y, p=p: VectorField.rate(p, t, y, torch.sigmoid)  # noqa: E731
+            x = integrate(rate, x, n_steps, self.shape.config.solver, self.shape.t_span)
             out.append(x)
             prev = u_seq[:, step]
         y = torch.stack(out, dim=2)  # (2E, K, H, 24)

@@ -146,6 +146,8 @@ def test_mpc_config_refuses_bad_values():
         MpcConfig(prediction="magic")
     with pytest.raises(ValueError, match="clearance_margin_px"):
         MpcConfig(clearance_margin_px=0.0)
+    with pytest.raises(ValueError, match="rollout_rk4_steps"):
+        MpcConfig(rollout_rk4_steps=0)
 
 
 def test_simulator_rollout_predicts_the_robot_exactly_and_leaves_it_alone():

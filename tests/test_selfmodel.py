@@ -124,21 +124,48 @@ def test_logistic_form_is_the_same_vector_field(layers, prev):
             torch.testing.assert_close(got, ref, rtol=0, atol=1e-5 * float(ref.abs().max()))
 
 
-def test_pair_rollout_matches_each_models_step_by_step_solve():
+@pytest.mark.parametrize("rk4_steps", [None, 1, 3])
+def test_pair_rollout_matches_each_models_step_by_step_solve(rk4_steps):
     shape, tip = _random_model(24, seed=1, n_ensemble=3), _random_model(3, seed=2, n_ensemble=3)
     pair = node.PairSolver(shape, tip)
     x_s, x_p = torch.randn(24) * 20 + 120, torch.randn(3) * 20 + 120
     plans = torch.rand(5, 4, 6) * 2 - 1  # K = 5 sequences over H = 4 periods
     u0 = torch.rand(6) * 2 - 1
+    n = shape.config.rk4_steps if rk4_steps is None else rk4_steps
     with torch.no_grad():
-        ys, yp = pair.rollout(x_s, x_p, plans, u0)
+        ys, yp = pair.rollout(x_s, x_p, plans, u0, rk4_steps=rk4_steps)
         assert ys.shape == (3, 5, 4, 24) and yp.shape == (3, 5, 4, 3)
         for model, x0, got in ((shape, x_s, ys), (tip, x_p, yp)):
-            x, prev = x0.expand(5, -1), u0.expand(5, -1)
-            for k in range(4):  # each member integrates its own trajectory
-                x = model.members(x, plans[:, k], u_prev=prev)
+            x, prev = x0.expand(3, 5, -1), u0.expand(5, -1)
+            for k in range(4):  # each member integrates its own trajectory, n RK4 steps a period
+                p = model.field.held(plans[:, k], prev)
+                x = ode.rk4(lambda t, y, p=p, f=model.field: f.rate(p, t, y), x, n)
                 prev = plans[:, k]
                 torch.testing.assert_close(got[:, :, k], x, rtol=0, atol=1e-5 * float(x.abs().max()))
+    with pytest.raises(ValueError, match="rk4_steps"):
+        pair.rollout(x_s, x_p, plans, u0, rk4_steps=0)
+
+
+def test_one_rk4_step_per_period_stays_close_to_the_models_own_two():
+    # the predictive controller's rollouts take one step a period (MpcConfig.rollout_rk4_steps):
+    # on a smooth field the difference is a small fraction of the predicted motion
+    shape, tip = _random_model(24, seed=1, n_ensemble=3), _random_model(3, seed=2, n_ensemble=3)
+    with torch.no_grad():  # states about 120 ± 20 px moving a few px a period, as the robot's shapes
+        shape.field.x_mean.fill_(120.0), shape.field.x_std.fill_(20.0), shape.field.delta_std.fill_(30.0)
+    pair = node.PairSolver(shape, tip)
+    assert shape.config.rk4_steps == 2
+    x_s, x_p = torch.randn(24) * 20 + 120, torch.randn(3) * 20 + 120
+    plans = torch.rand(5, 4, 6) * 2 - 1
+    u0 = torch.rand(6) * 2 - 1
+    with torch.no_grad():
+        one, _ = pair.rollout(x_s, x_p, plans, u0, rk4_steps=1)
+        two, _ = pair.rollout(x_s, x_p, plans, u0)
+        four, _ = pair.rollout(x_s, x_p, plans, u0, rk4_steps=4)
+    motion = float((two - x_s).abs().mean())
+    assert motion > 1.0
+    assert float((one - two).abs().mean()) < 1e-3 * motion
+    # and the two-step solve is the closer one to a finer one (the error shrinks with the step)
+    assert float((four - two).abs().mean()) < float((four - one).abs().mean())
 
 
 def test_ensemble_shapes_and_mean():
