@@ -226,9 +226,13 @@ def epipolar_clearance(
     radius_px = scene["radius_m"] * 1e3 * scale
     cps = bezier.split_shape_vector(shapes)  # (E, K, H, 2, 6, 2)
     xy = [_coords(cps, base_px, weights, v) for v in range(N_VIEWS)]  # (x, y) per view, each (E, K, H, P) px
-    img = [
-        np.hypot(x - centre_px[v, 0], y - centre_px[v, 1]) - radius_px[v] - half_width_px for v, (x, y) in enumerate(xy)
-    ]
+    img = []
+    for v, (x, y) in enumerate(xy):
+        d = np.subtract(x, centre_px[v, 0])
+        np.hypot(d, y - centre_px[v, 1], out=d)
+        d -= radius_px[v]
+        d -= half_width_px
+        img.append(d)
     image_mm = np.max([img[v].min(-1) / scale[v] for v in range(N_VIEWS)], axis=0)  # (E, K, H)
     view1_mm = img[0] / scale[0]  # (E, K, H, P)
     # view-1 points that may be near the obstacle, on curves that no view's image bound clears
@@ -250,25 +254,32 @@ def epipolar_clearance(
         lines = np.cross(e2, b)  # their epipolar lines in view 2
         lines /= np.maximum(np.linalg.norm(lines[:, :2], axis=-1, keepdims=True), 1e-12)
         curve = points // n_pts  # (M,) flat (E, K, H) index of each point's curve
-        # each curve's near view-2 segments lie in a window of `width` segments from `start`: only
-        # the window's vertices are tested (the others belong to segments that are not near)
+        # each curve's near view-2 segments lie in a window of `width` segments from its column
+        # `cols[:, 0]`: only the window's vertices are tested (the others end segments that are not near)
         segs = seg_near.reshape(n_curves, -1)
         any_near = segs.any(-1)
         first = np.where(any_near, segs.argmax(-1), 0)
         last = np.where(any_near, n_pts - 2 - segs[:, ::-1].argmax(-1), 0)
         width = max(int((last - first).max()) + 1, 1)
-        start = np.minimum(first, n_pts - 1 - width)[curve]  # (M,)
-        vertex = (curve * n_pts + start)[:, None] + np.arange(width + 1)  # (M, width + 1) flat vertex indices
-        vx, vy = xy[1][0].reshape(-1), xy[1][1].reshape(-1)  # the view-2 vertices' coordinates
-        # px of every vertex from the point's epipolar line; a near segment whose ends lie on both sides is crossed
-        side = lines[:, None, 0] * vx[vertex] + lines[:, None, 1] * vy[vertex] + lines[:, None, 2]  # (M, width + 1)
-        window = segs.reshape(-1)[vertex[:, :-1] - curve[:, None]]  # seg_near of the window's segments
-        crossed = window & (side[:, :-1] * side[:, 1:] <= 0.0)  # (M, width)
+        cols = np.minimum(first, n_pts - 1 - width)[:, None] + np.arange(width + 1)  # (n_curves, width + 1)
+        # each curve's window: its view-2 vertices' coordinates and whether its segments are near
+        wx = np.take_along_axis(xy[1][0].reshape(n_curves, n_pts), cols, 1)
+        wy = np.take_along_axis(xy[1][1].reshape(n_curves, n_pts), cols, 1)
+        wseg = np.take_along_axis(segs, cols[:, :-1], 1)  # (n_curves, width)
+        # px of every window vertex from the point's epipolar line (in place, the same products and
+        # sums as a·x + b·y + c); a near segment with its ends on both sides is crossed
+        side = wx[curve]  # (M, width + 1)
+        side *= lines[:, None, 0]
+        t = wy[curve]
+        t *= lines[:, None, 1]
+        side += t
+        side += lines[:, None, 2]
+        crossed = wseg[curve] & (side[:, :-1] * side[:, 1:] <= 0.0)  # (M, width)
         m, q = np.nonzero(crossed)
         if len(m):
             s0, s1 = side[m, q], side[m, q + 1]
-            v0 = vertex[m, q]  # the crossed view-2 segments run from v0 to v0 + 1
-            q0, q1 = np.stack([vx[v0], vy[v0]], axis=-1), np.stack([vx[v0 + 1], vy[v0 + 1]], axis=-1)
+            cm = curve[m]  # the crossed view-2 segments run from window vertex q to q + 1
+            q0, q1 = np.stack([wx[cm, q], wy[cm, q]], axis=-1), np.stack([wx[cm, q + 1], wy[cm, q + 1]], axis=-1)
             frac = (s0 / np.where(s0 != s1, s0 - s1, 1.0))[:, None]
             x2 = q0 + frac * (q1 - q0)  # the crossings
             a = b[m, :2] - x2 * b[m, 2:3]  # depth λ on ray 1: x₂ ≃ e₂ + λ b (least squares)
