@@ -26,6 +26,9 @@ the null space of the tip Jacobian (`descend`):
    (under ¼) and `two_sided`, the same along the opposite direction, taken when it gives a step
    and a ramp that costs less than the tip plan alone: central differences of a noisy predicted
    clearance can point uphill, and a body that stops while the obstacle comes on is hit.
+5. Tip headroom (`tip_headroom_m`, 3 mm, the self-motion task's tolerance): the step is shortened by the factor
+   max(1 − ‖x_p − x_p^d‖ / headroom, `min_step_fraction`), so that a body step the learned null
+   space does not keep off the tip is smaller where the tip is already off its reference.
 
 Why these readings, with measurements: docs/decisions.md §10c.
 """
@@ -52,12 +55,19 @@ class NullSpaceConfig:
     direction_memory: float = 1.5  # weight of last period's body direction against this period's descent
     two_sided: bool = True  # where the step along the direction is 0, also try the opposite direction
     min_singular_fraction: float | None = 0.5  # corrected Jacobian's singular values ≥ this × the learned one's least
+    tip_headroom_m: float | None = 3e-3  # body step × max(1 − tip error / this, `min_step_fraction`); None: off
+    min_step_fraction: float = 0.25
 
     def __post_init__(self):
         if not 0.0 <= self.jacobian_gain <= 1.0:
             raise ValueError(f"jacobian_gain must be in [0, 1], got {self.jacobian_gain}")
         if not 0.0 <= self.decay <= 1.0:
             raise ValueError(f"decay must be in [0, 1], got {self.decay}")
+        h = self.tip_headroom_m
+        if h is not None and not h > 0:
+            raise ValueError(f"tip_headroom_m must be > 0 or None, got {h}")
+        if not 0.0 <= self.min_step_fraction <= 1.0:
+            raise ValueError(f"min_step_fraction must be in [0, 1], got {self.min_step_fraction}")
         f = self.min_singular_fraction
         if f is not None and not 0.0 < f <= 1.0:
             raise ValueError(f"min_singular_fraction must be in (0, 1] or None, got {f}")
@@ -127,6 +137,15 @@ def line_search(costs, d: np.ndarray, two_sided: bool):
     return d, alpha, out
 
 
+def _headroom(ns: NullSpaceConfig, tip, tip_ref) -> float:
+    """The body step's factor for the tip's error (module docstring, step 5): 1 without a
+    headroom or a tip reference."""
+    if ns.tip_headroom_m is None or tip is None or tip_ref is None:
+        return 1.0
+    error = float(np.linalg.norm(np.asarray(tip, dtype=np.float64) - np.asarray(tip_ref, dtype=np.float64)))
+    return max(1.0 - error / ns.tip_headroom_m, ns.min_step_fraction)
+
+
 def descend(
     ctrl, obs: ControllerInput, u: np.ndarray, hold: np.ndarray, jp: np.ndarray, obstacle, scene: dict
 ) -> np.ndarray:
@@ -164,6 +183,7 @@ def descend(
         plan_shape, clear = ys_l[k], s_l[k]
     ctrl._body_direction = d if norm > 0 else None
     ctrl._plan = ctrl._best = tip_plan
+    alpha *= _headroom(ns, tip, obs.get("tip_ref"))
     action = np.clip(u_tip + alpha * cap * d, -1.0, 1.0) if norm > 0 else u_tip
     ctrl._tip_jacobian.sent(tip, action - u)
     # plan_shape_px (H, 24): the predicted shapes of the probed plan nearest the step sent

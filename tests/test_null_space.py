@@ -84,6 +84,8 @@ def test_null_space_config_refuses_bad_values():
         {"min_du": 0.0},
         {"direction_memory": -1.0},
         {"min_singular_fraction": 0.0},
+        {"tip_headroom_m": 0.0},
+        {"min_step_fraction": 1.5},
     ):
         with pytest.raises(ValueError):
             NullSpaceConfig(**bad)
@@ -130,6 +132,23 @@ def test_the_body_steps_down_the_cost_in_the_tips_null_space_within_the_cap():
     step = _descend_once(ctrl, jp, u) - u
     assert 0.0 < np.abs(step).max() < 0.5 * cap
     assert step @ ctrl.goal > 0
+
+
+@pytest.mark.parametrize(
+    "headroom_m,tip_error_m,fraction", [(None, 2e-3, 1.0), (3e-3, 0.0, 1.0), (3e-3, 1.5e-3, 0.5), (3e-3, 2.9e-3, 0.25)]
+)
+def test_the_body_step_shrinks_with_the_tips_error_by_the_headroom(headroom_m, tip_error_m, fraction):
+    rng = np.random.default_rng(3)
+    jp = rng.normal(0.0, 0.05, (3, 6))
+    null = np.eye(6) - np.linalg.pinv(jp) @ jp
+    ns = NullSpaceConfig(jacobian_gain=0.0, tip_headroom_m=headroom_m)
+    ctrl = _QuadraticCost(_Models(), np.zeros((2, 2)), null_space_config=ns)
+    ctrl.goal = null @ rng.normal(0.0, 1.0, 6)  # far: the full cap where the tip is on its reference
+    u = np.zeros(6)
+    obs = {"shape": np.zeros(24), "tip": np.array([tip_error_m, 0.0, 0.0]), "tip_ref": np.zeros(3), "u": u}
+    step = descend(ctrl, obs, u, np.repeat(u[None], ctrl.mpc.horizon, axis=0), jp, None, {"kind": "moving"}) - u
+    body = null @ step  # the tip law's part lies in the row space of the tip Jacobian
+    assert np.abs(body).max() == pytest.approx(fraction * ctrl.mpc.body_step_cap)
 
 
 def _quadratic_costs(best_step: float):
