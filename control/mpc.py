@@ -50,7 +50,8 @@ ensemble member integrating its own trajectory, and scored:
   * the command sent (`moving_body="descent"`, control/null_space.py) is the tip law's step on a
     tip Jacobian corrected online from the measured response (Broyden), plus a body step in that
     Jacobian's null space down the predicted cost (central differences of ramped plans, with the
-    last direction's memory), at most `body_step_cap` per period; the MPPI below is not run. The
+    last direction's memory), at most `body_step_cap` per period and shorter where the tip is off
+    its reference (`NullSpaceConfig.tip_headroom_m`); the MPPI below is not run. The
     hybrid law is not sent even when predicted clear: its shape term would pull the body back at
     the rate limit. The tip is held by feedback every period, as the paper's self-motion task
     intends. (`moving_body="plan"`: the best MPPI plan's first step projected onto the null space
