@@ -41,6 +41,7 @@ import numpy as np
 
 from continuum_bench.contracts import N_INPUTS, TIP_DIM, ControllerInput
 from continuum_bench.control import mpc_candidates
+from continuum_bench.control.hold import measured_errors
 from continuum_bench.control.jacobians import damped_pinv
 from continuum_bench.control.mpc_candidates import HYBRID
 
@@ -137,12 +138,12 @@ def line_search(costs, d: np.ndarray, two_sided: bool):
     return d, alpha, out
 
 
-def _headroom(ns: NullSpaceConfig, tip, tip_ref) -> float:
+def _headroom(ns: NullSpaceConfig, obs: ControllerInput) -> float:
     """The body step's factor for the tip's error (module docstring, step 5): 1 without a
-    headroom or a tip reference."""
-    if ns.tip_headroom_m is None or tip is None or tip_ref is None:
+    headroom, a tip or a tip reference."""
+    if ns.tip_headroom_m is None:
         return 1.0
-    error = float(np.linalg.norm(np.asarray(tip, dtype=np.float64) - np.asarray(tip_ref, dtype=np.float64)))
+    error = measured_errors(obs, use_shape=False)[1]  # m; 0 without a tip or its reference
     return max(1.0 - error / ns.tip_headroom_m, ns.min_step_fraction)
 
 
@@ -179,11 +180,11 @@ def descend(
     if norm > 0:
         d = d / norm
         d, alpha, (jl, ys_l, s_l) = line_search(costs, d, ns.two_sided)
+        alpha *= _headroom(ns, obs)
         k = HYBRID if alpha < 0.25 else (2 if alpha < 0.75 else 3)  # the probed plan nearest the step sent
         plan_shape, clear = ys_l[k], s_l[k]
     ctrl._body_direction = d if norm > 0 else None
     ctrl._plan = ctrl._best = tip_plan
-    alpha *= _headroom(ns, tip, obs.get("tip_ref"))
     action = np.clip(u_tip + alpha * cap * d, -1.0, 1.0) if norm > 0 else u_tip
     ctrl._tip_jacobian.sent(tip, action - u)
     # plan_shape_px (H, 24): the predicted shapes of the probed plan nearest the step sent
