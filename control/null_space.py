@@ -57,7 +57,7 @@ class NullSpaceConfig:
     two_sided: bool = True  # where the step along the direction is 0, also try the opposite direction
     min_singular_fraction: float | None = 0.5  # corrected Jacobian's singular values ≥ this × the learned one's least
     tip_headroom_m: float | None = 3e-3  # body step × max(1 − tip error / this, `min_step_fraction`); None: off
-    min_step_fraction: float = 0.25
+    min_step_fraction: float = 0.5
 
     def __post_init__(self):
         if not 0.0 <= self.jacobian_gain <= 1.0:

@@ -135,7 +135,7 @@ def test_the_body_steps_down_the_cost_in_the_tips_null_space_within_the_cap():
 
 
 @pytest.mark.parametrize(
-    "headroom_m,tip_error_m,fraction", [(None, 2e-3, 1.0), (3e-3, 0.0, 1.0), (3e-3, 1.5e-3, 0.5), (3e-3, 2.9e-3, 0.25)]
+    "headroom_m,tip_error_m,fraction", [(None, 2e-3, 1.0), (3e-3, 0.0, 1.0), (3e-3, 0.6e-3, 0.8), (3e-3, 2.9e-3, 0.5)]
 )
 def test_the_body_step_shrinks_with_the_tips_error_by_the_headroom(headroom_m, tip_error_m, fraction):
     rng = np.random.default_rng(3)
