@@ -19,7 +19,9 @@ time. `DetourPlanner` searches such paths on the learned self-models once the pl
    (and below the current one) is followed.
 4. Following (`follow`): every period the rest of the path is checked again from the measured
    state over the controller's horizon; the path is dropped when that check fails or when it
-   ends, and the planner takes over again.
+   ends, and the planner takes over again. A period in which the planner sent the command (one
+   without the 3D scene does not consult the detour) leaves the rest of the path out of the rate
+   limit's reach; it is then continued from the present command at the rate limit.
 """
 
 from __future__ import annotations
@@ -121,6 +123,10 @@ def follow(ctrl, obs: dict, obstacle, scene: dict) -> np.ndarray | None:
         if ctrl._detour is None:
             ctrl._detour_wait = d.retry_periods
             return None
+    if float(np.abs(ctrl._detour[0] - u).max()) > c.max_du_per_step + 1e-9:
+        # another path sent the last command (a period without the 3D scene does not consult the
+        # detour): the rest of the detour is continued from where the command is now
+        ctrl._detour = mpc_candidates.feasible(u, ctrl._detour[None], c.max_du_per_step)[0]
     window = ctrl._detour[: c.horizon]
     if len(window) < c.horizon:
         window = np.concatenate([window, np.repeat(window[-1:], c.horizon - len(window), axis=0)])

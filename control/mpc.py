@@ -68,7 +68,9 @@ command sent is the first step of the lowest-cost plan. Far from the obstacle (H
 s_k ≥ m over the whole horizon), and whenever no obstacle has been seen, the hybrid law's command is
 sent as it is (`hybrid_when_clear`): node_mpc equals the paper's law (control/hybrid.py) wherever
 the obstacle does not matter, but for the hold, the stall probe and the stall balance at a static
-reference (below).
+reference (below). Whatever path computed it (planner, detour, descent, probe, hold), the command
+sent passes one last guard (`mpc_candidates.rate_limited`): at most `max_du_per_step` from the held
+command on every axis, within [−1, 1].
 The check rolls out HYBRID and HOLD alone, or, while the last period planned, is read from the
 batch's HYBRID row (one solve instead of two; the random plans drawn for it are given back, so the
 results do not depend on which).
@@ -483,7 +485,7 @@ class PredictiveController(HybridController):
     def predict(self, obs: ControllerInput, state=None, episode_start=None, deterministic: bool = True):
         """SB3-style (action, state): the first command of the best predicted plan (module docstring)."""
         _, _, u = self._state(obs)
-        action = self._decide(obs)
+        action = mpc_candidates.rate_limited(u, self._decide(obs), self.mpc.max_du_per_step)
         self._last_du = action - u
         self._note_progress(obs)
         law_sent = not (self.last_terms.get("avoid") or self.last_terms.get("hold") or self.last_terms.get("probe"))
@@ -499,10 +501,14 @@ class PredictiveController(HybridController):
         still = float(np.abs(self._last_du).max()) < c.stuck_du
         self._stuck = self._stuck + 1 if (planning and off and still) else 0
 
-    def _hybrid_clear(self, hybrid_plan: np.ndarray, u_hybrid: np.ndarray, s: np.ndarray, scene) -> np.ndarray:
-        """Send the hybrid law's command: its plan (row HYBRID of s) is predicted clear of the margin."""
+    def _hybrid_clear(
+        self, hybrid_plan: np.ndarray, u_hybrid: np.ndarray, s: np.ndarray, ys: np.ndarray, scene
+    ) -> np.ndarray:
+        """Send the hybrid law's command: its plan (row HYBRID of s, clearances (K, H); ys the
+        ensemble's predicted shapes (E, K, H, 24)) is predicted clear of the margin."""
         self._plan = self._best = hybrid_plan
-        self._note_plan(False, float(s[HYBRID].min()), scene)
+        # plan_shape_px (H, 24): the checked plan's predicted shapes (figures draw them)
+        self._note_plan(False, float(s[HYBRID].min()), scene, plan_shape_px=ys[:, HYBRID].mean(0))
         return u_hybrid
 
     def _note_plan(self, avoid: bool, clearance: float, scene: dict | None, **extra) -> None:
@@ -597,7 +603,7 @@ class PredictiveController(HybridController):
             ys, _ = self._rollout(obs, np.stack([hybrid_plan, hold]))
             s = self._safety(ys, obstacle, scene)
             if s[HYBRID].min() >= self._margins(scene)[0]:
-                return self._hybrid_clear(hybrid_plan, u_hybrid, s, scene)
+                return self._hybrid_clear(hybrid_plan, u_hybrid, s, ys, scene)
         structured = self._structured(obs, u, du, js, jp)
         best_cost, best_plan, best_pred, s_best = np.inf, None, None, None
         for it in range(c.iterations):
@@ -610,7 +616,7 @@ class PredictiveController(HybridController):
             cost, ys, s = self._score(obs, plans, obstacle, scene)
             if it == 0 and c.hybrid_when_clear and planning and s[HYBRID].min() >= self._margins(scene)[0]:
                 self._rng.bit_generator.state = rng_state
-                return self._hybrid_clear(hybrid_plan, u_hybrid, s, scene)
+                return self._hybrid_clear(hybrid_plan, u_hybrid, s, ys, scene)
             i = int(np.argmin(cost))
             if cost[i] < best_cost:
                 best_cost, best_plan, best_pred, s_best = float(cost[i]), plans[i], ys[:, i].mean(0), s[i]

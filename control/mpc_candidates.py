@@ -44,6 +44,12 @@ def feasible(u0: np.ndarray, plans: np.ndarray, max_du: float) -> np.ndarray:
     return out
 
 
+def rate_limited(u0: np.ndarray, command: np.ndarray, max_du: float) -> np.ndarray:
+    """(6,) `command` moved at most `max_du` per axis from u0 and kept in [−1, 1]: the last guard
+    on every command node_mpc sends, whichever of its paths computed it."""
+    return np.clip(u0 + np.clip(command - u0, -max_du, max_du), -1.0, 1.0)
+
+
 def with_random_plans(
     rng: np.random.Generator,
     u0: np.ndarray,

@@ -185,7 +185,7 @@ def descend(
         plan_shape, clear = ys_l[k], s_l[k]
     ctrl._body_direction = d if norm > 0 else None
     ctrl._plan = ctrl._best = tip_plan
-    action = np.clip(u_tip + alpha * cap * d, -1.0, 1.0) if norm > 0 else u_tip
+    action = mpc_candidates.rate_limited(u, u_tip + alpha * cap * d if norm > 0 else u_tip, lim)
     ctrl._tip_jacobian.sent(tip, action - u)
     # plan_shape_px (H, 24): the predicted shapes of the probed plan nearest the step sent
     ctrl._note_plan(

@@ -13,12 +13,14 @@
 - Chatter (every task): `chatter_periods`, the longest run of consecutive control periods in which
   the command change Δu_k = u_k − u_(k−1) reverses its sign on some axis, counting only changes
   larger than `CHATTER_DU_MIN` = 0.01 per period (0.5 % of the command range; smaller ones are
-  the noise floor of a controller at rest).
+  the noise floor of a controller at rest: how the count depends on it, measured, in
+  docs/decisions.md §10c "What counts as chatter"). metrics.json records the threshold.
 Regulation is read at the end of the episode, tracking over the whole run.
 
 An episode succeeds when it meets every bar of its task (`BARS`): regulation and obstacle, final
 shape error ≤ 2 px in both views and final tip error ≤ 1.5 mm; tracking, shape error ≤ 2.5 px in
-both views at every step, mean tip error ≤ 2 mm and max ≤ 4 mm; self-motion, tip drift ≤ 3 mm.
+both views at every step, mean tip error ≤ 2 mm and max ≤ 4 mm; self-motion, tip drift ≤ 3 mm and
+no chattering (`chatter_periods` ≤ 4).
 Obstacle and self-motion also need "no contact", which fails where contact is unknown (real robot).
 How the bars relate to the paper's reported numbers: docs/decisions.md §18.
 """
@@ -38,7 +40,7 @@ BARS = {
     "regulation": {"final_shape_px": 2.0, "final_tip_m": 1.5e-3},
     "tracking": {"max_shape_px": 2.5, "mean_tip_m": 2.0e-3, "max_tip_m": 4.0e-3},
     "obstacle": {"final_shape_px": 2.0, "final_tip_m": 1.5e-3},
-    "self_motion": {"tip_drift_m": 3.0e-3},
+    "self_motion": {"tip_drift_m": 3.0e-3, "chatter_periods": 4},
 }
 
 
@@ -114,6 +116,7 @@ def episode_metrics(rec: EpisodeRecord) -> dict:
         ],
         "avoid_active_steps": int(rec.avoid_active.sum()),
         "chatter_periods": chatter_periods(rec.u),
+        "chatter_du_min": CHATTER_DU_MIN,
         "tip_drift_max_m": None,
         "wall_s": float(rec.wall_s),
     }
@@ -139,4 +142,5 @@ def _judge(task: str, m: dict) -> tuple[bool, dict]:
         checks["no_contact"] = m["contact"] is False
     if task == "self_motion":
         checks["tip_drift_m"] = m["tip_drift_max_m"] <= b["tip_drift_m"]
+        checks["chatter_periods"] = m["chatter_periods"] <= b["chatter_periods"]
     return all(checks.values()), checks

@@ -8,7 +8,9 @@ the encoder found it (`obstacle_px` (2, 2) px, NaN where not seen) and, for a co
 the controller's action and records observations, simulator truth (when there is one) and the
 controller's obstacle mode (`last_terms["avoid"]`) and, for node_mpc, its hold and probe periods
 (`last_terms["hold"]`, `last_terms["probe"]`) into an `EpisodeRecord`, with snapshots of both
-views at fixed fractions of the episode and, with an obstacle, at the instant of minimum 3D clearance.
+views at fixed fractions of the episode and, with an obstacle, at the instant of minimum 3D clearance
+(with the controller's planned horizon, `last_terms["plan_shape_px"]`, where it planned; where no
+chosen instant had one, the first instant that did is added).
 """
 
 from __future__ import annotations
@@ -126,6 +128,7 @@ def run_episode(
     n = inst.n_steps
     snap_steps = sorted({min(n - 1, int(round(f * (n - 1)))) for f in SNAPSHOT_FRACTIONS})
     closest_m, closest = np.inf, None  # the snapshot at the minimum 3D clearance so far (obstacle tasks)
+    planned = None  # the snapshot at the first period with a planned horizon (a planning controller)
     rows: dict[str, list] = {
         k: []
         for k in (
@@ -189,7 +192,8 @@ def run_episode(
             rows["probe"].append(bool(controller.last_terms.get("probe", False)))
             clearance = rows["clearance"][-1]
             closer = bool(np.isfinite(clearance) and clearance < closest_m)
-            snap = (k in snap_steps or closer) and env.last_images() is not None
+            first_plan = planned is None and controller.last_terms.get("plan_shape_px") is not None
+            snap = (k in snap_steps or closer or first_plan) and env.last_images() is not None
             ref_cp = _reference_cps(inst.shape_ref[k], base_px, views) if snap or video is not None else None
             if snap:
                 cps = env.control_points()
@@ -207,6 +211,8 @@ def run_episode(
                     snapshots.append(shot)
                 if closer:
                     closest_m, closest = clearance, shot
+                if first_plan:
+                    planned = shot
             if video is not None:
                 env.set_reference_curves(ref_cp)
                 video.write(env.render())
@@ -215,6 +221,9 @@ def run_episode(
             video.close()
     if closest is not None and all(abs(sn.t_s - closest.t_s) > 1e-9 for sn in snapshots):
         snapshots = sorted([*snapshots, closest], key=lambda sn: sn.t_s)  # the instant of minimum clearance
+    if planned is not None and all(sn.planned_points is None for sn in snapshots):
+        # no chosen instant planned (e.g. the command held there): one instant that did, for the figures
+        snapshots = sorted([*snapshots, planned], key=lambda sn: sn.t_s)
     return EpisodeRecord(
         task=inst.task,
         name=inst.name,

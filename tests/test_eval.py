@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from continuum_bench.envs.tasks import TASKS
+from continuum_bench.control.mpc import MpcConfig
 from continuum_bench.harness.evaluate import EvalConfig, run_eval
+from continuum_bench.harness.stats import wilson_interval
 
 
 def test_eval_smoke_all_tasks(tmp_path, tiny_tasks):
@@ -98,10 +100,25 @@ def test_eval_smoke_node_mpc_reports_rates(tmp_path, tiny_tasks):
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert metrics["controller"] == "node_mpc"
     for task in ("obstacle", "self_motion"):
-        rate = res["summary"][task]["success_rate"]
-        assert rate["trials"] == 1 and 0.0 <= rate["ci95_low"] <= rate["ci95_high"] <= 1.0
-        assert res["summary"][task]["contacts"] in (0, 1)
+        eps = [e for e in metrics["episodes"] if e["task"] == task]
+        summary = metrics["summary"][task]
+        rate = summary["success_rate"]
+        passed = sum(e["success"] for e in eps)
+        # the rate, its interval, the contacts and the clearance are those of the episodes
+        assert (rate["successes"], rate["trials"]) == (passed, len(eps)) == (summary["passed"], 1)
+        assert (rate["ci95_low"], rate["ci95_high"]) == pytest.approx(wilson_interval(passed, len(eps)))
+        assert summary["contacts"] == sum(e["contact"] for e in eps)
+        assert summary["min_clearance_mm"] == pytest.approx(1e3 * min(e["min_clearance_m"] for e in eps))
+        assert res["summary"][task] == summary
     assert all(isinstance(e["chatter_periods"], int) for e in metrics["episodes"])
+    # every command node_mpc sent respects the rate limit and the bounds
+    for name in ("obstacle_00", "self_motion_00"):
+        u = np.load(tmp_path / "out" / "episodes" / f"{name}.npz")["u"]
+        assert np.abs(u).max() <= 1.0 and np.abs(np.diff(u, axis=0)).max() <= MpcConfig().max_du_per_step + 1e-6  # float32 actions
+        # some snapshot carries the planned horizon, which the views figure draws
+        d = np.load(tmp_path / "out" / "episodes" / f"{name}.npz")
+        assert any(f"snap{i}_planned_points" in d for i in range(int(d["n_snapshots"])))
+        assert (tmp_path / "out" / "figures" / f"{name}_views.png").is_file()
     report = (tmp_path / "out" / "report.md").read_text()
     assert "Wilson interval" in report
     # every certified instance's witness is reported beside the controller's numbers

@@ -151,6 +151,22 @@ def test_the_body_step_shrinks_with_the_tips_error_by_the_headroom(headroom_m, t
     assert np.abs(body).max() == pytest.approx(fraction * ctrl.mpc.body_step_cap)
 
 
+def test_the_tip_step_and_the_body_step_together_stay_within_the_rate_limit():
+    rng = np.random.default_rng(4)
+    jp = rng.normal(0.0, 0.05, (3, 6))
+    ctrl = _QuadraticCost(_Models(), np.zeros((2, 2)), null_space_config=NullSpaceConfig(jacobian_gain=0.0))
+    null = np.eye(6) - np.linalg.pinv(jp) @ jp
+    ctrl.goal = null @ rng.normal(0.0, 1.0, 6)  # far: a full body step
+    u = np.zeros(6)
+    # the tip 200 mm off: the tip law's step alone reaches the rate limit on some inputs
+    obs = {"shape": np.zeros(24), "tip": np.array([0.2, 0.0, 0.0]), "tip_ref": np.zeros(3), "u": u}
+    tip_step = ctrl.integrate(u, np.linalg.pinv(jp) @ (ctrl.config.lambda_p * -obs["tip"])) - u
+    assert np.abs(tip_step).max() == pytest.approx(ctrl.mpc.max_du_per_step)
+    step = descend(ctrl, obs, u, np.repeat(u[None], ctrl.mpc.horizon, axis=0), jp, None, {"kind": "moving"}) - u
+    assert np.abs(step).max() <= ctrl.mpc.max_du_per_step + 1e-12
+    assert np.abs(null @ step).max() > 1e-3  # the body still moves
+
+
 def _quadratic_costs(best_step: float):
     """`costs` for line_search: rows [tip plan, hold, ramps]; J of a ramp a·d is (a − best_step)²."""
 

@@ -278,6 +278,24 @@ def test_chatter_counts_the_longest_run_of_sign_reversals():
     assert metrics.chatter_periods(u[:2]) == 0
 
 
+def test_a_self_motion_episode_that_chatters_fails_its_bars():
+    from dataclasses import replace
+
+    rng = np.random.default_rng(5)
+    rec = _make_record("self_motion", "self_motion_00", rng, 1.0, 1.0, 5e-4, obstacle=True)
+    still = replace(rec, tip_true=np.repeat(rec.tip_true[:1], len(rec.t_s), axis=0), u=np.zeros_like(rec.u))
+    assert metrics.episode_metrics(still)["success"]  # tip held, no contact, no chatter
+    u = np.zeros_like(rec.u)
+    u[10:15, 2] = [0.05, 0.0, 0.05, 0.0, 0.05]  # Δu +, -, +, -, +, then held: 4 reversals, at the bar
+    u[15:, 2] = 0.05
+    m = metrics.episode_metrics(replace(still, u=u))
+    assert m["chatter_periods"] == 4 and m["success"]
+    u[15:, 2] = 0.0  # one more reversal: 5 in a row
+    m = metrics.episode_metrics(replace(still, u=u))
+    assert m["chatter_periods"] == 5 and not m["success"] and m["bars"]["chatter_periods"] is False
+    assert m["chatter_du_min"] == metrics.CHATTER_DU_MIN
+
+
 def test_planned_curves_survive_save_load_and_are_drawn(tmp_path, records):
     from dataclasses import replace
 
