@@ -6,8 +6,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from continuum_bench.envs.tasks import TASKS
 from continuum_bench.control.mpc import MpcConfig
+from continuum_bench.envs.tasks import TASKS
 from continuum_bench.harness.evaluate import EvalConfig, run_eval
 from continuum_bench.harness.stats import wilson_interval
 
@@ -114,7 +114,9 @@ def test_eval_smoke_node_mpc_reports_rates(tmp_path, tiny_tasks):
     # every command node_mpc sent respects the rate limit and the bounds
     for name in ("obstacle_00", "self_motion_00"):
         u = np.load(tmp_path / "out" / "episodes" / f"{name}.npz")["u"]
-        assert np.abs(u).max() <= 1.0 and np.abs(np.diff(u, axis=0)).max() <= MpcConfig().max_du_per_step + 1e-6  # float32 actions
+        assert (
+            np.abs(u).max() <= 1.0 and np.abs(np.diff(u, axis=0)).max() <= MpcConfig().max_du_per_step + 1e-6
+        )  # float32 actions
         # some snapshot carries the planned horizon, which the views figure draws
         d = np.load(tmp_path / "out" / "episodes" / f"{name}.npz")
         assert any(f"snap{i}_planned_points" in d for i in range(int(d["n_snapshots"])))
