@@ -100,7 +100,7 @@ def goal_command(ctrl, obs: dict, iterations: int) -> np.ndarray:
     x_p = np.zeros(3) if tip is None else np.asarray(tip, dtype=np.float64)
     for _ in range(iterations):
         o = {**obs, "shape": x_s, "tip": None if tip is None else x_p, "u": u}
-        js, jp = ctrl.jacobians(o)
+        js, jp = ctrl._probe.corrected(*ctrl.jacobians(o))
         du, _ = ctrl.hybrid_rate(o, js, jp)
         nxt = ctrl.integrate(u, du)
         ys, yp = ctrl._predict_plans(o, nxt[None, None])
@@ -121,7 +121,7 @@ def follow(ctrl, obs: dict, obstacle, scene: dict) -> np.ndarray | None:
             return None
         ctrl._detour = search(ctrl, obs, obstacle, scene)
         if ctrl._detour is None:
-            ctrl._detour_wait = d.retry_periods
+            ctrl._detour_wait, ctrl._detour_failed = d.retry_periods, True
             return None
     if float(np.abs(ctrl._detour[0] - u).max()) > c.max_du_per_step + 1e-9:
         # another path sent the last command (a period without the 3D scene does not consult the

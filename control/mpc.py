@@ -277,6 +277,7 @@ class PredictiveController(HybridController):
         self._last_du = np.zeros(N_INPUTS)  # the command change sent last period
         self._detour: np.ndarray | None = None  # (T, 6) the detour being followed (control/detour.py)
         self._detour_wait = 0  # periods before the next detour search
+        self._detour_failed = False  # the last detour search found no path (a probe may start)
         self._stuck = 0  # consecutive periods of planning without command motion while the shape is off
         self._body_direction: np.ndarray | None = None  # (6,) last body direction (control/null_space.py)
         self._tip_jacobian.reset()
@@ -532,11 +533,12 @@ class PredictiveController(HybridController):
         if p.track(obs, allowed=static_scene):  # a new static reference: the stall is counted afresh
             self._balance.reset()
         if not p.probing:
-            due = self._balance.active or p.unsettled
+            due = self._balance.active or p.unsettled or (self._detour_failed and p.config.after_failed_detour)
             if not (due and p.can_start(obs) and self._probes_clear(obs, u, obstacle)):
                 return None
             p.start(u)
             self._balance.reset()
+            self._detour_failed = False
         command = p.step(obs)
         if command is None:  # the probe has ended: the learned Jacobians at u0 give the correction
             p.finish(np.vstack(self.jacobians(obs)))

@@ -56,6 +56,8 @@ class ProbeConfig:
     unsettled_periods: int | None = 40  # consecutive law periods near the reference without the hold; None: off
     unsettled_shape_px: float = 6.0  # "near": largest control-point error at most this ...
     unsettled_tip_m: float = 4.5e-3  # ... and tip error at most this
+    # a third trigger: node_mpc's detour search around a static obstacle found no path (control/detour.py)
+    after_failed_detour: bool = True
 
     def __post_init__(self):
         if not 0 < self.probe_du <= 0.5:
