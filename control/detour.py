@@ -100,7 +100,7 @@ def goal_command(ctrl, obs: dict, iterations: int) -> np.ndarray:
     x_p = np.zeros(3) if tip is None else np.asarray(tip, dtype=np.float64)
     for _ in range(iterations):
         o = {**obs, "shape": x_s, "tip": None if tip is None else x_p, "u": u}
-        js, jp = ctrl._probe.corrected(*ctrl.jacobians(o))
+        js, jp = ctrl._probe.corrected(*ctrl.jacobians(o), u)
         du, _ = ctrl.hybrid_rate(o, js, jp)
         nxt = ctrl.integrate(u, du)
         ys, yp = ctrl._predict_plans(o, nxt[None, None])

@@ -533,10 +533,11 @@ class PredictiveController(HybridController):
         if p.track(obs, allowed=static_scene):  # a new static reference: the stall is counted afresh
             self._balance.reset()
         if not p.probing:
-            due = self._balance.active or p.unsettled or (self._detour_failed and p.config.after_failed_detour)
-            if not (due and p.can_start(obs) and self._probes_clear(obs, u, obstacle)):
+            stalled = self._balance.active or p.unsettled
+            after_detour = self._detour_failed and p.config.after_failed_detour
+            if not ((stalled or after_detour) and p.can_start(obs) and self._probes_clear(obs, u, obstacle)):
                 return None
-            p.start(u)
+            p.start(u, local=not stalled)
             self._balance.reset()
             self._detour_failed = False
         command = p.step(obs)
@@ -572,7 +573,7 @@ class PredictiveController(HybridController):
             self._plan = self._best = self._detour = None
             self.last_terms = {"avoid": False, "mpc": False, "hold": True}
             return u.copy()
-        js, jp = self._probe.corrected(*self.jacobians(obs))
+        js, jp = self._probe.corrected(*self.jacobians(obs), u)
         du, terms = self.hybrid_rate(obs, js, jp)
         planning = bool(self.last_terms.get("avoid"))  # the last period planned (read before it is replaced)
         self.last_terms = {**terms, "avoid": False}

@@ -21,6 +21,15 @@ measured errors near the static reference (largest control-point error ≤ `unse
 tip ≤ `unsettled_tip_m`); a period of the planner, the hold or a probe, or one farther off,
 restarts the count (`note`).
 
+A third trigger (`after_failed_detour`): around a static obstacle, node_mpc's detour search
+(control/detour.py) found no path predicted clear that ends closer to the reference. There the
+planner holds far from its reference, often with a segment at its command bound, where the learned
+Jacobians are least trustworthy; the probe's correction then enters the law, the planner's
+structured candidates and the next search's goal command, but only within `local_radius_u` of the
+command it was measured at: the way out leads far from that pose, where a correction measured
+there made the law near the reference worse. The caller consumes the trigger when the probe
+starts.
+
 When it ends, C = J_measured − J_learned(u0) corrects the learned Jacobians for the rest of the
 static phase (`corrected`): J(u) = J_learned(u) + C, the measured response at u0 and the model's
 variation around it. At most `max_probes` probes per static phase. A new reference, a reference
@@ -56,8 +65,10 @@ class ProbeConfig:
     unsettled_periods: int | None = 40  # consecutive law periods near the reference without the hold; None: off
     unsettled_shape_px: float = 6.0  # "near": largest control-point error at most this ...
     unsettled_tip_m: float = 4.5e-3  # ... and tip error at most this
-    # a third trigger: node_mpc's detour search around a static obstacle found no path (control/detour.py)
+    # a third trigger: node_mpc's detour search around a static obstacle found no path (control/detour.py);
+    # its correction applies only within `local_radius_u` (largest input difference) of where it was measured
     after_failed_detour: bool = True
+    local_radius_u: float = 0.5
 
     def __post_init__(self):
         if not 0 < self.probe_du <= 0.5:
@@ -69,6 +80,8 @@ class ProbeConfig:
         v = self.unsettled_periods
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
             raise ValueError(f"unsettled_periods must be an integer >= 1 or None, got {v!r}")
+        if not self.local_radius_u > 0:
+            raise ValueError(f"local_radius_u must be > 0, got {self.local_radius_u}")
         if not (self.unsettled_shape_px > 0 and self.unsettled_tip_m > 0):
             raise ValueError(
                 "unsettled_shape_px and unsettled_tip_m must be > 0, got "
@@ -93,6 +106,9 @@ class StallProbe:
 
     def reset(self) -> None:
         self.correction: np.ndarray | None = None  # C (27, 6): px and m per command unit
+        self.correction_u0: np.ndarray | None = None  # (6,) where C was measured
+        self.local = False  # C applies near correction_u0 only (a probe after a failed detour search)
+        self._starting_local = False  # the running probe's correction will be local
         self.count = 0  # probes started in this static phase
         self._reference: np.ndarray | None = None  # the static phase's reference
         self._u0: np.ndarray | None = None  # the command probed around; None: not probing
@@ -154,9 +170,11 @@ class StallProbe:
         c = self.config
         return c.enabled and not self.probing and self.count < c.max_probes and measured_vector(obs) is not None
 
-    def start(self, u0: np.ndarray) -> None:
-        """Begin a probe around the command u0 (6,); `step` gives its commands."""
+    def start(self, u0: np.ndarray, local: bool = False) -> None:
+        """Begin a probe around the command u0 (6,); `step` gives its commands. `local`: its
+        correction will apply within `local_radius_u` of u0 only (module docstring)."""
         self._u0 = np.asarray(u0, dtype=np.float64).copy()
+        self._starting_local = bool(local)
         self._k = 0
         self._measured = np.zeros((MEASURED_DIM, N_INPUTS))
         self._valid = np.zeros(N_INPUTS, dtype=bool)
@@ -188,11 +206,19 @@ class StallProbe:
         """End the probe: C = J_measured − J_learned(u0) (27, 6), zero in the columns whose
         measurement was missing or stale (a view's encoding held, `shape_held`)."""
         self.correction = np.where(self._valid[None], self._measured - np.asarray(j_learned, dtype=np.float64), 0.0)
+        self.correction_u0, self.local = self._u0, self._starting_local
         self._u0 = None
 
-    def corrected(self, js: np.ndarray, jp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(J_s + C_s (24, 6) px, J_p + C_p (3, 6) m per command unit), or the inputs unchanged
-        without a correction."""
+    def corrected(self, js: np.ndarray, jp: np.ndarray, u: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(J_s + C_s (24, 6) px, J_p + C_p (3, 6) m per command unit) for the Jacobians at the
+        command u (6,), or the inputs unchanged without a correction, or where a local correction
+        was measured more than `local_radius_u` from u (u None: everywhere)."""
         if self.correction is None:
+            return js, jp
+        if (
+            self.local
+            and u is not None
+            and np.abs(np.asarray(u) - self.correction_u0).max() > self.config.local_radius_u
+        ):
             return js, jp
         return js + self.correction[:SHAPE_DIM], jp + self.correction[SHAPE_DIM:]

@@ -110,14 +110,16 @@ def bench_control(
     # node_mpc with the obstacle on the body in both views, so that every step plans (its slow path)
     from continuum_bench.control.mpc import PredictiveController
 
-    # node_mpc: no cameras (image clearance); node_mpc_epipolar: calibrated cameras and the obstacle
-    # fixed where the first state's body is (the static obstacle's epipolar clearance);
-    # node_mpc_3d: calibrated cameras, the obstacle moves from state to state (3D clearance)
+    # node_mpc: as eval runs it around a static obstacle (calibrated cameras, the obstacle fixed
+    # where the first state's body is: the epipolar clearance of every predicted curve, its slowest
+    # path); node_mpc_3d: calibrated cameras, the obstacle moves from state to state (the
+    # self-motion path, 3D clearance); node_mpc_image: no cameras (image clearance, a rig without
+    # calibration)
     first_p2 = bezier.split_shape_vector(np.asarray(states[0]["shape"], np.float64))[:, 1]
     for label, cameras, moving in (
-        ("node_mpc", None, True),
-        ("node_mpc_epipolar", cameras_3x4, False),
+        ("node_mpc", cameras_3x4, False),
         ("node_mpc_3d", cameras_3x4, True),
+        ("node_mpc_image", None, True),
     ):
         ctl = PredictiveController(models, base_px, HybridConfig(jacobian="fd"))
         times, planned = [], 0

@@ -296,7 +296,9 @@ def _add_bench(sub) -> None:
         help="controller step time for each Jacobian mode and for node_mpc",
         description="Time one step of the node controller (both Jacobians, pseudo-inverses, "
         "integration) for jacobian=fd, exact and func on recorded states, and one step of node_mpc with "
-        "the obstacle on the body in both views (so that it plans every step).",
+        "the obstacle on the body in both views (so that it plans every step): node_mpc as eval runs it "
+        "around a static obstacle (calibrated cameras, epipolar clearance: its slowest path), node_mpc_3d "
+        "around a moving one (self-motion), node_mpc_image without camera calibration.",
     )
     b.add_argument(
         "--checkpoint", default=None, help="self-model checkpoint (default: an untrained model of the default size)"

@@ -284,7 +284,7 @@ def cmd_bench_control(args: argparse.Namespace) -> int:
         label = mode if mode.startswith("node_mpc") else f"jacobian={mode}"
         extra = f", planning in {100 * r['planning_fraction']:.0f} % of the steps" if "planning_fraction" in r else ""
         print(
-            f"{label:14s}: {r['median_ms']:6.2f} ms per controller step (median), "
+            f"{label:16s}: {r['median_ms']:6.2f} ms per controller step (median), "
             f"{r['p95_ms']:6.2f} ms (95th pct){extra}"
         )
     return 0

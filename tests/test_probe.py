@@ -231,3 +231,46 @@ def test_the_unsettled_count_needs_the_law_sent_near_a_static_reference():
     assert not probe.unsettled
     with pytest.raises(ValueError, match="unsettled_periods"):
         ProbeConfig(unsettled_periods=0)
+
+
+@pytest.mark.parametrize("after_failed_detour", [False, True])
+def test_a_detour_search_that_found_no_path_starts_a_probe(after_failed_detour):
+    ctl = BlindToInputZero(
+        _LinearModels(),
+        BASE_PX,
+        HybridConfig(),
+        MpcConfig(),
+        control_dt_s=DT_S,
+        probe=ProbeConfig(after_failed_detour=after_failed_detour),
+    )
+    s0, a, t0, c = _shape_map()
+    u = np.zeros(N_INPUTS)
+    obs = {"shape": s0, "tip": t0, "u": u, **_reference(0.5), "obstacle_px": BASE_PX + 500.0}
+    obs["obstacle_radius_px"] = RADIUS_PX
+    ctl.predict(obs)
+    assert not ctl.last_terms.get("probe")  # nothing stalled, no search failed: no probe
+    ctl._detour_failed = True  # what control/detour.py's `follow` records when its search finds no path
+    ctl.predict(obs)
+    assert bool(ctl.last_terms.get("probe")) is after_failed_detour
+    assert ctl._detour_failed is not after_failed_detour  # a probe that starts consumes the trigger
+
+
+@pytest.mark.parametrize("local", [False, True])
+def test_a_local_correction_applies_only_near_the_command_it_was_measured_at(local):
+    s0, a, t0, c = _shape_map()
+    probe = StallProbe(ProbeConfig(local_radius_u=0.5))
+    u0 = np.array([0.3, -0.2, 0.0, 0.0, 0.0, 0.0])
+    y = np.concatenate([s0 + a @ u0, t0 + c @ u0])
+    probe.start(u0, local=local)
+    while (command := probe.step({"shape": y[:SHAPE_DIM], "tip": y[SHAPE_DIM:], "u": u0})) is not None:
+        y = np.concatenate([s0 + a @ command, t0 + c @ command])  # a plant that settles within a period
+    js, jp = np.zeros((SHAPE_DIM, N_INPUTS)), np.zeros((TIP_DIM, N_INPUTS))
+    probe.finish(np.vstack([js, jp]))  # a learned Jacobian of zeros: the correction is the measured one
+    near, far = u0 + 0.4, u0 - np.array([0.0, 0.0, 0.6, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(probe.corrected(js, jp, near)[0], a, atol=1e-9)
+    np.testing.assert_allclose(probe.corrected(js, jp)[1], c, atol=1e-9)  # no command given: everywhere
+    far_js, far_jp = probe.corrected(js, jp, far)
+    if local:
+        assert not far_js.any() and not far_jp.any()
+    else:
+        np.testing.assert_allclose(far_js, a, atol=1e-9)

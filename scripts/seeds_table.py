@@ -1,0 +1,119 @@
+"""Print the README's per-seed table from the metrics.json files of `continuum-bench eval` runs.
+
+usage: python scripts/seeds_table.py [RUN_DIR ...]   (default: results/eval and results/eval_seed*)
+
+Each RUN_DIR holds one eval run's metrics.json (`continuum-bench eval --controller node_mpc --tasks
+all --seed S --out RUN_DIR`). One row per run, sorted by seed, then a row with the totals and their
+95 % Wilson intervals. Obstacle and self-motion cells name every episode that missed its bars.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from continuum_bench.harness.stats import wilson_interval
+
+
+def _eps(m: dict, task: str) -> list[dict]:
+    return [e for e in m["episodes"] if e["task"] == task]
+
+
+def _count(eps: list[dict]) -> tuple[int, int]:
+    return sum(bool(e["success"]) for e in eps), len(eps)
+
+
+def _miss(e: dict) -> str:
+    if e["task"] == "self_motion":
+        return f"{e['name']}: drift {1e3 * e['tip_drift_max_m']:.2f} mm, chatter {e['chatter_periods']}" + (
+            ", contact" if e["contact"] else ""
+        )
+    px = max(e["shape_err_px"]["final_max"])
+    return f"{e['name']} ends {px:.2f} px, {1e3 * e['tip_err_m']['final']:.2f} mm off" + (
+        ", contact" if e["contact"] else ""
+    )
+
+
+def row(m: dict) -> tuple[str, dict]:
+    sm = m["selfmodel"]
+    reg, trk, ob, mo = (_eps(m, t) for t in ("regulation", "tracking", "obstacle", "self_motion"))
+    cells = [str(m["seed"]), f"{sm['shape']['one_step_mean_px']:.2f} px, {sm['tip']['one_step_mean_mm']:.2f} mm"]
+    cells.append("{}/{}, {}/{}".format(*_count(reg), *_count(trk)))
+    p, n = _count(ob)
+    clear = min(e["min_clearance_m"] for e in ob) * 1e3
+    misses = "; ".join(_miss(e) for e in ob if not e["success"])
+    cells.append(f"**{p}/{n}** (closest {clear:.1f} mm{'; ' + misses if misses else ''})")
+    p, n = _count(mo)
+    drifts = [1e3 * e["tip_drift_max_m"] for e in mo]
+    chatter = max(e["chatter_periods"] for e in mo)
+    clear = min(e["min_clearance_m"] for e in mo) * 1e3
+    misses = "; ".join(_miss(e) for e in mo if not e["success"])
+    cells.append(
+        f"**{p}/{n}** ({min(drifts):.2f}–{max(drifts):.2f} mm, chatter ≤ {chatter}; closest {clear:.1f} mm"
+        + (f"; {misses}" if misses else "")
+        + ")"
+    )
+    w_ob = [e["witness"] for e in ob]
+    w_mo = [e["witness"] for e in mo]
+    ok = all(w["within_bars"] for w in w_ob + w_mo)
+    rej_ob = sum(e["instance"]["no_witness"] for e in ob)
+    draws_ob = sum(e["instance"]["draws"] for e in ob)
+    rej_mo = sum(e["instance"]["no_witness"] for e in mo)
+    draws_mo = sum(e["instance"]["draws"] for e in mo)
+    cells.append(
+        f"{'all' if ok else 'NOT all'} within bars: ≥ {1e3 * min(w['min_clearance_m'] for w in w_ob):.1f} mm / "
+        f"≤ {1e3 * max(w['tip_drift_max_m'] for w in w_mo):.2f} mm; {rej_ob} of {draws_ob}, {rej_mo} of {draws_mo}"
+    )
+    contacts = sum(bool(e["contact"]) for e in ob + mo)
+    totals = {"reg": _count(reg), "trk": _count(trk), "ob": _count(ob), "mo": _count(mo), "contacts": contacts}
+    totals["chatter"], totals["witness_ok"] = chatter, ok
+    return "| " + " | ".join(cells) + " |", totals
+
+
+def _rate(p: int, n: int) -> str:
+    lo, hi = wilson_interval(p, n)
+    return f"{p}/{n} ({100 * lo:.0f}–{100 * hi:.0f} %)"
+
+
+def main(argv: list[str]) -> int:
+    dirs = [Path(a) for a in argv] or [Path("results/eval"), *sorted(Path("results").glob("eval_seed*"))]
+    runs = {}
+    for d in dirs:
+        f = d / "metrics.json"
+        if not f.is_file():
+            continue
+        m = json.loads(f.read_text())
+        if m["controller"] != "node_mpc" or m["seed"] in runs:
+            continue
+        runs[m["seed"]] = m
+    if not runs:
+        print("no node_mpc metrics.json found: run `continuum-bench eval --controller node_mpc --tasks all` first")
+        return 2
+    print(
+        "| seed | self-models: one-step error | regulation, tracking | obstacle within the bars | "
+        "self-motion within the bars (drift, chatter) | witnesses: obstacle clearance / self-motion drift, "
+        "draws rejected |"
+    )
+    print("|---|---|---|---|---|---|")
+    tot = {"reg": [0, 0], "trk": [0, 0], "ob": [0, 0], "mo": [0, 0], "contacts": 0, "chatter": 0, "witness_ok": True}
+    for seed in sorted(runs):
+        line, t = row(runs[seed])
+        print(line)
+        for k in ("reg", "trk", "ob", "mo"):
+            tot[k][0] += t[k][0]
+            tot[k][1] += t[k][1]
+        tot["contacts"] += t["contacts"]
+        tot["chatter"] = max(tot["chatter"], t["chatter"])
+        tot["witness_ok"] &= t["witness_ok"]
+    print(
+        f"| all {len(runs)} | | {tot['reg'][0]}/{tot['reg'][1]}, {tot['trk'][0]}/{tot['trk'][1]} | "
+        f"**{_rate(*tot['ob'])}** | **{_rate(*tot['mo'])}**, chatter ≤ {tot['chatter']} | "
+        f"{'every' if tot['witness_ok'] else 'NOT every'} witness within its bars |"
+    )
+    print(f"\ncontacts in obstacle and self-motion episodes: {tot['contacts']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
