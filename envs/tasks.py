@@ -158,20 +158,27 @@ TASKS: dict[str, TaskSpec] = {
     ),
     "obstacle": TaskSpec(
         build=obstacle_tasks,
-        default_episodes=1,
+        default_episodes=10,
         fixed_instances=False,
         needs_simulator=True,
         summary="regulation past a static obstacle on the naive path",
     ),
     "self_motion": TaskSpec(
         build=self_motion_tasks,
-        default_episodes=1,
+        default_episodes=10,
         fixed_instances=False,
         needs_simulator=True,
         summary="tip held while an obstacle sweeps through the body",
     ),
 }
 TASK_NAMES: tuple[str, ...] = tuple(TASKS)
+
+
+# Instances per task that `eval`, `compare` and `sweep` run by default: the benchmark's rates
+# (tracking's two paths are fixed instances, not a count).
+DEFAULT_EPISODES: dict[str, int] = {
+    name: spec.default_episodes for name, spec in TASKS.items() if not spec.fixed_instances
+}
 
 
 def build_tasks(

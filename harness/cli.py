@@ -25,7 +25,7 @@ from continuum_bench.baselines.rl.config import ALGOS  # noqa: E402
 from continuum_bench.control.hybrid import LAWS  # noqa: E402
 from continuum_bench.control.jacobians import JACOBIAN_MODES  # noqa: E402
 from continuum_bench.envs.env import OBS_MODES  # noqa: E402
-from continuum_bench.envs.tasks import TASK_NAMES  # noqa: E402
+from continuum_bench.envs.tasks import DEFAULT_EPISODES, TASK_NAMES  # noqa: E402
 from continuum_bench.harness import commands  # noqa: E402
 from continuum_bench.harness.cli_sweep import add_bench_sweep_parser, add_sweep_parser  # noqa: E402
 from continuum_bench.harness.cli_types import COUNT, NON_NEGATIVE, positive  # noqa: E402
@@ -198,11 +198,25 @@ def _add_eval(sub) -> None:
     p.add_argument(
         "--seed", type=NON_NEGATIVE, default=0, help="seed of data, training, references and noise (default 0)"
     )
-    p.add_argument("--episodes", type=COUNT, default=4, help="regulation episodes (default 4, the paper's count)")
+    n = DEFAULT_EPISODES
     p.add_argument(
-        "--obstacle-episodes", type=COUNT, default=10, help="obstacle-aware regulation episodes (default 10: a rate)"
+        "--episodes",
+        type=COUNT,
+        default=n["regulation"],
+        help=f"regulation episodes (default {n['regulation']}, the paper's count)",
     )
-    p.add_argument("--self-motion-episodes", type=COUNT, default=10, help="self-motion episodes (default 10: a rate)")
+    p.add_argument(
+        "--obstacle-episodes",
+        type=COUNT,
+        default=n["obstacle"],
+        help=f"obstacle-aware regulation episodes (default {n['obstacle']}: a rate)",
+    )
+    p.add_argument(
+        "--self-motion-episodes",
+        type=COUNT,
+        default=n["self_motion"],
+        help=f"self-motion episodes (default {n['self_motion']}: a rate)",
+    )
     p.add_argument(
         "--samples", type=COUNT, default=1000, help="exploration samples if no dataset is cached (default 1000)"
     )
@@ -244,14 +258,18 @@ def _add_compare(sub) -> None:
         "--seed", type=NON_NEGATIVE, default=0, help="seed of references, noise and cached models (default 0)"
     )
     p.add_argument("--references", type=COUNT, default=12, help="random reference shapes (default 12, the paper's)")
+    n = DEFAULT_EPISODES
     p.add_argument(
-        "--obstacle-episodes", type=NON_NEGATIVE, default=10, help="obstacle instances (default 10: a rate; 0: none)"
+        "--obstacle-episodes",
+        type=NON_NEGATIVE,
+        default=n["obstacle"],
+        help=f"obstacle instances (default {n['obstacle']}: a rate; 0: none)",
     )
     p.add_argument(
         "--self-motion-episodes",
         type=NON_NEGATIVE,
-        default=10,
-        help="self-motion instances (default 10; none with --no-tasks)",
+        default=n["self_motion"],
+        help=f"self-motion instances (default {n['self_motion']}; none with --no-tasks)",
     )
     p.add_argument("--no-tasks", action="store_true", help="skip the tracking and self-motion tasks")
     p.add_argument(

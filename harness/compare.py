@@ -35,7 +35,14 @@ from pathlib import Path
 
 import numpy as np
 
-from continuum_bench.envs.tasks import TaskConfig, obstacle_tasks, regulation_tasks, self_motion_tasks, tracking_tasks
+from continuum_bench.envs.tasks import (
+    DEFAULT_EPISODES,
+    TaskConfig,
+    obstacle_tasks,
+    regulation_tasks,
+    self_motion_tasks,
+    tracking_tasks,
+)
 from continuum_bench.harness.cache import ensure_selfmodels
 from continuum_bench.harness.compare_report import markdown, plot_boxplots
 from continuum_bench.harness.contenders import CONTROLLER_NAMES, CONTROLLERS, make_controller
@@ -64,8 +71,8 @@ class CompareConfig:
     controllers: tuple[str, ...] = DEFAULT_CONTROLLERS
     seed: int = 0
     n_references: int = 12
-    n_obstacle: int = 10
-    n_self_motion: int = 10  # with include_tasks
+    n_obstacle: int = DEFAULT_EPISODES["obstacle"]
+    n_self_motion: int = DEFAULT_EPISODES["self_motion"]  # with include_tasks
     include_tasks: bool = True  # also tracking (both paths) and self-motion
     out_dir: str = "results/compare"
     cache_dir: str = "results/cache"

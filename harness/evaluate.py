@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from continuum_bench.checkpoint import write_json
-from continuum_bench.envs.tasks import TASK_NAMES, TaskConfig, build_tasks
+from continuum_bench.envs.tasks import DEFAULT_EPISODES, TASK_NAMES, TaskConfig, build_tasks
 from continuum_bench.envs.witness import WITNESS_BARS
 from continuum_bench.harness.cache import ensure_selfmodels
 from continuum_bench.harness.contenders import CONTROLLERS, make_controller
@@ -26,7 +26,7 @@ class EvalConfig:
     controller: str = "node"
     tasks: tuple[str, ...] = TASK_NAMES
     seed: int = 0
-    episodes: dict = field(default_factory=lambda: {"regulation": 4, "obstacle": 10, "self_motion": 10})
+    episodes: dict = field(default_factory=lambda: dict(DEFAULT_EPISODES))
     out_dir: str = "results/eval"
     cache_dir: str = "results/cache"
     n_samples: int = 1000  # exploration samples when no dataset is cached

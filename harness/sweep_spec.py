@@ -34,10 +34,9 @@ import re
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
-from continuum_bench.envs.tasks import TASK_NAMES, TASKS, TaskConfig
+from continuum_bench.envs.tasks import DEFAULT_EPISODES, TASK_NAMES, TASKS, TaskConfig
 from continuum_bench.harness.contenders import CONTROLLER_NAMES, CONTROLLERS
 
-DEFAULT_EPISODES = {"regulation": 4, "obstacle": 10, "self_motion": 10}  # `eval`'s defaults
 FILE_KEYS = (
     "seeds",
     "controllers",

@@ -62,6 +62,21 @@ def test_torch_threads_must_be_positive(capsys):
         EvalConfig(torch_threads=True)
 
 
+def test_eval_compare_and_sweep_run_at_least_ten_obstacle_and_self_motion_instances_by_default():
+    from continuum_bench.harness.cli import build_parser
+    from continuum_bench.harness.compare import CompareConfig
+    from continuum_bench.harness.evaluate import EvalConfig
+    from continuum_bench.harness.sweep_spec import SweepSpec
+
+    parser = build_parser()
+    for args in (parser.parse_args(["eval"]), parser.parse_args(["compare"])):
+        assert args.obstacle_episodes >= 10 and args.self_motion_episodes >= 10
+    assert EvalConfig().episodes["obstacle"] >= 10 and EvalConfig().episodes["self_motion"] >= 10
+    assert CompareConfig().n_obstacle >= 10 and CompareConfig().n_self_motion >= 10
+    spec = SweepSpec(seeds=(0,), controllers=("node",), tasks=("obstacle",))
+    assert spec.episodes["obstacle"] >= 10 and spec.episodes["self_motion"] >= 10
+
+
 def test_eval_rejects_unknown_task(capsys):
     assert main(["eval", "--tasks", "regulation,juggling"]) == 2
     assert "juggling" in capsys.readouterr().err
