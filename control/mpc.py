@@ -263,6 +263,11 @@ class PredictiveController(HybridController):
                 f"ProbeConfig.probe_du ({probe.probe_du}) exceeds the rate limit MpcConfig.max_du_per_step "
                 f"({mpc.max_du_per_step}): lower it"
             )
+        if config.max_du_per_step > mpc.max_du_per_step:
+            raise ValueError(
+                f"HybridConfig.max_du_per_step ({config.max_du_per_step}) exceeds MpcConfig.max_du_per_step "
+                f"({mpc.max_du_per_step}): the last rate guard would clip the law's command; lower it"
+            )
         if mpc.ramp_rate is not None and not config.lambda_s > 0:
             raise ValueError(
                 f"the ramp candidate needs HybridConfig.lambda_s > 0 (its goal is u + u̇/λ_s), got {config.lambda_s}"
@@ -526,15 +531,18 @@ class PredictiveController(HybridController):
 
     def _probe_command(self, obs: ControllerInput, u: np.ndarray, obstacle, static_scene: bool) -> np.ndarray | None:
         """This period's stall-probe command (control/probe.py), or None: no probe running or due.
-        A probe starts once the stall balance has found the law stalled, with the probe commands
-        predicted clear of the obstacle's margin; it replaces the balance, which starts counting
-        again when the probe ends."""
+        A probe starts once the stall balance has found the law stalled, the law has hunted near
+        its reference (`ProbeConfig.unsettled_periods`) or, in a static scene, the last detour
+        search found no path (a local correction), with the probe commands predicted clear of the
+        obstacle's margin; it replaces the balance, which starts counting again when the probe ends."""
         p = self._probe
+        if not static_scene:  # a failed search around a static obstacle says nothing once it moves
+            self._detour_failed = False
         if p.track(obs, allowed=static_scene):  # a new static reference: the stall is counted afresh
             self._balance.reset()
         if not p.probing:
             stalled = self._balance.active or p.unsettled
-            after_detour = self._detour_failed and p.config.after_failed_detour
+            after_detour = self._detour_failed and static_scene and p.config.after_failed_detour
             if not ((stalled or after_detour) and p.can_start(obs) and self._probes_clear(obs, u, obstacle)):
                 return None
             p.start(u, local=not stalled)

@@ -35,6 +35,21 @@ def _miss(e: dict) -> str:
     )
 
 
+TASKS_NEEDED = ("regulation", "tracking", "obstacle", "self_motion")
+
+
+def complete(m: dict) -> bool:
+    """True when the run has every task's episodes, each obstacle and self-motion one with its
+    witness, instance record and a known clearance (a simulated run of `--tasks all`)."""
+    if any(not _eps(m, t) for t in TASKS_NEEDED):
+        return False
+    return all(
+        e.get("witness") and e.get("instance") and e.get("min_clearance_m") is not None
+        for t in ("obstacle", "self_motion")
+        for e in _eps(m, t)
+    )
+
+
 def row(m: dict) -> tuple[str, dict]:
     sm = m["selfmodel"]
     reg, trk, ob, mo = (_eps(m, t) for t in ("regulation", "tracking", "obstacle", "self_motion"))
@@ -85,6 +100,9 @@ def main(argv: list[str]) -> int:
             continue
         m = json.loads(f.read_text())
         if m["controller"] != "node_mpc" or m["seed"] in runs:
+            continue
+        if not complete(m):
+            print(f"skipped {f}: not a simulated run of every task with its witnesses", file=sys.stderr)
             continue
         runs[m["seed"]] = m
     if not runs:
