@@ -14,7 +14,7 @@
   the command change Δu_k = u_k − u_(k−1) reverses its sign on some axis, counting only changes
   larger than `CHATTER_DU_MIN` = 0.01 per period (0.5 % of the command range; smaller ones are
   the noise floor of a controller at rest: how the count depends on it, measured, in
-  docs/decisions.md §10c "What counts as chatter"). metrics.json records the threshold.
+  docs/decisions.md §10h, "what counts as chatter"). metrics.json records the threshold.
 Regulation is read at the end of the episode, tracking over the whole run.
 
 An episode succeeds when it meets every bar of its task (`BARS`): regulation and obstacle, final

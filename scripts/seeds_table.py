@@ -20,10 +20,6 @@ def _eps(m: dict, task: str) -> list[dict]:
     return [e for e in m["episodes"] if e["task"] == task]
 
 
-def _count(eps: list[dict]) -> tuple[int, int]:
-    return sum(bool(e["success"]) for e in eps), len(eps)
-
-
 def _miss(e: dict) -> str:
     if e["task"] == "self_motion":
         return f"{e['name']}: drift {1e3 * e['tip_drift_max_m']:.2f} mm, chatter {e['chatter_periods']}" + (
@@ -51,38 +47,35 @@ def complete(m: dict) -> bool:
 
 
 def row(m: dict) -> tuple[str, dict]:
-    sm = m["selfmodel"]
-    reg, trk, ob, mo = (_eps(m, t) for t in ("regulation", "tracking", "obstacle", "self_motion"))
+    """One table row from a run's metrics.json (its `summary`, computed by harness/evaluate.py's
+    `summarize`; the episodes only for the misses and the drift range), and the row's totals."""
+    sm, summ = m["selfmodel"], m["summary"]
+    reg, trk, ob, mo = (summ[t] for t in TASKS_NEEDED)
+    count = {k: (summ[t]["passed"], summ[t]["episodes"]) for k, t in zip(("reg", "trk", "ob", "mo"), TASKS_NEEDED)}
     cells = [str(m["seed"]), f"{sm['shape']['one_step_mean_px']:.2f} px, {sm['tip']['one_step_mean_mm']:.2f} mm"]
-    cells.append("{}/{}, {}/{}".format(*_count(reg), *_count(trk)))
-    p, n = _count(ob)
-    clear = min(e["min_clearance_m"] for e in ob) * 1e3
-    misses = "; ".join(_miss(e) for e in ob if not e["success"])
-    cells.append(f"**{p}/{n}** (closest {clear:.1f} mm{'; ' + misses if misses else ''})")
-    p, n = _count(mo)
-    drifts = [1e3 * e["tip_drift_max_m"] for e in mo]
-    chatter = max(e["chatter_periods"] for e in mo)
-    clear = min(e["min_clearance_m"] for e in mo) * 1e3
-    misses = "; ".join(_miss(e) for e in mo if not e["success"])
+    cells.append("{}/{}, {}/{}".format(*count["reg"], *count["trk"]))
+    misses = "; ".join(_miss(e) for e in _eps(m, "obstacle") if not e["success"])
     cells.append(
-        f"**{p}/{n}** ({min(drifts):.2f}–{max(drifts):.2f} mm, chatter ≤ {chatter}; closest {clear:.1f} mm"
+        "**{}/{}** (closest {:.1f} mm{})".format(*count["ob"], ob["min_clearance_mm"], "; " + misses if misses else "")
+    )
+    drifts = [1e3 * e["tip_drift_max_m"] for e in _eps(m, "self_motion")]
+    misses = "; ".join(_miss(e) for e in _eps(m, "self_motion") if not e["success"])
+    cells.append(
+        "**{}/{}** ".format(*count["mo"])
+        + f"({min(drifts):.2f}–{max(drifts):.2f} mm, chatter ≤ {mo['worst_chatter_periods']}; "
+        + f"closest {mo['min_clearance_mm']:.1f} mm"
         + (f"; {misses}" if misses else "")
         + ")"
     )
-    w_ob = [e["witness"] for e in ob]
-    w_mo = [e["witness"] for e in mo]
-    ok = all(w["within_bars"] for w in w_ob + w_mo)
-    rej_ob = sum(e["instance"]["no_witness"] for e in ob)
-    draws_ob = sum(e["instance"]["draws"] for e in ob)
-    rej_mo = sum(e["instance"]["no_witness"] for e in mo)
-    draws_mo = sum(e["instance"]["draws"] for e in mo)
+    w_ob, w_mo = ob["witness"], mo["witness"]
+    ok = w_ob["within_bars"] == w_ob["instances"] and w_mo["within_bars"] == w_mo["instances"]
     cells.append(
-        f"{'all' if ok else 'NOT all'} within bars: ≥ {1e3 * min(w['min_clearance_m'] for w in w_ob):.1f} mm / "
-        f"≤ {1e3 * max(w['tip_drift_max_m'] for w in w_mo):.2f} mm; {rej_ob} of {draws_ob}, {rej_mo} of {draws_mo}"
+        f"{'all' if ok else 'NOT all'} within bars: ≥ {w_ob['min_clearance_mm']:.1f} mm / "
+        f"≤ {w_mo['worst_tip_drift_mm']:.2f} mm; {w_ob['draws_without_witness']} of {w_ob['draws']}, "
+        f"{w_mo['draws_without_witness']} of {w_mo['draws']}"
     )
-    contacts = sum(bool(e["contact"]) for e in ob + mo)
-    totals = {"reg": _count(reg), "trk": _count(trk), "ob": _count(ob), "mo": _count(mo), "contacts": contacts}
-    totals["chatter"], totals["witness_ok"] = chatter, ok
+    totals = {**count, "contacts": ob["contacts"] + mo["contacts"], "chatter": mo["worst_chatter_periods"]}
+    totals["witness_ok"] = ok
     return "| " + " | ".join(cells) + " |", totals
 
 
