@@ -5,10 +5,18 @@ encoder ~0.3 px), and where the models' Jacobian is wrong enough that loop is un
 command direction: the robot walks off a reference it has reached (docs/decisions.md §10e). A servo's
 in-position band removes both: after `settle_periods` consecutive periods with the measured errors
 inside the hold band (largest control-point error of either view ≤ `shape_px`, tip ≤ `tip_m`), the
-command is held, provided the robot has arrived there: some earlier period since the reference last
-became static was outside the release band (a task that starts at its reference, as self-motion does,
-is left to the law); it is released when the mean measured error over the last `settle_periods`
-periods leaves the release band (`release_shape_px`, `release_tip_m`), and the law resumes.
+command is held; a task that starts at its reference (self-motion) is held from its first period
+when that period's errors are inside the release band. The hold is released when the mean measured
+error over the last `settle_periods` periods leaves the release band (`release_shape_px`,
+`release_tip_m`), and the law resumes.
+
+Tip dead-band (`tip_deadband_m`). Where the law controls the tip alone toward a static reference
+(self-motion once the obstacle moves and the hold is off: control/null_space.py), the tip term is
+zero while the measured tip error is inside the dead-band, as a servo's in-position band is. Without
+it the tip law answers the tracker's noise every period and the command reverses direction on some
+input in nearly every period (docs/decisions.md §10i); outside the band the law acts in full (no
+offset is subtracted), so its response to a real error is the same. It applies whatever the scene
+does (`tip_in_deadband`).
 
 Stall balance (`StallBalance`). The stacked law (control/hybrid.py) weighs the tip rows against
 the shape rows with a fixed w (`HybridConfig.tip_weight_px_per_m`, 500 px/m); where its learned
@@ -49,6 +57,9 @@ class HoldConfig:
     release_shape_px: float = 1.5  # release band (mean over the window), below the 2 px bar
     release_tip_m: float = 1.25e-3  # release band (mean over the window), below the 1.5 mm bar
     settle_periods: int = 3  # consecutive periods in the hold band before holding; the release window
+    # tip dead-band (module docstring): a tip-only law at a static tip reference commands no tip
+    # correction while the measured tip error is below this; 0 disables it
+    tip_deadband_m: float = 0.75e-3
     # stall balance (module docstring)
     balance: bool = True
     stall_periods: int = 10  # consecutive stalled periods of the law before rebalancing
@@ -70,6 +81,8 @@ class HoldConfig:
                 "stall_du, bar_shape_px, bar_tip_m, balance_exponent must be > 0 and tip_weight_range an "
                 f"increasing pair > 0, got {positive}, {self.tip_weight_range}"
             )
+        if not 0.0 <= self.tip_deadband_m < self.bar_tip_m:
+            raise ValueError(f"tip_deadband_m must be in [0, bar_tip_m = {self.bar_tip_m}), got {self.tip_deadband_m}")
         if not (0 < self.shape_px <= self.release_shape_px and 0 < self.tip_m <= self.release_tip_m):
             raise ValueError(
                 "the hold bands must be positive and inside the release bands, got "
@@ -101,6 +114,17 @@ def measured_errors(obs: ControllerInput, use_shape: bool = True, use_tip: bool 
     return shape_err, tip_err
 
 
+def tip_in_deadband(obs: ControllerInput, config: HoldConfig) -> bool:
+    """True when a tip-only law should command no tip correction this period (module docstring,
+    "Tip dead-band"): the reference is static and the measured tip error below `config.tip_deadband_m`."""
+    if not (config.enabled and config.tip_deadband_m > 0 and reference_is_static(obs)):
+        return False
+    return (
+        measured_errors(obs, use_shape=False)[1] < config.tip_deadband_m
+        and input_array(obs, "tip", TIP_DIM) is not None
+    )
+
+
 def shape_is_stale(obs: ControllerInput) -> bool:
     """True when some view's shape is a held (stale) encoding this period (`shape_held`)."""
     held = obs.get("shape_held")
@@ -124,8 +148,8 @@ class InPositionHold:
 
     def reset(self) -> None:
         self._errors: deque[tuple[float, float]] = deque(maxlen=self.config.settle_periods)
-        self._away = False  # some period since the reference became static was outside the release band
         self.holding = False
+        self._first = True  # the next update is the first since the reference became static
 
     def update(self, obs: ControllerInput, allowed: bool = True) -> bool:
         """Record this period's measured errors; True to hold the command. `allowed=False` (a moving
@@ -135,16 +159,18 @@ class InPositionHold:
             self.reset()
             return False
         shape_err, tip_err = measured_errors(obs, *self.terms)
-        self._away = self._away or shape_err > c.release_shape_px or tip_err > c.release_tip_m
         self._errors.append((shape_err, tip_err))
         e = np.asarray(self._errors)
-        if self.holding:
+        first, self._first = self._first, False
+        if first and shape_err <= c.release_shape_px and tip_err <= c.release_tip_m:
+            self.holding = True  # it starts at its reference: in position already
+        elif self.holding:
             mean_shape, mean_tip = e.mean(axis=0)
             self.holding = bool(mean_shape <= c.release_shape_px and mean_tip <= c.release_tip_m)
             if not self.holding:
                 self._errors.clear()
         else:
-            full = self._away and len(self._errors) == c.settle_periods
+            full = len(self._errors) == c.settle_periods
             self.holding = bool(full and (e[:, 0] <= c.shape_px).all() and (e[:, 1] <= c.tip_m).all())
         return self.holding
 

@@ -99,7 +99,13 @@ import torch
 from continuum_bench.contracts import N_INPUTS, N_VIEWS, SHAPE_DIM, TIP_DIM, ControllerInput, input_array
 from continuum_bench.control import clearance, detour, mpc_candidates, null_space
 from continuum_bench.control.clearance import CONTACT_COST
-from continuum_bench.control.hold import HoldConfig, InPositionHold, StallBalance, measured_errors, shape_is_stale
+from continuum_bench.control.hold import (
+    HoldConfig,
+    InPositionHold,
+    StallBalance,
+    measured_errors,
+    shape_is_stale,
+)
 from continuum_bench.control.hybrid import HybridConfig, HybridController
 from continuum_bench.control.jacobians import damped_pinv
 from continuum_bench.control.mpc_candidates import HOLD, HYBRID, SEGMENT_SUBSETS
@@ -252,6 +258,7 @@ class PredictiveController(HybridController):
         self.detours = detours
         self.null_space = null_space_config
         self._tip_jacobian = null_space.TipJacobianCorrection(null_space_config)
+        self._reversal = null_space.ReversalGate(null_space_config.min_reversal)  # (control/null_space.py)
         self._weights = curve_weights(mpc.curve_points)  # (P, 7)
         self._track = ObstacleTrack()  # the obstacle's image centre, velocity, radius and motion latch
         self._hold = InPositionHold(hold, config.use_shape, config.use_tip)  # at a static reference (control/hold.py)
@@ -286,6 +293,7 @@ class PredictiveController(HybridController):
         self._stuck = 0  # consecutive periods of planning without command motion while the shape is off
         self._body_direction: np.ndarray | None = None  # (6,) last body direction (control/null_space.py)
         self._tip_jacobian.reset()
+        self._reversal.reset()
         self._track.reset()
         self._hold.reset()
         self._balance.reset()

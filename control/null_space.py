@@ -26,9 +26,15 @@ the null space of the tip Jacobian (`descend`):
    (under ¼) and `two_sided`, the same along the opposite direction, taken when it gives a step
    and a ramp that costs less than the tip plan alone: central differences of a noisy predicted
    clearance can point uphill, and a body that stops while the obstacle comes on is hit.
-5. Tip headroom (`tip_headroom_m`, 3 mm, the self-motion task's tolerance): the step is shortened by the factor
+5. Tip dead-band: the tip law's step is zero while the measured tip error is inside
+   `HoldConfig.tip_deadband_m` (control/hold.py), so that it does not answer the tracker's noise.
+6. Tip headroom (`tip_headroom_m`, 3 mm, the self-motion task's tolerance): the step is shortened by the factor
    max(1 − ‖x_p − x_p^d‖ / headroom, `min_step_fraction`), so that a body step the learned null
    space does not keep off the tip is smaller where the tip is already off its reference.
+7. Reversal gate (`ReversalGate`, `min_reversal`): on each input, a command change opposite to that
+   input's last nonzero change is sent only if it is at least `min_reversal`; smaller ones are
+   zero. A body direction estimated from noisy predicted costs otherwise flips its small
+   components from period to period, and the servos would follow every flip.
 
 Why these readings, with measurements: docs/decisions.md §10c.
 """
@@ -41,7 +47,7 @@ import numpy as np
 
 from continuum_bench.contracts import N_INPUTS, TIP_DIM, ControllerInput
 from continuum_bench.control import mpc_candidates
-from continuum_bench.control.hold import measured_errors
+from continuum_bench.control.hold import measured_errors, tip_in_deadband
 from continuum_bench.control.jacobians import damped_pinv
 from continuum_bench.control.mpc_candidates import HYBRID
 
@@ -58,6 +64,7 @@ class NullSpaceConfig:
     min_singular_fraction: float | None = 0.5  # corrected Jacobian's singular values ≥ this × the learned one's least
     tip_headroom_m: float | None = 3e-3  # body step × max(1 − tip error / this, `min_step_fraction`); None: off
     min_step_fraction: float = 0.5
+    min_reversal: float = 0.005  # an input reverses its direction of motion only by at least this per period; 0: off
 
     def __post_init__(self):
         if not 0.0 <= self.jacobian_gain <= 1.0:
@@ -72,6 +79,8 @@ class NullSpaceConfig:
         f = self.min_singular_fraction
         if f is not None and not 0.0 < f <= 1.0:
             raise ValueError(f"min_singular_fraction must be in (0, 1] or None, got {f}")
+        if not 0.0 <= self.min_reversal < 1.0:
+            raise ValueError(f"min_reversal must be in [0, 1), got {self.min_reversal}")
         if not (self.min_du > 0 and self.direction_memory >= 0):
             raise ValueError(
                 f"min_du must be > 0 and direction_memory >= 0, got {self.min_du}, {self.direction_memory}"
@@ -110,6 +119,26 @@ class TipJacobianCorrection:
     def sent(self, tip: np.ndarray | None, du: np.ndarray) -> None:
         """Record the step sent from the measured tip (None: no tip, no update next period)."""
         self._sent = None if tip is None else (np.asarray(tip, dtype=np.float64), np.asarray(du, dtype=np.float64))
+
+
+class ReversalGate:
+    """Per input, the direction of its last nonzero command change; a change that reverses it by less
+    than `min_reversal` is not sent (module docstring, step 6)."""
+
+    def __init__(self, min_reversal: float):
+        self.min_reversal = float(min_reversal)
+        self.reset()
+
+    def reset(self) -> None:
+        self.direction = np.zeros(N_INPUTS)  # -1, 0 (never moved), +1
+
+    def __call__(self, u: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """The command to send instead of `action` (6,) from the held command u (6,)."""
+        du = np.asarray(action, dtype=np.float64) - u
+        small_reversal = (np.sign(du) * self.direction < 0) & (np.abs(du) < self.min_reversal)
+        du = np.where(small_reversal, 0.0, du)
+        self.direction = np.where(du != 0.0, np.sign(du), self.direction)
+        return u + du
 
 
 def _parabola_argmin(j0: float, jh: float, j1: float) -> float:
@@ -157,6 +186,8 @@ def descend(
     tip = ctrl._state(obs)[1]
     jp = ctrl._tip_jacobian.corrected(jp, tip)
     _, v_p = ctrl.task_velocities(obs)
+    if v_p is not None and tip_in_deadband(obs, ctrl._hold.config):
+        v_p = np.zeros(TIP_DIM)
     u_tip = u if v_p is None else ctrl.integrate(u, damped_pinv(jp, ctrl.config.pinv_damping_tip_m) @ v_p)
     steps = np.arange(1, c.horizon + 1)[:, None]
     tip_plan = mpc_candidates.feasible(u, (u + steps * (u_tip - u))[None], lim)[0]
@@ -185,7 +216,7 @@ def descend(
         plan_shape, clear = ys_l[k], s_l[k]
     ctrl._body_direction = d if norm > 0 else None
     ctrl._plan = ctrl._best = tip_plan
-    action = mpc_candidates.rate_limited(u, u_tip + alpha * cap * d if norm > 0 else u_tip, lim)
+    action = ctrl._reversal(u, mpc_candidates.rate_limited(u, u_tip + alpha * cap * d if norm > 0 else u_tip, lim))
     ctrl._tip_jacobian.sent(tip, action - u)
     # plan_shape_px (H, 24): the predicted shapes of the probed plan nearest the step sent
     ctrl._note_plan(

@@ -11,10 +11,10 @@
 - Self-motion: tip drift, the largest distance of the true tip from where it was at the first
   step of the episode (the obstacle starts moving with the episode).
 - Chatter (every task): `chatter_periods`, the longest run of consecutive control periods in which
-  the command change Δu_k = u_k − u_(k−1) reverses its sign on some axis, counting only changes
-  larger than `CHATTER_DU_MIN` = 0.01 per period (0.5 % of the command range; smaller ones are
-  the noise floor of a controller at rest: how the count depends on it, measured, in
-  docs/decisions.md §10h, "what counts as chatter"). metrics.json records the threshold.
+  the command change Δu_k = u_k − u_(k−1) reverses its sign on some axis: every nonzero change
+  counts, however small (`CHATTER_DU_MIN` = 0; a zero change, a held input, is no reversal).
+  metrics.json records the threshold; `chatter_periods(u, du_min)` counts with another one
+  (docs/decisions.md §10i: how the count depends on it).
 Regulation is read at the end of the episode, tracking over the whole run.
 
 An episode succeeds when it meets every bar of its task (`BARS`): regulation and obstacle, final
@@ -33,7 +33,7 @@ from continuum_bench.envs import bezier
 from continuum_bench.harness.records import EpisodeRecord
 
 ROBOT_LENGTH_M = 0.30
-CHATTER_DU_MIN = 0.01  # command change per period below which a sign reversal is not counted
+CHATTER_DU_MIN = 0.0  # command change per period at or below which a sign reversal is not counted
 
 # The benchmark's bars (simulated robot, default non-idealities).
 BARS = {

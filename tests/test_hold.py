@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM
-from continuum_bench.control.hold import HoldConfig, InPositionHold
+from continuum_bench.control.hold import HoldConfig, InPositionHold, tip_in_deadband
 
 
 def _obs(shape_err_px: float, tip_err_m: float, rate: float = 0.0) -> dict:
@@ -43,9 +43,27 @@ def test_holds_after_arriving_and_releases_when_the_error_grows():
     assert not tip.update(_obs(0.5, 3.5e-3))  # the tip's window mean (1.5 mm) leaves its 1.25 mm band
 
 
-def test_never_holds_where_it_did_not_arrive_or_where_the_reference_or_scene_moves():
+def test_a_task_that_starts_at_its_reference_is_held_from_its_first_period():
     started_there = InPositionHold(HoldConfig())
-    assert not any(started_there.update(_obs(0.2, 0.2e-3)) for _ in range(10))  # e.g. self-motion's start
+    assert all(started_there.update(_obs(1.4, 0.2e-3)) for _ in range(10))  # e.g. self-motion's start
+    assert not started_there.update(_obs(3.0, 3e-3)) and not started_there.update(_obs(3.0, 3e-3))  # released
+    assert not started_there.update(_obs(1.4, 0.2e-3))  # inside the release band, not the hold band: the law acts
+    started_off = InPositionHold(HoldConfig())
+    assert not started_off.update(_obs(1.6, 0.2e-3))  # outside the release band: it must arrive first
+    assert [started_off.update(_obs(0.5, 0.5e-3)) for _ in range(3)] == [False, False, True]
+
+
+def test_the_tip_dead_band_covers_a_static_tip_reference_only():
+    assert tip_in_deadband(_obs(5.0, 0.5e-3), HoldConfig())  # the shape error does not matter
+    assert not tip_in_deadband(_obs(0.0, 0.9e-3), HoldConfig())  # outside the 0.75 mm band
+    assert not tip_in_deadband(_obs(0.0, 0.5e-3, rate=1.0), HoldConfig())  # a moving reference (tracking)
+    assert not tip_in_deadband(_obs(0.0, 0.5e-3), HoldConfig(tip_deadband_m=0.0))  # switched off
+    assert not tip_in_deadband({**_obs(0.0, 0.5e-3), "tip": None}, HoldConfig())  # no tip measured
+    with pytest.raises(ValueError, match="tip_deadband_m"):
+        HoldConfig(tip_deadband_m=2e-3)  # at or above the 1.5 mm bar it would never correct
+
+
+def test_never_holds_where_the_reference_or_scene_moves():
     moving_ref = InPositionHold(HoldConfig())
     moving_ref.update(_obs(20.0, 0.02, rate=1.0))
     assert not any(moving_ref.update(_obs(0.2, 0.2e-3, rate=1.0)) for _ in range(10))  # tracking
@@ -58,11 +76,12 @@ def test_never_holds_where_it_did_not_arrive_or_where_the_reference_or_scene_mov
     assert not any(off.update(_obs(0.2, 0.2e-3)) for _ in range(5))
 
 
-def test_reset_forgets_the_arrival_and_a_term_the_law_does_not_control_is_not_checked():
+def test_reset_starts_a_new_episode_and_a_term_the_law_does_not_control_is_not_checked():
     hold = InPositionHold(HoldConfig())
-    hold.update(_obs(20.0, 0.02))
-    hold.reset()  # a new episode that starts at its reference (self-motion) is left to the law
-    assert not any(hold.update(_obs(0.2, 0.2e-3)) for _ in range(5))
+    assert not hold.update(_obs(20.0, 0.02))
+    assert not hold.update(_obs(1.4, 0.2e-3))  # not its first period: it must settle in the hold band
+    hold.reset()  # a new episode that starts at its reference (self-motion) is held from its start
+    assert all(hold.update(_obs(1.4, 0.2e-3)) for _ in range(5))
     shape_only = InPositionHold(HoldConfig(), use_tip=False)
     shape_only.update(_obs(20.0, 0.02))
     assert [shape_only.update(_obs(0.5, 5e-3)) for _ in range(3)][-1]  # the tip is not the law's

@@ -4,10 +4,12 @@ a linear robot whose tip response is known, and the body step down a known cost.
 import numpy as np
 import pytest
 
+from continuum_bench.control.hold import HoldConfig
 from continuum_bench.control.jacobians import damped_pinv
 from continuum_bench.control.mpc import PredictiveController
 from continuum_bench.control.null_space import (
     NullSpaceConfig,
+    ReversalGate,
     TipJacobianCorrection,
     _parabola_argmin,
     descend,
@@ -86,6 +88,7 @@ def test_null_space_config_refuses_bad_values():
         {"min_singular_fraction": 0.0},
         {"tip_headroom_m": 0.0},
         {"min_step_fraction": 1.5},
+        {"min_reversal": -0.01},
     ):
         with pytest.raises(ValueError):
             NullSpaceConfig(**bad)
@@ -189,3 +192,44 @@ def test_the_line_search_turns_round_only_when_two_sided_and_the_other_way_is_do
         assert j[2] == pytest.approx((-0.5 + 0.6) ** 2)  # the costs of the ramps taken
     else:
         assert np.array_equal(direction, d) and alpha == 0.0
+
+
+def test_the_reversal_gate_drops_small_reversals_and_remembers_across_held_periods():
+    gate = ReversalGate(0.005)
+    u = np.zeros(6)
+    sent = [gate(u, u + du) - u for du in ([0.01, -0.002, 0, 0, 0, 0], [0, 0.003, 0, 0, 0, 0], [-0.004, 0, 0, 0, 0, 0])]
+    assert sent[0].tolist() == [0.01, -0.002, 0, 0, 0, 0]  # no direction yet: everything passes
+    assert sent[1][1] == 0.0  # input 1 reverses by 0.003 < 0.005: held
+    assert sent[2][0] == 0.0  # input 0 reverses by 0.004 after a held period: still a reversal, held
+    assert (gate(u, u + np.array([-0.006, 0.006, 0, 0, 0, 0])) - u).tolist() == [-0.006, 0.006, 0, 0, 0, 0]
+    gate.reset()
+    assert gate(u, u - 0.001)[0] == -0.001
+    off = ReversalGate(0.0)
+    assert off(u, u + 0.001)[0] == 0.001 and off(u, u - 0.001)[0] == -0.001
+
+
+def _noisy_hold_commands(ns: NullSpaceConfig, hold: HoldConfig, periods: int = 120) -> np.ndarray:
+    """Commands of `descend` holding the tip of a linear robot (tip = J u) measured with 0.35 mm noise,
+    its body already at the cost's minimum (goal = u0)."""
+    rng = np.random.default_rng(7)
+    jp = rng.normal(0.0, 0.05, (3, 6))
+    ctrl = _QuadraticCost(_Models(), np.zeros((2, 2)), null_space_config=ns, hold=hold)
+    u = np.zeros(6)
+    ctrl.goal = u.copy()
+    commands = [u]
+    for _ in range(periods):
+        tip = jp @ u + rng.normal(0.0, 0.35e-3, 3)
+        obs = {"shape": np.zeros(24), "tip": tip, "tip_ref": np.zeros(3), "tip_ref_rate": np.zeros(3), "u": u}
+        u = descend(ctrl, obs, u, np.repeat(u[None], ctrl.mpc.horizon, axis=0), jp, None, {"kind": "moving"})
+        commands.append(u)
+    return np.asarray(commands)
+
+
+def test_holding_the_tip_on_a_noisy_tracker_does_not_chatter():
+    from continuum_bench.harness.metrics import chatter_periods
+
+    plain = _noisy_hold_commands(NullSpaceConfig(jacobian_gain=0.0, min_reversal=0.0), HoldConfig(tip_deadband_m=0.0))
+    assert chatter_periods(plain) > 10  # the tip law answers the noise every period
+    quiet = _noisy_hold_commands(NullSpaceConfig(jacobian_gain=0.0), HoldConfig())
+    assert chatter_periods(quiet) <= 4  # the self-motion bar
+    assert np.abs(quiet[-1]).max() < 0.05  # and it has not wandered off

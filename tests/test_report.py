@@ -274,7 +274,8 @@ def test_chatter_counts_the_longest_run_of_sign_reversals():
     u[1:7, 0] = [0.1, 0.0, 0.1, 0.0, 0.1, 0.0]  # Δu: +,-,+,-,+,- on axis 0 -> 5 reversals in a row
     u[8:, 1] = np.linspace(0.1, 0.4, 4)  # a steady ramp is no chatter
     assert metrics.chatter_periods(u) == 5
-    assert metrics.chatter_periods(u * 0.01) == 0  # below the deadband
+    assert metrics.chatter_periods(u * 1e-4) == 5  # by default every nonzero change counts, however small
+    assert metrics.chatter_periods(u * 0.01, du_min=0.01) == 0  # at or below a threshold given: none
     assert metrics.chatter_periods(u[:2]) == 0
 
 
