@@ -117,10 +117,14 @@ def test_eval_smoke_node_mpc_reports_rates(tmp_path, tiny_tasks):
         assert (
             np.abs(u).max() <= 1.0 and np.abs(np.diff(u, axis=0)).max() <= MpcConfig().max_du_per_step + 1e-6
         )  # float32 actions
-        # some snapshot carries the planned horizon, which the views figure draws
+        # where it planned, some snapshot carries the planned horizon, which the views figure draws
         d = np.load(tmp_path / "out" / "episodes" / f"{name}.npz")
-        assert any(f"snap{i}_planned_points" in d for i in range(int(d["n_snapshots"])))
+        planned = any(f"snap{i}_planned_points" in d for i in range(int(d["n_snapshots"])))
+        assert planned == bool(d["avoid_active"].any())
         assert (tmp_path / "out" / "figures" / f"{name}_views.png").is_file()
+    assert np.load(tmp_path / "out" / "episodes" / "obstacle_00.npz")["avoid_active"].any()
+    # self-motion starts on its reference: held from its first period until the obstacle is seen moving
+    assert np.load(tmp_path / "out" / "episodes" / "self_motion_00.npz")["hold_active"][0]
     report = (tmp_path / "out" / "report.md").read_text()
     assert "Wilson interval" in report
     # every certified instance's witness is reported beside the controller's numbers
