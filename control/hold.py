@@ -119,10 +119,9 @@ def tip_in_deadband(obs: ControllerInput, config: HoldConfig) -> bool:
     "Tip dead-band"): the reference is static and the measured tip error below `config.tip_deadband_m`."""
     if not (config.enabled and config.tip_deadband_m > 0 and reference_is_static(obs)):
         return False
-    return (
-        measured_errors(obs, use_shape=False)[1] < config.tip_deadband_m
-        and input_array(obs, "tip", TIP_DIM) is not None
-    )
+    if input_array(obs, "tip", TIP_DIM) is None:  # measured_errors reads an absent tip as 0 m
+        return False
+    return measured_errors(obs, use_shape=False)[1] < config.tip_deadband_m
 
 
 def shape_is_stale(obs: ControllerInput) -> bool:

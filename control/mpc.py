@@ -99,13 +99,7 @@ import torch
 from continuum_bench.contracts import N_INPUTS, N_VIEWS, SHAPE_DIM, TIP_DIM, ControllerInput, input_array
 from continuum_bench.control import clearance, detour, mpc_candidates, null_space
 from continuum_bench.control.clearance import CONTACT_COST
-from continuum_bench.control.hold import (
-    HoldConfig,
-    InPositionHold,
-    StallBalance,
-    measured_errors,
-    shape_is_stale,
-)
+from continuum_bench.control.hold import HoldConfig, InPositionHold, StallBalance, measured_errors, shape_is_stale
 from continuum_bench.control.hybrid import HybridConfig, HybridController
 from continuum_bench.control.jacobians import damped_pinv
 from continuum_bench.control.mpc_candidates import HOLD, HYBRID, SEGMENT_SUBSETS

@@ -123,7 +123,7 @@ class TipJacobianCorrection:
 
 class ReversalGate:
     """Per input, the direction of its last nonzero command change; a change that reverses it by less
-    than `min_reversal` is not sent (module docstring, step 6)."""
+    than `min_reversal` is not sent (module docstring, step 7)."""
 
     def __init__(self, min_reversal: float):
         self.min_reversal = float(min_reversal)
