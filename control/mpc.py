@@ -91,6 +91,7 @@ docs/decisions.md.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -286,6 +287,7 @@ class PredictiveController(HybridController):
         self._detour_failed = False  # the last detour search found no path (a probe may start)
         self._stuck = 0  # consecutive periods of planning without command motion while the shape is off
         self._body_direction: np.ndarray | None = None  # (6,) last body direction (control/null_space.py)
+        self._recent_tip_errors = deque(maxlen=self.null_space.headroom_periods)  # m (control/null_space.py)
         self._tip_jacobian.reset()
         self._reversal.reset()
         self._track.reset()

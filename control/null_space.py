@@ -64,6 +64,7 @@ class NullSpaceConfig:
     min_singular_fraction: float | None = 0.5  # corrected Jacobian's singular values ≥ this × the learned one's least
     tip_headroom_m: float | None = 3e-3  # body step × max(1 − tip error / this, `min_step_fraction`); None: off
     min_step_fraction: float = 0.5
+    headroom_periods: int = 3  # the headroom reads the largest measured tip error of the last this many periods
     min_reversal: float = 0.005  # an input reverses its direction of motion only by at least this per period; 0: off
 
     def __post_init__(self):
@@ -79,6 +80,9 @@ class NullSpaceConfig:
         f = self.min_singular_fraction
         if f is not None and not 0.0 < f <= 1.0:
             raise ValueError(f"min_singular_fraction must be in (0, 1] or None, got {f}")
+        n = self.headroom_periods
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"headroom_periods must be an integer >= 1, got {n!r}")
         if not 0.0 <= self.min_reversal < 1.0:
             raise ValueError(f"min_reversal must be in [0, 1), got {self.min_reversal}")
         if not (self.min_du > 0 and self.direction_memory >= 0):
@@ -167,13 +171,11 @@ def line_search(costs, d: np.ndarray, two_sided: bool):
     return d, alpha, out
 
 
-def _headroom(ns: NullSpaceConfig, obs: ControllerInput) -> float:
-    """The body step's factor for the tip's error (module docstring, step 5): 1 without a
-    headroom, a tip or a tip reference."""
+def _headroom(ns: NullSpaceConfig, tip_error_m: float) -> float:
+    """The body step's factor for the tip's error (module docstring, step 6); 1 without a headroom."""
     if ns.tip_headroom_m is None:
         return 1.0
-    error = measured_errors(obs, use_shape=False)[1]  # m; 0 without a tip or its reference
-    return max(1.0 - error / ns.tip_headroom_m, ns.min_step_fraction)
+    return max(1.0 - tip_error_m / ns.tip_headroom_m, ns.min_step_fraction)
 
 
 def descend(
@@ -184,6 +186,7 @@ def descend(
     cap = c.body_step_cap if c.body_step_cap is not None else c.max_du_per_step
     lim = c.max_du_per_step
     tip = ctrl._state(obs)[1]
+    ctrl._recent_tip_errors.append(measured_errors(obs, use_shape=False)[1])  # m; 0 without a tip or its reference
     jp = ctrl._tip_jacobian.corrected(jp, tip)
     _, v_p = ctrl.task_velocities(obs)
     if v_p is not None and tip_in_deadband(obs, ctrl._hold.config):
@@ -211,7 +214,7 @@ def descend(
     if norm > 0:
         d = d / norm
         d, alpha, (jl, ys_l, s_l) = line_search(costs, d, ns.two_sided)
-        alpha *= _headroom(ns, obs)
+        alpha *= _headroom(ns, max(ctrl._recent_tip_errors))
         k = HYBRID if alpha < 0.25 else (2 if alpha < 0.75 else 3)  # the probed plan nearest the step sent
         plan_shape, clear = ys_l[k], s_l[k]
     ctrl._body_direction = d if norm > 0 else None
