@@ -29,8 +29,12 @@ the null space of the tip Jacobian (`descend`):
 5. Tip dead-band: the tip law's step is zero while the measured tip error is inside
    `HoldConfig.tip_deadband_m` (control/hold.py), so that it does not answer the tracker's noise.
 6. Tip headroom (`tip_headroom_m`, 3 mm, the self-motion task's tolerance): the step is shortened by the factor
-   max(1 − ‖x_p − x_p^d‖ / headroom, `min_step_fraction`), so that a body step the learned null
-   space does not keep off the tip is smaller where the tip is already off its reference.
+   max(1 − e / headroom, `min_step_fraction`), so that a body step the learned null space does not
+   keep off the tip is smaller where the tip is already off its reference. e is the largest measured
+   tip error ‖x_p − x_p^d‖ of the last `headroom_periods` periods (a peak hold): read from this
+   period's error alone, the factor swings with the tip in a period-2 cycle (a long step moves the
+   tip off, so the next step is short, the tip comes back, the next step is long again) that
+   reverses some input every period.
 7. Reversal gate (`ReversalGate`, `min_reversal`): on each input, a command change opposite to that
    input's last nonzero change is sent only if it is at least `min_reversal`; smaller ones are
    zero. A body direction estimated from noisy predicted costs otherwise flips its small

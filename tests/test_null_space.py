@@ -89,6 +89,8 @@ def test_null_space_config_refuses_bad_values():
         {"tip_headroom_m": 0.0},
         {"min_step_fraction": 1.5},
         {"min_reversal": -0.01},
+        {"headroom_periods": 0},
+        {"headroom_periods": 1.5},
     ):
         with pytest.raises(ValueError):
             NullSpaceConfig(**bad)
@@ -152,6 +154,29 @@ def test_the_body_step_shrinks_with_the_tips_error_by_the_headroom(headroom_m, t
     step = descend(ctrl, obs, u, np.repeat(u[None], ctrl.mpc.horizon, axis=0), jp, None, {"kind": "moving"}) - u
     body = null @ step  # the tip law's part lies in the row space of the tip Jacobian
     assert np.abs(body).max() == pytest.approx(fraction * ctrl.mpc.body_step_cap)
+
+
+@pytest.mark.parametrize("periods,fractions", [(1, [0.5, 1.0, 0.5, 1.0, 1.0]), (3, [0.5, 0.5, 0.5, 0.5, 0.5])])
+def test_the_headroom_reads_the_largest_tip_error_of_its_window(periods, fractions):
+    """A tip error that swings from period to period (2.9 mm, 0, 2.9 mm, 0, 0) shortens the body step in
+    the periods where it is small too while it is inside the window: the step does not swing with it."""
+    rng = np.random.default_rng(3)
+    jp = rng.normal(0.0, 0.05, (3, 6))
+    null = np.eye(6) - np.linalg.pinv(jp) @ jp
+    ns = NullSpaceConfig(jacobian_gain=0.0, tip_headroom_m=3e-3, headroom_periods=periods)
+    ctrl = _QuadraticCost(_Models(), np.zeros((2, 2)), null_space_config=ns)
+    ctrl.goal = null @ rng.normal(0.0, 1.0, 6)  # far: the full cap where the tip is on its reference
+    u = np.zeros(6)
+    got = []
+    for tip_error_m in (2.9e-3, 0.0, 2.9e-3, 0.0, 0.0):
+        obs = {"shape": np.zeros(24), "tip": np.array([tip_error_m, 0.0, 0.0]), "tip_ref": np.zeros(3), "u": u}
+        step = descend(ctrl, obs, u, np.repeat(u[None], ctrl.mpc.horizon, axis=0), jp, None, {"kind": "moving"}) - u
+        got.append(np.abs(null @ step).max() / ctrl.mpc.body_step_cap)
+    assert got == pytest.approx(fractions)
+    ctrl.reset()  # a new episode forgets the window
+    obs = {"shape": np.zeros(24), "tip": np.zeros(3), "tip_ref": np.zeros(3), "u": u}
+    step = descend(ctrl, obs, u, np.repeat(u[None], ctrl.mpc.horizon, axis=0), jp, None, {"kind": "moving"}) - u
+    assert np.abs(null @ step).max() == pytest.approx(ctrl.mpc.body_step_cap)
 
 
 def test_the_tip_step_and_the_body_step_together_stay_within_the_rate_limit():
