@@ -113,8 +113,9 @@ class _QuadraticCost(PredictiveController):
         return j, np.zeros((1, *plans.shape[:2], 24)), np.full(plans.shape[:2], 30.0)
 
 
-def _descend_once(ctrl, jp: np.ndarray, u: np.ndarray) -> np.ndarray:
-    obs = {"shape": np.zeros(24), "tip": np.zeros(3), "tip_ref": np.zeros(3), "u": u}  # tip on its reference
+def _descend_once(ctrl, jp: np.ndarray, u: np.ndarray, tip_error_m: float = 0.0) -> np.ndarray:
+    """One moving-obstacle command with the measured tip `tip_error_m` off its reference (along x)."""
+    obs = {"shape": np.zeros(24), "tip": np.array([tip_error_m, 0.0, 0.0]), "tip_ref": np.zeros(3), "u": u}
     hold = np.repeat(u[None], ctrl.mpc.horizon, axis=0)
     return descend(ctrl, obs, u, hold, jp, None, {"kind": "moving"})
 
@@ -167,16 +168,11 @@ def test_the_headroom_reads_the_largest_tip_error_of_its_window(periods, fractio
     ctrl = _QuadraticCost(_Models(), np.zeros((2, 2)), null_space_config=ns)
     ctrl.goal = null @ rng.normal(0.0, 1.0, 6)  # far: the full cap where the tip is on its reference
     u = np.zeros(6)
-    got = []
-    for tip_error_m in (2.9e-3, 0.0, 2.9e-3, 0.0, 0.0):
-        obs = {"shape": np.zeros(24), "tip": np.array([tip_error_m, 0.0, 0.0]), "tip_ref": np.zeros(3), "u": u}
-        step = descend(ctrl, obs, u, np.repeat(u[None], ctrl.mpc.horizon, axis=0), jp, None, {"kind": "moving"}) - u
-        got.append(np.abs(null @ step).max() / ctrl.mpc.body_step_cap)
+    cap = ctrl.mpc.body_step_cap
+    got = [np.abs(null @ (_descend_once(ctrl, jp, u, e) - u)).max() / cap for e in (2.9e-3, 0.0, 2.9e-3, 0.0, 0.0)]
     assert got == pytest.approx(fractions)
     ctrl.reset()  # a new episode forgets the window
-    obs = {"shape": np.zeros(24), "tip": np.zeros(3), "tip_ref": np.zeros(3), "u": u}
-    step = descend(ctrl, obs, u, np.repeat(u[None], ctrl.mpc.horizon, axis=0), jp, None, {"kind": "moving"}) - u
-    assert np.abs(null @ step).max() == pytest.approx(ctrl.mpc.body_step_cap)
+    assert np.abs(null @ (_descend_once(ctrl, jp, u) - u)).max() == pytest.approx(cap)
 
 
 def test_the_tip_step_and_the_body_step_together_stay_within_the_rate_limit():
