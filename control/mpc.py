@@ -254,6 +254,7 @@ class PredictiveController(HybridController):
         self.null_space = null_space_config
         self._tip_jacobian = null_space.TipJacobianCorrection(null_space_config)
         self._reversal = null_space.ReversalGate(null_space_config.min_reversal)  # (control/null_space.py)
+        self._chatter = null_space.ChatterGuard(null_space_config.max_reversal_run)
         self._weights = curve_weights(mpc.curve_points)  # (P, 7)
         self._track = ObstacleTrack()  # the obstacle's image centre, velocity, radius and motion latch
         self._hold = InPositionHold(hold, config.use_shape, config.use_tip)  # at a static reference (control/hold.py)
@@ -290,6 +291,7 @@ class PredictiveController(HybridController):
         self._recent_tip_errors = deque(maxlen=self.null_space.headroom_periods)  # m (control/null_space.py)
         self._tip_jacobian.reset()
         self._reversal.reset()
+        self._chatter.reset()
         self._track.reset()
         self._hold.reset()
         self._balance.reset()
@@ -496,6 +498,7 @@ class PredictiveController(HybridController):
         """SB3-style (action, state): the first command of the best predicted plan (module docstring)."""
         _, _, u = self._state(obs)
         action = mpc_candidates.rate_limited(u, self._decide(obs), self.mpc.max_du_per_step)
+        action = self._chatter(u, action, active=self._track.moved)  # around a moving obstacle (control/null_space.py)
         self._last_du = action - u
         self._note_progress(obs)
         law_sent = not (self.last_terms.get("avoid") or self.last_terms.get("hold") or self.last_terms.get("probe"))

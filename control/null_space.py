@@ -39,6 +39,12 @@ the null space of the tip Jacobian (`descend`):
    input's last nonzero change is sent only if it is at least `min_reversal`; smaller ones are
    zero. A body direction estimated from noisy predicted costs otherwise flips its small
    components from period to period, and the servos would follow every flip.
+8. Chatter guard (`ChatterGuard`, `max_reversal_run`, in `PredictiveController.predict`, every period
+   once the obstacle has moved): after that many consecutive periods each of which reversed some
+   input's last-period change, the next period holds (sends no change on) every input whose change
+   would reverse again. The inputs that do not reverse move as planned, and the held ones move
+   again one period later. Steps 6 and 7 make such runs rare; this bounds the ones left (a body
+   turning round component by component, a tip law's first steps on a freshly corrected Jacobian).
 
 Why these readings, with measurements: docs/decisions.md §10c.
 """
@@ -70,6 +76,7 @@ class NullSpaceConfig:
     min_step_fraction: float = 0.5
     headroom_periods: int = 3  # the headroom reads the largest measured tip error of the last this many periods
     min_reversal: float = 0.005  # an input reverses its direction of motion only by at least this per period; 0: off
+    max_reversal_run: int | None = 3  # at most this many consecutive periods reverse some input; None: off
 
     def __post_init__(self):
         if not 0.0 <= self.jacobian_gain <= 1.0:
@@ -87,6 +94,9 @@ class NullSpaceConfig:
         n = self.headroom_periods
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ValueError(f"headroom_periods must be an integer >= 1, got {n!r}")
+        r = self.max_reversal_run
+        if r is not None and (isinstance(r, bool) or not isinstance(r, int) or r < 1):
+            raise ValueError(f"max_reversal_run must be an integer >= 1 or None, got {r!r}")
         if not 0.0 <= self.min_reversal < 1.0:
             raise ValueError(f"min_reversal must be in [0, 1), got {self.min_reversal}")
         if not (self.min_du > 0 and self.direction_memory >= 0):
@@ -146,6 +156,34 @@ class ReversalGate:
         small_reversal = (np.sign(du) * self.direction < 0) & (np.abs(du) < self.min_reversal)
         du = np.where(small_reversal, 0.0, du)
         self.direction = np.where(du != 0.0, np.sign(du), self.direction)
+        return u + du
+
+
+class ChatterGuard:
+    """Bounds the runs of consecutive periods whose command change reverses some input's change of
+    the period before (module docstring, step 8): the run that harness/metrics.py's
+    `chatter_periods` measures, with every nonzero reversal counted."""
+
+    def __init__(self, max_run: int | None):
+        self.max_run = max_run
+        self.reset()
+
+    def reset(self) -> None:
+        self.last_du = np.zeros(N_INPUTS)  # the change sent last period
+        self.run = 0  # consecutive periods, up to the last, that reversed some input
+        self.held = 0  # periods this episode in which the guard held some input
+
+    def __call__(self, u: np.ndarray, action: np.ndarray, active: bool) -> np.ndarray:
+        """The command to send instead of `action` (6,) from the held command u (6,). Every period
+        is seen (the run is counted whether or not `active`); only `active` periods are changed."""
+        du = np.asarray(action, dtype=np.float64) - u
+        reverses = np.sign(du) * np.sign(self.last_du) < 0
+        if active and self.max_run is not None and self.run >= self.max_run and reverses.any():
+            du = np.where(reverses, 0.0, du)
+            reverses = np.zeros(N_INPUTS, dtype=bool)
+            self.held += 1
+        self.run = self.run + 1 if reverses.any() else 0
+        self.last_du = du
         return u + du
 
 

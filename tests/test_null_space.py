@@ -8,6 +8,7 @@ from continuum_bench.control.hold import HoldConfig
 from continuum_bench.control.jacobians import damped_pinv
 from continuum_bench.control.mpc import PredictiveController
 from continuum_bench.control.null_space import (
+    ChatterGuard,
     NullSpaceConfig,
     ReversalGate,
     TipJacobianCorrection,
@@ -91,6 +92,9 @@ def test_null_space_config_refuses_bad_values():
         {"min_reversal": -0.01},
         {"headroom_periods": 0},
         {"headroom_periods": 1.5},
+        {"max_reversal_run": 0},
+        {"max_reversal_run": 2.5},
+        {"max_reversal_run": True},
     ):
         with pytest.raises(ValueError):
             NullSpaceConfig(**bad)
@@ -227,6 +231,37 @@ def test_the_reversal_gate_drops_small_reversals_and_remembers_across_held_perio
     assert gate(u, u - 0.001)[0] == -0.001
     off = ReversalGate(0.0)
     assert off(u, u + 0.001)[0] == 0.001 and off(u, u - 0.001)[0] == -0.001
+
+
+@pytest.mark.parametrize("max_run", [1, 3, 4])
+def test_the_chatter_guard_bounds_the_runs_of_reversals_that_the_metric_counts(max_run):
+    from continuum_bench.harness.metrics import chatter_periods
+
+    rng = np.random.default_rng(3)
+    guard = ChatterGuard(max_run)
+    u, commands = np.zeros(6), [np.zeros(6)]
+    for k in range(60):  # input 0 alternates every period, the others wander at random
+        wanted = np.concatenate([[0.02 * (-1) ** k], rng.normal(0.0, 0.01, 5)])
+        sent = guard(u, u + wanted, active=True) - u
+        kept = sent != 0.0
+        assert np.allclose(sent[kept], wanted[kept], rtol=0, atol=1e-12)  # an input is sent as planned or held, never scaled
+        u = u + sent
+        commands.append(u)
+    assert chatter_periods(np.asarray(commands)) == max_run
+    assert 0 < guard.held <= 60 // (max_run + 1) + 1  # one held period ends each run
+
+
+def test_the_chatter_guard_counts_but_does_not_act_while_inactive():
+    guard = ChatterGuard(2)
+    u = np.zeros(6)
+    step = np.array([0.02, 0, 0, 0, 0, 0])
+    for k in range(4):  # four reversing periods, none changed
+        assert np.array_equal(guard(u, u + (-1) ** k * step, active=False), u + (-1) ** k * step)
+    assert guard.run == 3
+    assert np.array_equal(guard(u, u + step, active=True), u)  # the run already counted: held at once
+    assert np.array_equal(ChatterGuard(None)(u, u + step, active=True), u + step)
+    guard.reset()
+    assert guard.run == 0 and guard.held == 0
 
 
 def _noisy_hold_commands(ns: NullSpaceConfig, hold: HoldConfig, periods: int = 120) -> np.ndarray:
