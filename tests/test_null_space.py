@@ -244,7 +244,8 @@ def test_the_chatter_guard_bounds_the_runs_of_reversals_that_the_metric_counts(m
         wanted = np.concatenate([[0.02 * (-1) ** k], rng.normal(0.0, 0.01, 5)])
         sent = guard(u, u + wanted, active=True) - u
         kept = sent != 0.0
-        assert np.allclose(sent[kept], wanted[kept], rtol=0, atol=1e-12)  # an input is sent as planned or held, never scaled
+        # an input is sent as planned or held, never scaled
+        assert np.allclose(sent[kept], wanted[kept], rtol=0, atol=1e-12)
         u = u + sent
         commands.append(u)
     assert chatter_periods(np.asarray(commands)) == max_run
