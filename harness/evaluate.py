@@ -125,6 +125,7 @@ def summarize(episodes: list[dict]) -> dict:
             "contacts": sum(bool(e["contact"]) for e in eps),
             "min_clearance_mm": 1e3 * min(clearances) if clearances else None,
             "worst_chatter_periods": max(e["chatter_periods"] for e in eps),
+            "chatter_guard_episodes": sum(bool(e.get("chatter_guard_periods")) for e in eps),
             "worst_final_shape_px": max(max(e["shape_err_px"]["final_max"]) for e in eps),
             "worst_max_shape_px": max(max(e["shape_err_px"]["max"]) for e in eps),
             "worst_final_tip_mm": 1e3 * max(e["tip_err_m"]["final"] for e in eps),

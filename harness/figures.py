@@ -155,10 +155,11 @@ def plot_errors(rec: EpisodeRecord, path: Path) -> Path:
         ax.set_ylabel("tip error (mm)")
         ax.set_ylim(bottom=0)
         dt = float(rec.dt_s) if rec.dt_s else (float(np.median(np.diff(t))) if len(t) > 1 else 0.0)
-        extra = []  # the controller's modes at a static reference (node_mpc), where recorded
+        extra = []  # the controller's modes (node_mpc), where recorded
         for mask, color, label in (
             (rec.hold_active, "tab:green", "command held"),
             (rec.probe_active, "tab:purple", "probing"),
+            (rec.guard_active, "tab:red", "chatter guard held an input"),
         ):
             if mask is not None and np.any(mask):
                 _shade(ax, t, dt, np.asarray(mask, bool), color, 0.15)

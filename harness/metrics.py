@@ -14,7 +14,9 @@
   the command change Δu_k = u_k − u_(k−1) reverses its sign on some axis: every nonzero change
   counts, however small (`CHATTER_DU_MIN` = 0; a zero change, a held input, is no reversal).
   metrics.json records the threshold; `chatter_periods(u, du_min)` counts with another one
-  (docs/decisions.md §10i: how the count depends on it).
+  (docs/decisions.md §10i: how the count depends on it). `chatter_guard_periods`: the periods in
+  which node_mpc's chatter guard (control/null_space.py) held an input that would have reversed
+  again (None for a controller without one), so that a run the guard cut is visible.
 Regulation is read at the end of the episode, tracking over the whole run.
 
 An episode succeeds when it meets every bar of its task (`BARS`): regulation and obstacle, final
@@ -117,6 +119,8 @@ def episode_metrics(rec: EpisodeRecord) -> dict:
         "avoid_active_steps": int(rec.avoid_active.sum()),
         "chatter_periods": chatter_periods(rec.u),
         "chatter_du_min": CHATTER_DU_MIN,
+        # periods in which node_mpc's chatter guard held an input that would have reversed again
+        "chatter_guard_periods": None if rec.guard_active is None else int(rec.guard_active.sum()),
         "tip_drift_max_m": None,
         "wall_s": float(rec.wall_s),
     }

@@ -49,6 +49,7 @@ class EpisodeRecord:
     has_ground_truth: bool = True  # False on a real robot: tip_true is the tracker, backbone/contact unknown
     hold_active: np.ndarray | None = None  # (T,) bool, the command held at a reached reference; None: not recorded
     probe_active: np.ndarray | None = None  # (T,) bool, the robot probed where the law stalled; None: not recorded
+    guard_active: np.ndarray | None = None  # (T,) bool, the chatter guard held some input; None: not recorded
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)

@@ -177,7 +177,8 @@ def _summary_table(episodes: list[dict]) -> list[str]:
             _num(m.get("min_clearance_m"), 2, 1e3),
             _num(m.get("tip_drift_max_m"), 2, 1e3),
             _success_mark(m),
-            str(m.get("chatter_periods", DASH)),
+            str(m.get("chatter_periods", DASH))
+            + (f" (guard held {m['chatter_guard_periods']})" if m.get("chatter_guard_periods") else ""),
             _num(m.get("wall_s"), 2),
         ]
         lines.append("| " + " | ".join(_cell(c) for c in row) + " |")

@@ -6,8 +6,9 @@ at the current time (`TaskInstance.observation_at(k)`), the obstacle's image cen
 the encoder found it (`obstacle_px` (2, 2) px, NaN where not seen) and, for a controller with
 `needs_images`, the camera images and the reference pose's images. It then steps the env with
 the controller's action and records observations, simulator truth (when there is one) and the
-controller's obstacle mode (`last_terms["avoid"]`) and, for node_mpc, its hold and probe periods
-(`last_terms["hold"]`, `last_terms["probe"]`) into an `EpisodeRecord`, with snapshots of both
+controller's obstacle mode (`last_terms["avoid"]`) and, for node_mpc, its hold, probe and
+chatter-guard periods (`last_terms["hold"]`, `last_terms["probe"]`, `last_terms["guard"]`) into an
+`EpisodeRecord`, with snapshots of both
 views at fixed fractions of the episode and, with an obstacle, at the instant of minimum 3D clearance
 (with the controller's planned horizon, `last_terms["plan_shape_px"]`, where it planned; where no
 chosen instant had one, the first instant that did is added).
@@ -143,6 +144,7 @@ def run_episode(
             "avoid",
             "hold",
             "probe",
+            "guard",
         )
     }
     snapshots = []
@@ -190,6 +192,7 @@ def run_episode(
             rows["avoid"].append(bool(controller.last_terms.get("avoid", False)))
             rows["hold"].append(bool(controller.last_terms.get("hold", False)))
             rows["probe"].append(bool(controller.last_terms.get("probe", False)))
+            rows["guard"].append(bool(controller.last_terms.get("guard", False)))
             clearance = rows["clearance"][-1]
             closer = bool(np.isfinite(clearance) and clearance < closest_m)
             first_plan = planned is None and controller.last_terms.get("plan_shape_px") is not None
@@ -247,6 +250,7 @@ def run_episode(
         avoid_active=np.asarray(rows["avoid"], bool),
         hold_active=np.asarray(rows["hold"], bool),
         probe_active=np.asarray(rows["probe"], bool),
+        guard_active=np.asarray(rows["guard"], bool),
         wall_s=time.perf_counter() - t0,
         snapshots=snapshots,
         has_ground_truth=has_gt,

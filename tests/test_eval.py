@@ -111,6 +111,7 @@ def test_eval_smoke_node_mpc_reports_rates(tmp_path, tiny_tasks):
         assert summary["min_clearance_mm"] == pytest.approx(1e3 * min(e["min_clearance_m"] for e in eps))
         assert res["summary"][task] == summary
     assert all(isinstance(e["chatter_periods"], int) for e in metrics["episodes"])
+    assert all(isinstance(e["chatter_guard_periods"], int) for e in metrics["episodes"])
     # every command node_mpc sent respects the rate limit and the bounds
     for name in ("obstacle_00", "self_motion_00"):
         u = np.load(tmp_path / "out" / "episodes" / f"{name}.npz")["u"]

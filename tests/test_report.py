@@ -295,6 +295,20 @@ def test_a_self_motion_episode_that_chatters_fails_its_bars():
     m = metrics.episode_metrics(replace(still, u=u))
     assert m["chatter_periods"] == 5 and not m["success"] and m["bars"]["chatter_periods"] is False
     assert m["chatter_du_min"] == metrics.CHATTER_DU_MIN
+    assert m["chatter_guard_periods"] is None  # recorded by a controller with a chatter guard only
+
+
+def test_the_chatter_guards_periods_survive_save_load_and_are_reported(tmp_path):
+    from dataclasses import replace
+
+    rng = np.random.default_rng(6)
+    rec = _make_record("self_motion", "self_motion_00", rng, 1.0, 1.0, 5e-4, obstacle=True)
+    guard = np.zeros(len(rec.t_s), bool)
+    guard[[7, 19]] = True
+    loaded = EpisodeRecord.load(replace(rec, guard_active=guard).save(tmp_path / "ep.npz"))
+    m = metrics.episode_metrics(loaded)
+    assert m["chatter_guard_periods"] == 2
+    assert f"| {m['chatter_periods']} (guard held 2) |" in "\n".join(report._summary_table([m]))
 
 
 def test_planned_curves_survive_save_load_and_are_drawn(tmp_path, records):
