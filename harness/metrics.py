@@ -16,7 +16,8 @@
   metrics.json records the threshold; `chatter_periods(u, du_min)` counts with another one
   (docs/decisions.md §10i: how the count depends on it). `chatter_guard_periods`: the periods in
   which node_mpc's chatter guard (control/null_space.py) held an input that would have reversed
-  again (None for a controller without one), so that a run the guard cut is visible.
+  again (0 for a controller without one; None for a record that does not carry it), so that a run
+  the guard cut is visible.
 Regulation is read at the end of the episode, tracking over the whole run.
 
 An episode succeeds when it meets every bar of its task (`BARS`): regulation and obstacle, final

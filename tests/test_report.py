@@ -295,7 +295,7 @@ def test_a_self_motion_episode_that_chatters_fails_its_bars():
     m = metrics.episode_metrics(replace(still, u=u))
     assert m["chatter_periods"] == 5 and not m["success"] and m["bars"]["chatter_periods"] is False
     assert m["chatter_du_min"] == metrics.CHATTER_DU_MIN
-    assert m["chatter_guard_periods"] is None  # recorded by a controller with a chatter guard only
+    assert m["chatter_guard_periods"] is None  # a record without the guard's periods
 
 
 def test_the_chatter_guards_periods_survive_save_load_and_are_reported(tmp_path):
