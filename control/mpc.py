@@ -498,9 +498,8 @@ class PredictiveController(HybridController):
         """SB3-style (action, state): the first command of the best predicted plan (module docstring)."""
         _, _, u = self._state(obs)
         action = mpc_candidates.rate_limited(u, self._decide(obs), self.mpc.max_du_per_step)
-        held = self._chatter.held
         action = self._chatter(u, action, active=self._track.moved)  # around a moving obstacle (control/null_space.py)
-        if self._chatter.held > held:
+        if self._chatter.acted:
             self.last_terms = {**self.last_terms, "guard": True}
         self._last_du = action - u
         self._note_progress(obs)

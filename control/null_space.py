@@ -172,13 +172,15 @@ class ChatterGuard:
         self.last_du = np.zeros(N_INPUTS)  # the change sent last period
         self.run = 0  # consecutive periods, up to the last, that reversed some input
         self.held = 0  # periods this episode in which the guard held some input
+        self.acted = False  # the last call held some input
 
     def __call__(self, u: np.ndarray, action: np.ndarray, active: bool) -> np.ndarray:
         """The command to send instead of `action` (6,) from the held command u (6,). Every period
         is seen (the run is counted whether or not `active`); only `active` periods are changed."""
         du = np.asarray(action, dtype=np.float64) - u
         reverses = np.sign(du) * np.sign(self.last_du) < 0
-        if active and self.max_run is not None and self.run >= self.max_run and reverses.any():
+        self.acted = bool(active and self.max_run is not None and self.run >= self.max_run and reverses.any())
+        if self.acted:
             du = np.where(reverses, 0.0, du)
             reverses = np.zeros(N_INPUTS, dtype=bool)
             self.held += 1
