@@ -58,7 +58,9 @@ from continuum_bench.harness.metrics import episode_metrics
 from continuum_bench.harness.runner import run_episode, unsupported_reason
 from continuum_bench.harness.stats import success_rate
 
-COMPARISON_SCHEMA_VERSION = 2  # 2: obstacle/self-motion rates, witnesses, claim (d) as rates
+COMPARISON_SCHEMA_VERSION = (
+    3  # 2: obstacle/self-motion rates, witnesses, claim (d) as rates; 3: the rates' clearances, worst errors, chatter
+)
 DEFAULT_CONTROLLERS = tuple(n for n in CONTROLLER_NAMES if not CONTROLLERS[n].slow)
 # Thresholds that turn the paper's words into tests (stated in comparison.md with the outcome).
 CLOSE_RATIO = 1.5  # (a) "close": median view-2 error <= 1.5 x median view-1 error + CLOSE_SLACK_PX
@@ -128,13 +130,22 @@ def summarize_contender(episodes: list[dict]) -> dict:
         if eps:
             passed = sum(bool(e["success"]) for e in eps)
             free = sum(e["contact"] is False for e in eps)
-            out[f"{task}_rates"] = {
+            clearances = [e["min_clearance_m"] for e in eps if e["min_clearance_m"] is not None]
+            rates = {
                 "episodes": len(eps),
                 "passed": passed,
                 "success_rate": success_rate(passed, len(eps)).as_dict(),
                 "contact_free": free,
                 "contact_free_rate": success_rate(free, len(eps)).as_dict(),
+                "min_clearance_mm": 1e3 * min(clearances) if clearances else None,
+                "worst_final_shape_px": max(max(e["shape_err_px"]["final_max"]) for e in eps),
+                "worst_final_tip_mm": 1e3 * max(e["tip_err_m"]["final"] for e in eps),
+                "worst_chatter_periods": max(e["chatter_periods"] for e in eps),
             }
+            if task == "self_motion":
+                drifts = [e["tip_drift_max_m"] for e in eps if e.get("tip_drift_max_m") is not None]
+                rates["worst_tip_drift_mm"] = 1e3 * max(drifts) if drifts else None
+            out[f"{task}_rates"] = rates
     obst = [e for e in episodes if e["task"] == "obstacle"]
     if obst:
         out["obstacle"] = [

@@ -3,9 +3,11 @@
 Input is the comparison dict `run_compare` writes to comparison.json (harness/compare.py):
 "summary" (contender -> `summarize_contender`), "claims" (`paper_claims`), "protocol", "controllers",
 "witness" and "skipped". comparison.md holds one table row per contender (final shape error
-medians per view, tip, references within the bars, obstacle contact-free rate with its 95 %
-Wilson interval and minimum clearance, tracking, self-motion rate and worst drift), the witness
-row, the paper's claims with their verdicts, and what was skipped. boxplot_view1.png and
+medians per view, tip, references within the bars, tracking), then per certified task (obstacle,
+self-motion) a table with per contender the rate within the bars and the contact-free rate with
+their 95 % Wilson intervals, the closest 3D clearance, the worst error and the longest chatter
+run, the witnesses' numbers in the last row; the paper's claims with their verdicts, and what was
+skipped. boxplot_view1.png and
 boxplot_view2.png show the final max shape error per contender on a log axis, values below
 `PLOT_FLOOR_PX` drawn at it, with the 2 px regulation bar.
 """
@@ -56,11 +58,68 @@ def plot_boxplots(summary: dict, out: Path) -> list[Path]:
     return paths
 
 
-def _rate_cell(r: dict | None, key: str, word: str) -> str:
+def _rate_cell(r: dict | None, key: str) -> str:
     if not r:
         return "–"
     rate = r[f"{key}_rate"] if f"{key}_rate" in r else r["success_rate"]
-    return f"{r[key]}/{r['episodes']} {word} ({100 * rate['ci95_low']:.0f}–{100 * rate['ci95_high']:.0f} %)"
+    return f"{r[key]}/{r['episodes']} ({100 * rate['ci95_low']:.0f}–{100 * rate['ci95_high']:.0f} %)"
+
+
+TASK_TABLES = {  # the certified-instance tasks' tables: title and the column of the task's worst error
+    "obstacle": ("Obstacle-aware regulation", "worst final shape px / tip mm"),
+    "self_motion": ("Self-motion", "worst tip drift (mm)"),
+}
+
+
+def _worst(r: dict, task: str) -> str:
+    if task == "obstacle":
+        return f"{_f(r.get('worst_final_shape_px'))} / {_f(r.get('worst_final_tip_mm'))}"
+    return _f(r.get("worst_tip_drift_mm"))
+
+
+def _certified_table(c: dict) -> list[str]:
+    """comparison.md's tables of the certified tasks: per contender the rate within the bars and the
+    contact-free rate (95 % Wilson intervals), the closest 3D clearance, the worst error and the
+    longest chatter run; the instances' witnesses (the simulator's plans) in the last row."""
+    lines = []
+    witness = c.get("witness") or {}
+    for task, (title, worst) in TASK_TABLES.items():
+        rows = [(n, c["summary"].get(n, {}).get(f"{task}_rates")) for n in c["controllers"]]
+        rows = [(n, r) for n, r in rows if r]
+        if not rows:
+            continue
+        lines += [
+            "",
+            f"## {title} ({rows[0][1]['episodes']} certified instances)",
+            "",
+            f"| controller | within the bars (95 % CI) | contact-free (95 % CI) | closest 3D clearance (mm) | {worst} "
+            "| longest chatter run (periods) |",
+            "|---|---|---|---|---|---|",
+        ]
+        for name, r in rows:
+            lines.append(
+                f"| {name} | {_rate_cell(r, 'passed')} | {_rate_cell(r, 'contact_free')} | "
+                f"{_f(r.get('min_clearance_mm'), 1)} | {_worst(r, task)} | {r.get('worst_chatter_periods', '–')} |"
+            )
+        w = witness.get(task)
+        if w:
+            free = w["instances"] - w["contacts"]
+            lines.append(
+                f"| witness (simulator plan, the upper bound) | {w['within_bars']}/{w['instances']} | "
+                f"{free}/{w['instances']} | {w['min_clearance_mm']:.1f} | {_worst(w, task)} | – |"
+            )
+    return lines
+
+
+def _numbers(x) -> str:
+    """A claim's numbers as text, floats to 2 decimals (px)."""
+    if isinstance(x, float):
+        return f"{x:.2f}"
+    if isinstance(x, (list, tuple)):
+        return "[" + ", ".join(_numbers(v) for v in x) + "]"
+    if isinstance(x, dict):
+        return "{" + ", ".join(f"{k}: {_numbers(v)}" for k, v in x.items()) + "}"
+    return "–" if x is None else str(x)
 
 
 def _f(x, digits=2, scale=1.0):
@@ -78,43 +137,26 @@ def markdown(c: dict) -> str:
         "shape error = largest control-point distance in the view.",
         "",
         "| controller | final shape err view 1 median (px) | view 2 median (px) | tip final median (mm) "
-        "| references within bars | obstacle: contact-free (95 % CI), min clearance "
-        "| tracking max shape px / mean tip mm | self-motion: within bars (95 % CI), worst drift |",
-        "|---|---|---|---|---|---|---|---|",
+        "| references within bars | tracking max shape px / mean tip mm |",
+        "|---|---|---|---|---|---|",
     ]
     for name in c["controllers"]:
         d = s.get(name, {})
         med = d.get("median_final_shape_px") or [None, None]
-        obst = _rate_cell(d.get("obstacle_rates"), "contact_free", "contact-free")
-        clear = [o["min_clearance_m"] for o in d.get("obstacle", []) if o["min_clearance_m"] is not None]
-        if clear:
-            obst += f", min {_f(min(clear), 1, 1e3)} mm"
         trk = (
             "; ".join(f"{max(t['max_shape_px']):.1f} / {t['mean_tip_mm']:.1f}" for t in d.get("tracking", [])) or "n/a"
         )
-        sm = _rate_cell(d.get("self_motion_rates"), "passed", "passed")
-        drifts = [t["tip_drift_max_mm"] for t in d.get("self_motion", []) if t["tip_drift_max_mm"] is not None]
-        if drifts:
-            sm += f", worst drift {max(drifts):.1f} mm"
         lines.append(
             f"| {name} | {_f(med[0])} | {_f(med[1])} | {_f(d.get('median_final_tip_mm'))} | "
-            f"{d.get('regulation_passed', '–')}/{d.get('references', 0)} | {obst} | {trk} | {sm} |"
+            f"{d.get('regulation_passed', '–')}/{d.get('references', 0)} | {trk} |"
         )
-    w = c.get("witness") or {}
-    wo, ws = w.get("obstacle"), w.get("self_motion")
-    if wo or ws:
-        obst = "–"
-        if wo:
-            free = wo["instances"] - wo["contacts"]
-            obst = f"{free}/{wo['instances']} contact-free, min {wo['min_clearance_mm']:.1f} mm"
-        sm = "–"
-        if ws:
-            sm = f"{ws['within_bars']}/{ws['instances']} passed, worst drift {ws['worst_tip_drift_mm']:.1f} mm"
-        lines.append(f"| witness (simulator plan, upper bound) | – | – | – | – | {obst} | – | {sm} |")
+    lines += _certified_table(c)
     lines += ["", "## The paper's claims", ""]
     for cl in c["claims"]:
         verdict = {True: "reproduced", False: "not reproduced", None: "not tested"}[cl["reproduced"]]
-        lines.append(f"- ({cl['id']}) {cl['claim']}: **{verdict}**. Test: {cl['test']}; numbers: {cl['numbers']}")
+        lines.append(
+            f"- ({cl['id']}) {cl['claim']}: **{verdict}**. Test: {cl['test']}; numbers: {_numbers(cl['numbers'])}"
+        )
     skipped = {k: v for k, v in c.get("skipped", {}).items() if v}
     if skipped:
         lines += [

@@ -85,8 +85,77 @@ def test_compare_smoke_and_claims(tmp_path, tiny_tasks):
     refs = [[e["name"] for e in c["episodes"][n]] for n in c["controllers"]]
     assert refs[0] == refs[1]
     assert (out / "boxplot_view1.png").stat().st_size > 0 and (out / "boxplot_view2.png").stat().st_size > 0
-    assert "| oracle |" in (out / "comparison.md").read_text()
+    md = (out / "comparison.md").read_text()
+    assert "| oracle |" in md
+    for task, title in (
+        ("obstacle", "## Obstacle-aware regulation (1 certified instances)"),
+        ("self_motion", "## Self-motion (1 certified instances)"),
+    ):
+        assert title in md
+        for name in c["controllers"]:
+            r = c["summary"][name][f"{task}_rates"]
+            eps = [e for e in c["episodes"][name] if e["task"] == task]
+            assert r["passed"] == sum(e["success"] for e in eps) and r["episodes"] == 1
+            assert r["min_clearance_mm"] == pytest.approx(1e3 * eps[0]["min_clearance_m"])
+            assert r["worst_chatter_periods"] == eps[0]["chatter_periods"]
+        assert c["witness"][task]["instances"] == 1
+    assert md.count("| witness (simulator plan, the upper bound) | 1/1 | 1/1 |") == 2  # both witnesses pass
     assert all(cl["reproduced"] is None for cl in res["claims"])  # neither node nor dvik ran: not tested
+
+
+def test_comparison_tables_give_each_contender_its_rates_and_the_witness_beside():
+    def rates(passed, free, n=10, **kw):
+        return {
+            "episodes": n,
+            "passed": passed,
+            "success_rate": success_rate(passed, n).as_dict(),
+            "contact_free": free,
+            "contact_free_rate": success_rate(free, n).as_dict(),
+            **kw,
+        }
+
+    obst = rates(
+        9, 10, min_clearance_mm=4.56, worst_final_shape_px=2.5, worst_final_tip_mm=1.2, worst_chatter_periods=6
+    )
+    sm = rates(
+        0,
+        9,
+        min_clearance_mm=-1.1,
+        worst_tip_drift_mm=20.29,
+        worst_final_shape_px=9.0,
+        worst_final_tip_mm=3.0,
+        worst_chatter_periods=50,
+    )
+    c = {
+        "seed": 0,
+        "protocol": {"n_references": 0, "reference_duration_s": 10},
+        "controllers": ["node_mpc", "node"],
+        "summary": {"node_mpc": {"obstacle_rates": obst}, "node": {"self_motion_rates": sm}},
+        "claims": [],
+        "witness": {
+            "obstacle": {
+                "instances": 10,
+                "within_bars": 10,
+                "contacts": 0,
+                "min_clearance_mm": 5.3,
+                "worst_final_shape_px": 0.0,
+                "worst_final_tip_mm": 0.0,
+            },
+            "self_motion": {
+                "instances": 10,
+                "within_bars": 10,
+                "contacts": 0,
+                "min_clearance_mm": 12.1,
+                "worst_tip_drift_mm": 2.34,
+            },
+        },
+    }
+    md = markdown(c)
+    # 9 of 10: Wilson 60-98 %; 10 of 10: 72-100 %; 0 of 10: 0-28 %
+    assert "| node_mpc | 9/10 (60–98 %) | 10/10 (72–100 %) | 4.6 | 2.50 / 1.20 | 6 |" in md
+    assert "| node | 0/10 (0–28 %) | 9/10 (60–98 %) | -1.1 | 20.29 | 50 |" in md
+    assert "| witness (simulator plan, the upper bound) | 10/10 | 10/10 | 5.3 | 0.00 / 0.00 | – |" in md
+    assert "| witness (simulator plan, the upper bound) | 10/10 | 10/10 | 12.1 | 2.34 | – |" in md
 
 
 def test_paper_claims_follow_the_numbers():
