@@ -526,3 +526,70 @@ def test_the_moving_obstacles_velocity_is_the_slope_over_its_last_centres():
     assert track.centres_m.shape == (0, 3)
     with pytest.raises(ValueError, match="velocity_periods"):
         MpcConfig(velocity_periods=0)
+
+
+def _straight_shape(x_px: float) -> np.ndarray:
+    """x_s of a body from the base (128, 40) with p1..p6 on image column x_px, in both views."""
+    points = np.array([(x_px, 40.0 + 30.0 * (i + 1)) for i in range(6)])
+    return bezier.shape_vector([bezier.with_base(points, BASE_PX[v]) for v in range(2)])
+
+
+def test_clearance_is_the_ensembles_mean_less_kappa_std_and_follows_the_moving_obstacle():
+    from continuum_bench.control.clearance import image_clearance
+    from continuum_bench.control.obstacle import curve_weights
+
+    base = BASE_PX
+    # two members: the body at column 128 and at 130, both horizons of 3 periods; the obstacle at
+    # column 148 (20 px from the first member, 18 from the second), radius 5, half width 1
+    members = np.stack([np.broadcast_to(_straight_shape(x), (1, 3, SHAPE_DIM)) for x in (128.0, 130.0)])
+    centre = np.array([[148.0, 160.0], [148.0, 160.0]])
+    radius = np.array([5.0, 5.0])
+    still = np.zeros((2, 2))
+    for kappa in (0.0, 1.0, 2.5):
+        s = image_clearance(members, base, curve_weights(60), centre, still, radius, 1.0, kappa)
+        # mean distance 19, population std 1
+        np.testing.assert_allclose(s, np.full((1, 3), 19.0 - kappa - 5.0 - 1.0), atol=1e-9)
+    # the obstacle extrapolated at its image velocity: 2 px per period toward the body
+    toward = np.array([[-2.0, 0.0], [-2.0, 0.0]])
+    s = image_clearance(members, base, curve_weights(60), centre, toward, radius, 1.0, 1.0)
+    np.testing.assert_allclose(s[0], 19.0 - 1.0 - 6.0 - 2.0 * np.arange(1, 4), atol=1e-9)
+    # one view clear proves no contact: the larger of the two views' clearances counts
+    far = centre + np.array([[0.0, 0.0], [40.0, 0.0]])
+    s = image_clearance(members, base, curve_weights(60), far, still, radius, 1.0, 0.0)
+    np.testing.assert_allclose(s, np.full((1, 3), 59.0 - 6.0), atol=1e-9)
+
+
+def test_each_planning_period_warm_starts_from_the_last_best_plan_shifted_by_one(obstacle_px, monkeypatch):
+    import continuum_bench.control.mpc as mpc_module
+
+    calls = []
+    original = mpc_module.mpc_candidates.with_random_plans
+
+    def recording(rng, u, mean, fixed, *args):
+        calls.append({"hybrid": fixed[0].copy(), "warm": fixed[2].copy()})
+        return original(rng, u, mean, fixed, *args)
+
+    monkeypatch.setattr(mpc_module.mpc_candidates, "with_random_plans", recording)
+    ctl = LinearMpc(_LinearModels(), BASE_PX, HybridConfig(), MpcConfig(iterations=1), control_dt_s=DT_S)
+    s0, a, t0, c = _shape_map()
+    u_ref = np.zeros(N_INPUTS)
+    u_ref[0] = 1.0
+    u = np.zeros(N_INPUTS)
+    checked = 0
+    for _ in range(60):
+        before, best = len(calls), None if ctl._best is None else ctl._best.copy()
+        obs = {
+            "shape": s0 + a @ u,
+            "tip": t0 + c @ u,
+            "u": u,
+            "shape_ref": s0 + a @ u_ref,
+            "tip_ref": t0 + c @ u_ref,
+            "obstacle_px": obstacle_px,
+            "obstacle_radius_px": RADIUS_PX,
+        }
+        action, _ = ctl.predict(obs)
+        if len(calls) > before and best is not None:
+            np.testing.assert_array_equal(calls[-1]["warm"], np.concatenate([best[1:], best[-1:]]))
+            checked += 1
+        u = np.asarray(action, dtype=np.float64)
+    assert checked >= 5  # the planner planned in a row around the obstacle
