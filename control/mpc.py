@@ -528,13 +528,15 @@ class PredictiveController(HybridController):
 
     def _note_plan(self, avoid: bool, clearance: float, scene: dict | None, **extra) -> None:
         """Record in `last_terms` what this period's planning decided: whether it avoided (planned),
-        the sent plan's predicted clearance (px, or mm in 3D: `clearance_space`) and `extra` terms."""
+        the sent plan's predicted clearance (px, or mm in 3D: `clearance_space`), the margins it
+        kept (`margins`: soft, hard, in the same units) and `extra` terms."""
         self.last_terms = {
             **self.last_terms,
             "avoid": avoid,
             "mpc": True,
             "clearance": clearance,
             "clearance_space": self._space(scene),
+            "margins": self._margins(scene),
             **extra,
         }
 

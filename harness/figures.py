@@ -4,9 +4,11 @@
   episode and, with an obstacle, the instant of minimum clearance), rows view1 and view2, reference
   curve red solid, actual curve blue dashed (the colours of envs.drawing), a planning
   controller's predicted curves over its horizon purple dotted.
-- <name>_errors.png: shape error per view (px) and tip error (mm) against time, plus image
-  distance per view with the warning band and 3D clearance, with the obstacle mode and contact
-  shaded, when there is an obstacle.
+- <name>_errors.png: shape error per view (px) and tip error (mm) against time, plus, when there
+  is an obstacle, the paper's image distance d per view (closest backbone point to the obstacle's
+  image centre) with its warning band d_w, and the 3D clearance (robot surface to obstacle
+  surface) with the 3D margins a planning controller kept (soft margin shaded, hard margin
+  dashed; `EpisodeRecord.margin_m`), the obstacle mode and contact shaded.
 - <name>_tip.png: true tip path against the reference in three orthogonal projections (mm).
 - error_distributions.png: box plots of the per-step shape error per view and the tip error per
   task over all episodes (regulation: only the settled last 20 % of the steps).
@@ -181,7 +183,7 @@ def plot_errors(rec: EpisodeRecord, path: Path) -> Path:
                 alpha=0.08,
                 label=f"warning band (d_w = {WARNING_DISTANCE_PX:g} px)",
             )
-            ax.set_ylabel("image distance (px)")
+            ax.set_ylabel("image distance d (px)")
             ax.grid(alpha=0.3)
             ax2 = ax.twinx()
             ax2.plot(
@@ -193,6 +195,12 @@ def plot_errors(rec: EpisodeRecord, path: Path) -> Path:
                 label="3D clearance",
             )
             ax2.axhline(0.0, color="green", lw=0.6, ls=":")
+            margin = None if rec.margin_m is None else np.asarray(rec.margin_m, dtype=float) * 1e3
+            if margin is not None and np.isfinite(margin).any():  # what a planner kept, where it measured in 3D
+                ax2.fill_between(
+                    t, 0.0, margin[:, 0], step="mid", color="green", alpha=0.1, lw=0, label="planner's 3D margin"
+                )
+                ax2.step(t, margin[:, 1], where="mid", color="green", lw=0.8, ls="--", label="planner's hard margin")
             ax2.set_ylabel("3D clearance (mm)", color="green")
             handles = ax.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
             handles += [

@@ -50,6 +50,9 @@ class EpisodeRecord:
     hold_active: np.ndarray | None = None  # (T,) bool, the command held at a reached reference; None: not recorded
     probe_active: np.ndarray | None = None  # (T,) bool, the robot probed where the law stalled; None: not recorded
     guard_active: np.ndarray | None = None  # (T,) bool, the chatter guard held some input; None: not recorded
+    # (T, 2) m: the 3D clearance margins (soft, hard) the controller kept each period, NaN where it kept
+    # none in 3D (no obstacle seen, image-space clearance, no planner); None: not recorded
+    margin_m: np.ndarray | None = None
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)

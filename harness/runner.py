@@ -7,8 +7,9 @@ the encoder found it (`obstacle_px` (2, 2) px, NaN where not seen) and, for a co
 `needs_images`, the camera images and the reference pose's images. It then steps the env with
 the controller's action and records observations, simulator truth (when there is one) and the
 controller's obstacle mode (`last_terms["avoid"]`) and, for node_mpc, its hold, probe and
-chatter-guard periods (`last_terms["hold"]`, `last_terms["probe"]`, `last_terms["guard"]`) into an
-`EpisodeRecord`, with snapshots of both
+chatter-guard periods (`last_terms["hold"]`, `last_terms["probe"]`, `last_terms["guard"]`) and the
+3D clearance margins its planner kept (`last_terms["margins"]` where `last_terms["clearance_space"]`
+is "epipolar" or "3d") into an `EpisodeRecord`, with snapshots of both
 views at fixed fractions of the episode and, with an obstacle, at the instant of minimum 3D clearance
 (with the controller's planned horizon, `last_terms["plan_shape_px"]`, where it planned; where no
 chosen instant had one, the first instant that did is added).
@@ -31,6 +32,15 @@ from continuum_bench.harness.records import EpisodeRecord, Snapshot
 from continuum_bench.harness.video import VideoWriter
 
 SNAPSHOT_FRACTIONS = (0.0, 0.1, 0.3, 1.0)
+
+
+def _margin_m(terms: dict) -> tuple[float, float]:
+    """(soft, hard) m: the 3D clearance margins a planning controller kept this period (its
+    `last_terms`), NaN where it measured no 3D clearance."""
+    if terms.get("mpc") and terms.get("clearance_space") in ("epipolar", "3d") and "margins" in terms:
+        soft, hard = terms["margins"]
+        return 1e-3 * float(soft), 1e-3 * float(hard)
+    return np.nan, np.nan
 
 
 def _obstacle_px(info: dict, views) -> np.ndarray:
@@ -145,6 +155,7 @@ def run_episode(
             "hold",
             "probe",
             "guard",
+            "margin",
         )
     }
     snapshots = []
@@ -193,6 +204,7 @@ def run_episode(
             rows["hold"].append(bool(controller.last_terms.get("hold", False)))
             rows["probe"].append(bool(controller.last_terms.get("probe", False)))
             rows["guard"].append(bool(controller.last_terms.get("guard", False)))
+            rows["margin"].append(_margin_m(controller.last_terms))
             clearance = rows["clearance"][-1]
             closer = bool(np.isfinite(clearance) and clearance < closest_m)
             first_plan = planned is None and controller.last_terms.get("plan_shape_px") is not None
@@ -251,6 +263,7 @@ def run_episode(
         hold_active=np.asarray(rows["hold"], bool),
         probe_active=np.asarray(rows["probe"], bool),
         guard_active=np.asarray(rows["guard"], bool),
+        margin_m=np.asarray(rows["margin"], np.float64),
         wall_s=time.perf_counter() - t0,
         snapshots=snapshots,
         has_ground_truth=has_gt,

@@ -123,6 +123,13 @@ def test_eval_smoke_node_mpc_reports_rates(tmp_path, tiny_tasks):
         planned = any(f"snap{i}_planned_points" in d for i in range(int(d["n_snapshots"])))
         assert planned == bool(d["avoid_active"].any())
         assert (tmp_path / "out" / "figures" / f"{name}_views.png").is_file()
+        # the 3D margins it kept (the clearance figure draws them): where it planned in 3D
+        margin = d["margin_m"]
+        kept = np.isfinite(margin).all(axis=1)
+        assert kept[d["avoid_active"]].all()
+        c = MpcConfig()
+        assert set(np.round(1e3 * margin[kept, 1], 9)) <= {c.static_hard_mm, c.hard_margin_mm}
+        assert (margin[kept, 0] > margin[kept, 1]).all()
     assert np.load(tmp_path / "out" / "episodes" / "obstacle_00.npz")["avoid_active"].any()
     # self-motion starts on its reference: held from its first period until the obstacle is seen moving
     assert np.load(tmp_path / "out" / "episodes" / "self_motion_00.npz")["hold_active"][0]
