@@ -140,7 +140,9 @@ class MpcConfig:
     risk_std: float = 1.0  # κ of mean − κ std
     robot_half_width_px: float = 2.5
     curve_points: int = 30  # points on the discretized predicted curve (both views)
-    max_du_per_step: float = 0.15  # servo rate limit per period (as HybridConfig.max_du_per_step)
+    # largest command change per period (as HybridConfig.max_du_per_step), inside the simulated servos' own
+    # rate limit (350 °/s over ±60°: 0.29 per 0.05 s period)
+    max_du_per_step: float = 0.15
     hybrid_when_clear: bool = True
     detour_candidates: bool = True  # 2m ramp candidates besides the random samples (mpc_candidates.detours)
     staged_candidates: bool = True  # the hybrid law on one or two segments only (mpc_candidates.staged)
