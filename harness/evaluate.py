@@ -110,6 +110,19 @@ def summarize_witnesses(episodes: list[dict]) -> dict | None:
     return out
 
 
+def _predict_ms(episodes: list[dict]) -> dict | None:
+    """The controller's time per period over episodes: the median of their medians, the largest of
+    their 95th percentiles and the largest (ms); None where no episode recorded it."""
+    t = [e["predict_ms"] for e in episodes if e.get("predict_ms")]
+    if not t:
+        return None
+    return {
+        "median": float(np.median([x["median"] for x in t])),
+        "worst_p95": max(x["p95"] for x in t),
+        "max": max(x["max"] for x in t),
+    }
+
+
 def summarize(episodes: list[dict]) -> dict:
     out = {}
     for task in TASK_NAMES:
@@ -126,6 +139,7 @@ def summarize(episodes: list[dict]) -> dict:
             "min_clearance_mm": 1e3 * min(clearances) if clearances else None,
             "worst_chatter_periods": max(e["chatter_periods"] for e in eps),
             "chatter_guard_episodes": sum(bool(e.get("chatter_guard_periods")) for e in eps),
+            "predict_ms": _predict_ms(eps),
             "worst_final_shape_px": max(max(e["shape_err_px"]["final_max"]) for e in eps),
             "worst_max_shape_px": max(max(e["shape_err_px"]["max"]) for e in eps),
             "worst_final_tip_mm": 1e3 * max(e["tip_err_m"]["final"] for e in eps),

@@ -124,6 +124,14 @@ def episode_metrics(rec: EpisodeRecord) -> dict:
         "chatter_guard_periods": None if rec.guard_active is None else int(rec.guard_active.sum()),
         "tip_drift_max_m": None,
         "wall_s": float(rec.wall_s),
+        # wall time of the controller's predict per period (this machine, whatever else ran on it)
+        "predict_ms": None
+        if rec.predict_s is None or len(rec.predict_s) == 0
+        else {
+            "median": float(1e3 * np.median(rec.predict_s)),
+            "p95": float(1e3 * np.percentile(rec.predict_s, 95)),
+            "max": float(1e3 * np.max(rec.predict_s)),
+        },
     }
     if rec.task == "self_motion":
         start = rec.tip_true[0]

@@ -53,6 +53,7 @@ class EpisodeRecord:
     # (T, 2) m: the 3D clearance margins (soft, hard) the controller kept each period, NaN where it kept
     # none in 3D (no obstacle seen, image-space clearance, no planner); None: not recorded
     margin_m: np.ndarray | None = None
+    predict_s: np.ndarray | None = None  # (T,) s, wall time of the controller's predict each period; None: not recorded
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)

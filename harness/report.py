@@ -153,6 +153,7 @@ def _summary_table(episodes: list[dict]) -> list[str]:
         "tip drift (mm)",
         "success",
         "chatter (periods)",
+        "controller ms per period: median / p95",
         "wall (s)",
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(head)) + "|"]
@@ -179,6 +180,9 @@ def _summary_table(episodes: list[dict]) -> list[str]:
             _success_mark(m),
             str(m.get("chatter_periods", DASH))
             + (f" (guard held {m['chatter_guard_periods']})" if m.get("chatter_guard_periods") else ""),
+            f"{_num(_get(m, 'predict_ms', 'median'), 1)} / {_num(_get(m, 'predict_ms', 'p95'), 1)}"
+            if m.get("predict_ms")
+            else DASH,
             _num(m.get("wall_s"), 2),
         ]
         lines.append("| " + " | ".join(_cell(c) for c in row) + " |")
@@ -195,6 +199,7 @@ def _summary_table(episodes: list[dict]) -> list[str]:
                 _num(w.get("min_clearance_m"), 2, 1e3),
                 _num(w.get("tip_drift_max_m"), 2, 1e3) if m.get("task") == "self_motion" else DASH,
                 "✓" if w.get("within_bars") else "✗",
+                DASH,
                 DASH,
                 DASH,
             ]
@@ -214,6 +219,9 @@ def _bars_section(episodes: list[dict]) -> list[str]:
             status = f"**{passed} / {len(eps)} passed** (95 % Wilson interval {_interval(passed, len(eps))})"
             if task in ("obstacle", "self_motion"):
                 status += f", {contacts} with contact"
+                clear = [m["min_clearance_m"] for m in eps if m.get("min_clearance_m") is not None]
+                if clear:
+                    status += f", closest 3D clearance {1e3 * min(clear):.1f} mm"
         else:
             status = "no episodes"
         lines.append(f"- **{task}**: {bar_s}{extra}: {status}")
@@ -233,6 +241,13 @@ def _bars_section(episodes: list[dict]) -> list[str]:
             failed = [k for k, ok in (m.get("bars") or {}).items() if not ok]
             if failed:
                 lines.append(f"  - {m.get('name', DASH)} ✗: failed {', '.join(failed)}")
+    times = [m["predict_ms"] for m in episodes if m.get("predict_ms")]
+    if times:
+        lines.append(
+            f"- controller time per control period (wall clock of `predict` on this machine, every episode): "
+            f"median {np.median([t['median'] for t in times]):.1f} ms, the worst episode's 95th percentile "
+            f"{max(t['p95'] for t in times):.1f} ms, longest {max(t['max'] for t in times):.1f} ms"
+        )
     lines.append("")
     return lines
 

@@ -9,8 +9,8 @@ the controller's action and records observations, simulator truth (when there is
 controller's obstacle mode (`last_terms["avoid"]`) and, for node_mpc, its hold, probe and
 chatter-guard periods (`last_terms["hold"]`, `last_terms["probe"]`, `last_terms["guard"]`) and the
 3D clearance margins its planner kept (`last_terms["margins"]` where `last_terms["clearance_space"]`
-is "epipolar" or "3d") into an `EpisodeRecord`, with snapshots of both
-views at fixed fractions of the episode and, with an obstacle, at the instant of minimum 3D clearance
+is "epipolar" or "3d"), and the wall time of every `predict` call, into an `EpisodeRecord`, with
+snapshots of both views at fixed fractions of the episode and, with an obstacle, at the instant of minimum 3D clearance
 (with the controller's planned horizon, `last_terms["plan_shape_px"]`, where it planned; where no
 chosen instant had one, the first instant that did is added).
 """
@@ -156,6 +156,7 @@ def run_episode(
             "probe",
             "guard",
             "margin",
+            "predict_s",
         )
     }
     snapshots = []
@@ -176,7 +177,9 @@ def run_episode(
             if inst.obstacle_path_m is not None and k > 0:
                 env.set_obstacle(inst.obstacle_path_m[k])
             cobs = controller_observation(obs, info, inst, k, env, needs_images)
+            t_predict = time.perf_counter()
             action, _ = controller.predict(cobs, deterministic=True)
+            rows["predict_s"].append(time.perf_counter() - t_predict)
             obs, _, _, _, info = env.step(action)
             gt = info.get("ground_truth")
             rows["shape"].append(obs["shape"])
@@ -264,6 +267,7 @@ def run_episode(
         probe_active=np.asarray(rows["probe"], bool),
         guard_active=np.asarray(rows["guard"], bool),
         margin_m=np.asarray(rows["margin"], np.float64),
+        predict_s=np.asarray(rows["predict_s"], np.float64),
         wall_s=time.perf_counter() - t0,
         snapshots=snapshots,
         has_ground_truth=has_gt,

@@ -9,6 +9,7 @@ import pytest
 from continuum_bench.control.mpc import MpcConfig
 from continuum_bench.envs.tasks import TASKS
 from continuum_bench.harness.evaluate import EvalConfig, run_eval
+from continuum_bench.harness.records import EpisodeRecord
 from continuum_bench.harness.stats import wilson_interval
 
 
@@ -112,6 +113,11 @@ def test_eval_smoke_node_mpc_reports_rates(tmp_path, tiny_tasks):
         assert res["summary"][task] == summary
     assert all(isinstance(e["chatter_periods"], int) for e in metrics["episodes"])
     assert all(isinstance(e["chatter_guard_periods"], int) for e in metrics["episodes"])
+    # the controller's time per period is recorded for every episode and summarized (not judged here)
+    for e in metrics["episodes"]:
+        t = e["predict_ms"]
+        assert 0 < t["median"] <= t["p95"] <= t["max"]
+    assert "controller time per control period" in (tmp_path / "out" / "report.md").read_text()
     # every command node_mpc sent respects the rate limit and the bounds
     for name in ("obstacle_00", "self_motion_00"):
         u = np.load(tmp_path / "out" / "episodes" / f"{name}.npz")["u"]
@@ -124,6 +130,8 @@ def test_eval_smoke_node_mpc_reports_rates(tmp_path, tiny_tasks):
         assert planned == bool(d["avoid_active"].any())
         assert (tmp_path / "out" / "figures" / f"{name}_views.png").is_file()
         # the 3D margins it kept (the clearance figure draws them): where it planned in 3D
+        back = EpisodeRecord.load(tmp_path / "out" / "episodes" / f"{name}.npz")
+        assert back.margin_m.shape == (len(back.t_s), 2) and back.predict_s.shape == (len(back.t_s),)
         margin = d["margin_m"]
         kept = np.isfinite(margin).all(axis=1)
         assert kept[d["avoid_active"]].all()
@@ -142,7 +150,6 @@ def test_eval_smoke_node_mpc_reports_rates(tmp_path, tiny_tasks):
     for task in ("obstacle", "self_motion"):
         assert res["summary"][task]["witness"]["within_bars"] == 1
     assert "draws rejected for want of a witness" in report
-    from continuum_bench.harness.records import EpisodeRecord
 
     rec = EpisodeRecord.load(tmp_path / "out" / "episodes" / "obstacle_00.npz")
     t_closest = rec.t_s[int(np.nanargmin(rec.min_clearance_m))]
