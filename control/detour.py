@@ -123,10 +123,10 @@ def follow(ctrl, obs: dict, obstacle, scene: dict) -> np.ndarray | None:
         if ctrl._detour is None:
             ctrl._detour_wait, ctrl._detour_failed = d.retry_periods, True
             return None
-    if float(np.abs(ctrl._detour[0] - u).max()) > ctrl._step_cap + 1e-9:
+    if float(np.abs(ctrl._detour[0] - u).max()) > c.max_du_per_step + 1e-9:
         # another path sent the last command (a period without the 3D scene does not consult the
         # detour): the rest of the detour is continued from where the command is now
-        ctrl._detour = mpc_candidates.feasible(u, ctrl._detour[None], ctrl._step_cap)[0]
+        ctrl._detour = mpc_candidates.feasible(u, ctrl._detour[None], c.max_du_per_step)[0]
     window = ctrl._detour[: c.horizon]
     if len(window) < c.horizon:
         window = np.concatenate([window, np.repeat(window[-1:], c.horizon - len(window), axis=0)])

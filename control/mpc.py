@@ -29,12 +29,6 @@ ensemble member integrating its own trajectory, and scored:
   The approach is rate-limited (A(s), for the image clearance too): inside the margin a plan may
   close at most `approach_rate` of its clearance above the hard margin per period (a discrete-time
   control-barrier condition, penalized with `approach_weight`: `clearance.approach_penalty`).
-  Step cap near a static obstacle: while the measured shape's clearance is inside
-  `static_margin_mm`, every plan (and the command sent, whichever path computed it) changes the
-  command by at most `near_du_per_step` per period instead of `max_du_per_step`. The learned
-  models under-predict a fast step's motion, and the approach-rate condition holds only on the
-  predictions: over the eval episodes of 23 seeds, steps of 0.10–0.15 inside the margin closed up
-  to 13.7 mm in one period (one contact), steps under 0.05 at most 2.5 mm (docs/decisions.md §10l).
   Three dead-end remedies: while the planner has held the command (largest change under `stuck_du`)
   with the shape more than `stuck_shape_px` off, the soft margin relaxes linearly to
   `stuck_margin_mm` over `stuck_relax_periods`; from `ramp_stuck_periods` such periods on, the tip
@@ -168,8 +162,6 @@ class MpcConfig:
     static_margin_mm: float = 15.0  # m of the barrier, mm between the surfaces
     static_hard_mm: float = 3.0  # plans predicted closer are refused
     approach_rate: float | None = 0.3  # γ: share of its clearance above the hard margin a plan may close per period
-    # the command change cap per period while the measured clearance is inside `static_margin_mm`; None: off
-    near_du_per_step: float | None = 0.05
     approach_weight: float = 100.0  # per (mm or px)² of faster approach (clearance.approach_penalty)
     stuck_relax_periods: int = 20  # stuck (no command motion, shape off): margin relaxes over this many periods
     stuck_margin_mm: float = 6.0  # ... down to this
@@ -293,7 +285,6 @@ class PredictiveController(HybridController):
         self._plan: np.ndarray | None = None  # (H, 6) MPPI mean plan: the centre of the next samples
         self._best: np.ndarray | None = None  # (H, 6) the best plan sent last period: the next WARM candidate
         self._last_du = np.zeros(N_INPUTS)  # the command change sent last period
-        self._step_cap = self.mpc.max_du_per_step  # this period's cap on the command change (`_step_limit`)
         self._detour: np.ndarray | None = None  # (T, 6) the detour being followed (control/detour.py)
         self._detour_wait = 0  # periods before the next detour search
         self._detour_failed = False  # the last detour search found no path (a probe may start)
@@ -327,7 +318,7 @@ class PredictiveController(HybridController):
             return self.integrate(u, du * mask)
 
         u_hybrid = self.integrate(u, du)
-        out = mpc_candidates.detours(u, u_hybrid, c.horizon, self._step_cap) if c.detour_candidates else []
+        out = mpc_candidates.detours(u, u_hybrid, c.horizon, c.max_du_per_step) if c.detour_candidates else []
         out += mpc_candidates.staged(u, c.horizon, step) if c.staged_candidates else []
         if c.ramp_rate is not None and self._stuck >= c.ramp_stuck_periods:  # the goal: u̇/λ_s, J†e when static
             out.append(mpc_candidates.ramp(u, u + du / self.config.lambda_s, c.horizon, c.ramp_rate))
@@ -508,7 +499,7 @@ class PredictiveController(HybridController):
     def predict(self, obs: ControllerInput, state=None, episode_start=None, deterministic: bool = True):
         """SB3-style (action, state): the first command of the best predicted plan (module docstring)."""
         _, _, u = self._state(obs)
-        action = mpc_candidates.rate_limited(u, self._decide(obs), self._step_cap)
+        action = mpc_candidates.rate_limited(u, self._decide(obs), self.mpc.max_du_per_step)
         action = self._chatter(u, action, active=self._track.moved)  # around a moving obstacle (control/null_space.py)
         if self._chatter.acted:
             self.last_terms = {**self.last_terms, "guard": True}
@@ -588,20 +579,8 @@ class PredictiveController(HybridController):
         s = self._safety(ys, obstacle, scene)
         return bool(s[2:].min() >= self._margins(scene)[0])
 
-    def _step_limit(self, obs: ControllerInput, obstacle, scene: dict | None) -> float:
-        """This period's cap on the command change: `near_du_per_step` while the measured shape's
-        clearance from a static obstacle (3D, `scene`) is inside `static_margin_mm`, else
-        `max_du_per_step` (module docstring, "Step cap near a static obstacle")."""
-        c = self.mpc
-        if c.near_du_per_step is None or scene is None or scene.get("kind") != "static":
-            return c.max_du_per_step
-        shape, _, _ = self._state(obs)
-        s_now = float(self._safety(shape[None, None, None], obstacle, scene)[0, 0])
-        return min(c.near_du_per_step, c.max_du_per_step) if s_now < c.static_margin_mm else c.max_du_per_step
-
     def _decide(self, obs: ControllerInput) -> np.ndarray:
         c = self.mpc
-        self._step_cap = c.max_du_per_step
         _, _, u = self._state(obs)
         obstacle = self._obstacle(obs)
         static_scene = not self._track.moved
@@ -624,12 +603,10 @@ class PredictiveController(HybridController):
         u_tip = self.integrate(u, terms["du_p"])
         # the hybrid law's command, continued at the same rate (how the paper's law keeps moving)
         steps = np.arange(1, c.horizon + 1)[:, None]
-        known = bool(np.isfinite(obstacle[0]).all(axis=1).any())  # the obstacle seen in some view
-        scene = self._scene_3d(obs, obstacle) if known else None
-        lim = self._step_cap = self._step_limit(obs, obstacle, scene)
+        lim = c.max_du_per_step
         hybrid_plan = mpc_candidates.feasible(u, (u + steps * (u_hybrid - u))[None], lim)[0]
         tip_plan = mpc_candidates.feasible(u, (u + steps * (u_tip - u))[None], lim)[0]
-        if not known:
+        if not np.isfinite(obstacle[0]).all(axis=1).any():  # no obstacle known in either view
             self._plan = self._best = hybrid_plan
             self.last_terms = {**self.last_terms, "avoid": False, "mpc": False}
             return u_hybrid
@@ -637,6 +614,7 @@ class PredictiveController(HybridController):
         shift = (lambda p: np.concatenate([p[1:], p[-1:]])) if c.horizon > 1 else (lambda p: p)
         mean = hybrid_plan if self._plan is None else shift(self._plan)
         warm = hybrid_plan if self._best is None else shift(self._best)
+        scene = self._scene_3d(obs, obstacle)
         if self.detours.enabled and scene is not None and scene.get("kind") == "static":
             action = detour.follow(self, obs, obstacle, scene)
             if action is not None:

@@ -593,26 +593,3 @@ def test_each_planning_period_warm_starts_from_the_last_best_plan_shifted_by_one
             checked += 1
         u = np.asarray(action, dtype=np.float64)
     assert checked >= 5  # the planner planned in a row around the obstacle
-
-
-def test_inside_a_static_obstacles_margin_every_command_moves_at_most_the_near_cap(monkeypatch):
-    ctl = LinearMpc(_LinearModels(), BASE_PX, HybridConfig(), MpcConfig(), control_dt_s=DT_S)
-    c = ctl.mpc
-    s0, a, t0, cm = _shape_map()
-    obs = {"shape": s0, "tip": t0, "u": np.zeros(N_INPUTS)}
-    static, moving = {"kind": "static"}, {"kind": "moving"}
-    for s_now, scene, cap in (
-        (c.static_margin_mm - 0.1, static, c.near_du_per_step),  # inside the margin: the near cap
-        (c.static_margin_mm + 0.1, static, c.max_du_per_step),
-        (0.0, moving, c.max_du_per_step),  # a moving obstacle: control/null_space.py's own caps
-        (0.0, None, c.max_du_per_step),  # no 3D scene (uncalibrated cameras)
-    ):
-        monkeypatch.setattr(ctl, "_safety", lambda shapes, obstacle, scene, s=s_now: np.full((1, 1), s))
-        assert ctl._step_limit(obs, None, scene) == cap
-    off = LinearMpc(_LinearModels(), BASE_PX, HybridConfig(), MpcConfig(near_du_per_step=None), control_dt_s=DT_S)
-    monkeypatch.setattr(off, "_safety", lambda *args: np.zeros((1, 1)))
-    assert off._step_limit(obs, None, static) == c.max_du_per_step
-    # the command sent passes the period's cap, whatever path computed it
-    monkeypatch.setattr(ctl, "_decide", lambda obs: (setattr(ctl, "_step_cap", 0.05), np.full(N_INPUTS, 0.5))[1])
-    action, _ = ctl.predict({**obs, "shape_ref": s0, "tip_ref": t0})
-    np.testing.assert_allclose(action, np.full(N_INPUTS, 0.05), atol=1e-7)
