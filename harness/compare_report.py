@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from continuum_bench.harness.stats import success_rate
+
 PLOT_FLOOR_PX = 0.01  # px: the log axis's floor (an encoding identical to the reference's gives 0)
 
 
@@ -61,7 +63,7 @@ def plot_boxplots(summary: dict, out: Path) -> list[Path]:
 def _rate_cell(r: dict | None, key: str) -> str:
     if not r:
         return "–"
-    rate = r[f"{key}_rate"] if f"{key}_rate" in r else r["success_rate"]
+    rate = r[f"{key}_rate"] if f"{key}_rate" in r else success_rate(r[key], r["episodes"]).as_dict()
     return f"{r[key]}/{r['episodes']} ({100 * rate['ci95_low']:.0f}–{100 * rate['ci95_high']:.0f} %)"
 
 
@@ -77,6 +79,23 @@ def _worst(r: dict, task: str) -> str:
     return _f(r.get("worst_tip_drift_mm"))
 
 
+def _with_episode_numbers(d: dict, task: str) -> dict | None:
+    """A contender's `{task}_rates` with the closest clearance and worst drift filled in from its
+    per-episode lists where a comparison.json of schema 2 lacks them (None: the task did not run)."""
+    r = d.get(f"{task}_rates")
+    if not r:
+        return None
+    r = dict(r)
+    eps = d.get(task, [])
+    if "min_clearance_mm" not in r:
+        clear = [e["min_clearance_m"] for e in eps if e.get("min_clearance_m") is not None]
+        r["min_clearance_mm"] = 1e3 * min(clear) if clear else None
+    if task == "self_motion" and "worst_tip_drift_mm" not in r:
+        drifts = [e["tip_drift_max_mm"] for e in eps if e.get("tip_drift_max_mm") is not None]
+        r["worst_tip_drift_mm"] = max(drifts) if drifts else None
+    return r
+
+
 def _certified_table(c: dict) -> list[str]:
     """comparison.md's tables of the certified tasks: per contender the rate within the bars and the
     contact-free rate (95 % Wilson intervals), the closest 3D clearance, the worst error and the
@@ -84,13 +103,15 @@ def _certified_table(c: dict) -> list[str]:
     lines = []
     witness = c.get("witness") or {}
     for task, (title, worst) in TASK_TABLES.items():
-        rows = [(n, c["summary"].get(n, {}).get(f"{task}_rates")) for n in c["controllers"]]
+        rows = [(n, _with_episode_numbers(c["summary"].get(n, {}), task)) for n in c["controllers"]]
         rows = [(n, r) for n, r in rows if r]
         if not rows:
             continue
+        w = witness.get(task)
+        n_instances = w["instances"] if w else rows[0][1]["episodes"]
         lines += [
             "",
-            f"## {title} ({rows[0][1]['episodes']} certified instances)",
+            f"## {title} ({n_instances} certified instance{'s' if n_instances != 1 else ''})",
             "",
             f"| controller | within the bars (95 % CI) | contact-free (95 % CI) | closest 3D clearance (mm) | {worst} "
             "| longest chatter run (periods) |",
@@ -101,7 +122,6 @@ def _certified_table(c: dict) -> list[str]:
                 f"| {name} | {_rate_cell(r, 'passed')} | {_rate_cell(r, 'contact_free')} | "
                 f"{_f(r.get('min_clearance_mm'), 1)} | {_worst(r, task)} | {r.get('worst_chatter_periods', '–')} |"
             )
-        w = witness.get(task)
         if w:
             free = w["instances"] - w["contacts"]
             lines.append(
@@ -112,7 +132,7 @@ def _certified_table(c: dict) -> list[str]:
 
 
 def _numbers(x) -> str:
-    """A claim's numbers as text, floats to 2 decimals (px)."""
+    """A claim's numbers as text, floats to 2 decimals."""
     if isinstance(x, float):
         return f"{x:.2f}"
     if isinstance(x, (list, tuple)):

@@ -18,7 +18,7 @@ from continuum_bench.harness.metrics import BARS, episode_metrics
 from continuum_bench.harness.runner import run_episode, unsupported_reason
 from continuum_bench.harness.stats import success_rate
 
-RESULTS_SCHEMA_VERSION = 2  # 2: per-episode "witness" and "instance", per-task "witness"
+RESULTS_SCHEMA_VERSION = 3  # 2: per-episode "witness" and "instance", per-task "witness"; 3: "predict_ms"
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -8,7 +8,8 @@
   is an obstacle, the paper's image distance d per view (closest backbone point to the obstacle's
   image centre) with its warning band d_w, and the 3D clearance (robot surface to obstacle
   surface) with the 3D margins a planning controller kept (soft margin shaded, hard margin
-  dashed; `EpisodeRecord.margin_m`), the obstacle mode and contact shaded.
+  dashed; `EpisodeRecord.margin_m`: thresholds on the controller's own predicted clearance, drawn
+  against the simulator's true one), the obstacle mode and contact shaded.
 - <name>_tip.png: true tip path against the reference in three orthogonal projections (mm).
 - error_distributions.png: box plots of the per-step shape error per view and the tip error per
   task over all episodes (regulation: only the settled last 20 % of the steps).

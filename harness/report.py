@@ -245,7 +245,8 @@ def _bars_section(episodes: list[dict]) -> list[str]:
     if times:
         lines.append(
             f"- controller time per control period (wall clock of `predict` on this machine, every episode): "
-            f"median {np.median([t['median'] for t in times]):.1f} ms, the worst episode's 95th percentile "
+            f"the median of the episodes' medians {np.median([t['median'] for t in times]):.1f} ms, "
+            f"the worst episode's 95th percentile "
             f"{max(t['p95'] for t in times):.1f} ms, longest {max(t['max'] for t in times):.1f} ms"
         )
     lines.append("")

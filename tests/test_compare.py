@@ -11,7 +11,7 @@ from continuum_bench.envs.env import TendonRobotEnv
 from continuum_bench.envs.oracle import SimulatorJacobian
 from continuum_bench.harness.compare import CompareConfig, paper_claims, run_compare
 from continuum_bench.harness.compare_report import markdown
-from continuum_bench.harness.stats import success_rate
+from continuum_bench.harness.stats import success_rate, wilson_interval
 
 
 @pytest.fixture(scope="module")
@@ -88,8 +88,8 @@ def test_compare_smoke_and_claims(tmp_path, tiny_tasks):
     md = (out / "comparison.md").read_text()
     assert "| oracle |" in md
     for task, title in (
-        ("obstacle", "## Obstacle-aware regulation (1 certified instances)"),
-        ("self_motion", "## Self-motion (1 certified instances)"),
+        ("obstacle", "## Obstacle-aware regulation (1 certified instance)"),
+        ("self_motion", "## Self-motion (1 certified instance)"),
     ):
         assert title in md
         for name in c["controllers"]:
@@ -240,3 +240,28 @@ def test_law_option_reaches_every_hybrid_law_controller(proj_env):
         assert make_controller("node", models, proj_env, "exact", EvalConfig(law=law)).config.jacobian == "exact"
     with pytest.raises(ValueError, match="unknown law"):
         law_config("fastest")
+
+
+def test_a_schema_2_comparison_fills_clearance_and_drift_from_its_episodes_and_intervals_from_counts():
+    # schema 2 stored neither the rates' clearance, drift nor (in hand-made dicts) every interval
+    obst = {"episodes": 3, "passed": 1, "contact_free": 2, "success_rate": success_rate(1, 3).as_dict()}
+    sm = {"episodes": 1, "passed": 1, "contact_free": 1}
+    c = {
+        "seed": 0,
+        "protocol": {"n_references": 0, "reference_duration_s": 10},
+        "controllers": ["node"],
+        "summary": {
+            "node": {
+                "obstacle_rates": obst,
+                "obstacle": [{"min_clearance_m": m} for m in (0.004, -0.002, 0.01)],
+                "self_motion_rates": sm,
+                "self_motion": [{"tip_drift_max_mm": 2.5}],
+            }
+        },
+        "claims": [],
+    }
+    md = markdown(c)
+    low, high = (round(100 * x) for x in wilson_interval(2, 3))
+    assert f"| node | 1/3 (6–79 %) | 2/3 ({low}–{high} %) | -2.0 | – / – | – |" in md
+    assert "| node | 1/1 (21–100 %) | 1/1 (21–100 %) | – | 2.50 | – |" in md
+    assert "## Self-motion (1 certified instance)" in md
