@@ -52,6 +52,7 @@ from continuum_bench.harness.evaluate import (
     check_checkpoints,
     check_torch_threads,
     instance_metrics,
+    summarize,
     summarize_witnesses,
 )
 from continuum_bench.harness.metrics import episode_metrics
@@ -125,22 +126,20 @@ def summarize_contender(episodes: list[dict]) -> dict:
                 "regulation_passed": int(sum(e["success"] for e in refs)),
             }
         )
+    tasks = summarize(episodes)  # eval's per-task numbers (harness/evaluate.py)
     for task in ("obstacle", "self_motion"):
         eps = [e for e in episodes if e["task"] == task]
         if eps:
-            passed = sum(bool(e["success"]) for e in eps)
+            t = tasks[task]
             free = sum(e["contact"] is False for e in eps)
-            clearances = [e["min_clearance_m"] for e in eps if e["min_clearance_m"] is not None]
             rates = {
-                "episodes": len(eps),
-                "passed": passed,
-                "success_rate": success_rate(passed, len(eps)).as_dict(),
+                **{k: t[k] for k in ("episodes", "passed", "success_rate")},
                 "contact_free": free,
                 "contact_free_rate": success_rate(free, len(eps)).as_dict(),
-                "min_clearance_mm": 1e3 * min(clearances) if clearances else None,
-                "worst_final_shape_px": max(max(e["shape_err_px"]["final_max"]) for e in eps),
-                "worst_final_tip_mm": 1e3 * max(e["tip_err_m"]["final"] for e in eps),
-                "worst_chatter_periods": max(e["chatter_periods"] for e in eps),
+                **{
+                    k: t[k]
+                    for k in ("min_clearance_mm", "worst_final_shape_px", "worst_final_tip_mm", "worst_chatter_periods")
+                },
             }
             if task == "self_motion":
                 drifts = [e["tip_drift_max_m"] for e in eps if e.get("tip_drift_max_m") is not None]

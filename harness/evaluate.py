@@ -14,7 +14,7 @@ from continuum_bench.envs.tasks import DEFAULT_EPISODES, TASK_NAMES, TaskConfig,
 from continuum_bench.envs.witness import WITNESS_BARS
 from continuum_bench.harness.cache import ensure_selfmodels
 from continuum_bench.harness.contenders import CONTROLLERS, make_controller
-from continuum_bench.harness.metrics import BARS, episode_metrics
+from continuum_bench.harness.metrics import BARS, episode_metrics, predict_ms_summary
 from continuum_bench.harness.runner import run_episode, unsupported_reason
 from continuum_bench.harness.stats import success_rate
 
@@ -110,19 +110,6 @@ def summarize_witnesses(episodes: list[dict]) -> dict | None:
     return out
 
 
-def _predict_ms(episodes: list[dict]) -> dict | None:
-    """The controller's time per period over episodes: the median of their medians, the largest of
-    their 95th percentiles and the largest (ms); None where no episode recorded it."""
-    t = [e["predict_ms"] for e in episodes if e.get("predict_ms")]
-    if not t:
-        return None
-    return {
-        "median": float(np.median([x["median"] for x in t])),
-        "worst_p95": max(x["p95"] for x in t),
-        "max": max(x["max"] for x in t),
-    }
-
-
 def summarize(episodes: list[dict]) -> dict:
     out = {}
     for task in TASK_NAMES:
@@ -139,7 +126,7 @@ def summarize(episodes: list[dict]) -> dict:
             "min_clearance_mm": 1e3 * min(clearances) if clearances else None,
             "worst_chatter_periods": max(e["chatter_periods"] for e in eps),
             "chatter_guard_episodes": sum(bool(e.get("chatter_guard_periods")) for e in eps),
-            "predict_ms": _predict_ms(eps),
+            "predict_ms": predict_ms_summary(eps),
             "worst_final_shape_px": max(max(e["shape_err_px"]["final_max"]) for e in eps),
             "worst_max_shape_px": max(max(e["shape_err_px"]["max"]) for e in eps),
             "worst_final_tip_mm": 1e3 * max(e["tip_err_m"]["final"] for e in eps),

@@ -140,6 +140,19 @@ def episode_metrics(rec: EpisodeRecord) -> dict:
     return m
 
 
+def predict_ms_summary(episodes: list[dict]) -> dict | None:
+    """The controller's time per period over episodes: the median of their medians, the largest of
+    their 95th percentiles and the largest (ms); None where no episode recorded it."""
+    t = [e["predict_ms"] for e in episodes if e.get("predict_ms")]
+    if not t:
+        return None
+    return {
+        "median": float(np.median([x["median"] for x in t])),
+        "worst_p95": max(x["p95"] for x in t),
+        "max": max(x["max"] for x in t),
+    }
+
+
 def _judge(task: str, m: dict) -> tuple[bool, dict]:
     """Whether the episode meets the benchmark's bars (`BARS`), and each check by name."""
     b = BARS[task]

@@ -241,13 +241,12 @@ def _bars_section(episodes: list[dict]) -> list[str]:
             failed = [k for k, ok in (m.get("bars") or {}).items() if not ok]
             if failed:
                 lines.append(f"  - {m.get('name', DASH)} ✗: failed {', '.join(failed)}")
-    times = [m["predict_ms"] for m in episodes if m.get("predict_ms")]
+    times = metrics.predict_ms_summary(episodes)
     if times:
         lines.append(
             f"- controller time per control period (wall clock of `predict` on this machine, every episode): "
-            f"the median of the episodes' medians {np.median([t['median'] for t in times]):.1f} ms, "
-            f"the worst episode's 95th percentile "
-            f"{max(t['p95'] for t in times):.1f} ms, longest {max(t['max'] for t in times):.1f} ms"
+            f"the median of the episodes' medians {times['median']:.1f} ms, the worst episode's 95th percentile "
+            f"{times['worst_p95']:.1f} ms, longest {times['max']:.1f} ms"
         )
     lines.append("")
     return lines
