@@ -131,8 +131,9 @@ def follow(ctrl, obs: dict, obstacle, scene: dict) -> np.ndarray | None:
     if len(window) < c.horizon:
         window = np.concatenate([window, np.repeat(window[-1:], c.horizon - len(window), axis=0)])
     hold = np.repeat(u[None], c.horizon, axis=0)
-    ys, _ = ctrl._rollout(obs, np.stack([window, hold]))
-    s = ctrl._safety(ys, obstacle, scene)[0]
+    plans = np.stack([window, hold])
+    ys, _ = ctrl._rollout(obs, plans)
+    s = ctrl._plan_safety(obs, plans, ys, obstacle, scene)[0]
     if s.min() < ctrl._margins(scene)[1]:
         ctrl._detour, ctrl._detour_wait = None, d.retry_periods
         return None
@@ -160,7 +161,7 @@ def search(ctrl, obs: dict, obstacle, scene: dict) -> np.ndarray | None:
     hold = np.repeat(u[None, None], paths.shape[1], axis=1)
     plans = np.concatenate([paths[:1], hold, paths[1:]])  # HOLD in row 1, as `_rollout` expects
     ys, _ = ctrl._rollout(obs, plans)
-    s = ctrl._safety(ys, obstacle, scene)
+    s = ctrl._plan_safety(obs, plans, ys, obstacle, scene)
     err = rms_px(ys.mean(0)[:, -1] - ref)  # (K,) px
     ok = (s.min(-1) >= ctrl._margins(scene)[1]) & (err < float(rms_px(shape - ref)) - 1.0)
     ok[HOLD] = False

@@ -29,6 +29,11 @@ ensemble member integrating its own trajectory, and scored:
   The approach is rate-limited (A(s), for the image clearance too): inside the margin a plan may
   close at most `approach_rate` of its clearance above the hard margin per period (a discrete-time
   control-barrier condition, penalized with `approach_weight`: `clearance.approach_penalty`).
+  Step error: the models under-predict a large step's motion near the obstacle (one period of a
+  0.15 step fell up to 24 mm more than predicted, 13 mm at the 99th percentile; under 0.05, 2 mm),
+  so every plan's first-step clearance is lowered by `step_error_mm` per unit of its largest
+  command change before the barrier, the approach rate and the hard margin judge it: a robust
+  form of the condition, for the one step that is sent before the next measurement.
   Three dead-end remedies: while the planner has held the command (largest change under `stuck_du`)
   with the shape more than `stuck_shape_px` off, the soft margin relaxes linearly to
   `stuck_margin_mm` over `stuck_relax_periods`; from `ramp_stuck_periods` such periods on, the tip
@@ -161,6 +166,9 @@ class MpcConfig:
     static_clearance: str = "epipolar"  # "epipolar": the image bound or the curves' own epipolar 3D bound; "image"
     static_margin_mm: float = 15.0  # m of the barrier, mm between the surfaces
     static_hard_mm: float = 3.0  # plans predicted closer are refused
+    # static obstacle: a plan's first-step clearance is lowered by this many mm per unit of its largest
+    # command change (the models' one-period error on large steps; module docstring, "Step error"); 0: off
+    step_error_mm: float = 80.0
     approach_rate: float | None = 0.3  # γ: share of its clearance above the hard margin a plan may close per period
     approach_weight: float = 100.0  # per (mm or px)² of faster approach (clearance.approach_penalty)
     stuck_relax_periods: int = 20  # stuck (no command motion, shape off): margin relaxes over this many periods
@@ -210,6 +218,7 @@ class MpcConfig:
             raise ValueError(f"approach_rate must be in (0, 1] or None, got {self.approach_rate}")
         for name in (
             "approach_weight",
+            "step_error_mm",
             "noise_std",
             "shape_weight",
             "shape_weight_near_obstacle",
@@ -387,6 +396,17 @@ class PredictiveController(HybridController):
             )
         return self._clearance_3d(shapes, scene)
 
+    def _plan_safety(self, obs: ControllerInput, plans: np.ndarray, ys: np.ndarray, obstacle, scene: dict | None):
+        """s (K, H) of (K, H, 6) plans from their predicted shapes ys (E, K, H, 24): `_safety`, with
+        the first step's clearance lowered by `step_error_mm` per unit of its largest command change
+        around a static obstacle (epipolar clearance, mm; module docstring, "Step error")."""
+        s = self._safety(ys, obstacle, scene)
+        if self.mpc.step_error_mm > 0 and self._space(scene) == "epipolar":
+            _, _, u = self._state(obs)
+            s = s.copy()
+            s[:, 0] -= self.mpc.step_error_mm * np.abs(plans[:, 0] - u).max(-1)
+        return s
+
     @staticmethod
     def _space(scene: dict | None) -> str:
         """What `_safety` measured: "image" (px), "epipolar" (mm, static obstacle) or "3d" (mm, moving)."""
@@ -468,7 +488,7 @@ class PredictiveController(HybridController):
         """J (K,), every member's predicted shapes (E, K, H, 24) and s (K, H) of (K, H, 6) plans
         (row HOLD the held command: the delta predictions need it)."""
         ys, yp = self._rollout(obs, plans)
-        s = self._safety(ys, obstacle, scene)
+        s = self._plan_safety(obs, plans, ys, obstacle, scene)
         shape_term, other = self._tracking_costs(obs, plans, ys, yp)
         cost = self.mpc.shape_weight_near_obstacle * shape_term + other + self._barrier(s, scene).sum(-1)
         return cost + self._approach(obs, s, obstacle, scene), ys, s
@@ -525,12 +545,21 @@ class PredictiveController(HybridController):
         ensemble's predicted shapes (E, K, H, 24)) is predicted clear of the margin."""
         self._plan = self._best = hybrid_plan
         # plan_shape_px (H, 24): the checked plan's predicted shapes (figures draw them)
-        self._note_plan(False, float(s[HYBRID].min()), scene, plan_shape_px=ys[:, HYBRID].mean(0))
+        self._note_plan(
+            False,
+            float(s[HYBRID].min()),
+            scene,
+            plan_shape_px=ys[:, HYBRID].mean(0),
+            clearance_next=float(s[HYBRID, 0]),
+            clearance_now=float(s[HOLD, 0]),
+        )
         return u_hybrid
 
     def _note_plan(self, avoid: bool, clearance: float, scene: dict | None, **extra) -> None:
         """Record in `last_terms` what this period's planning decided: whether it avoided (planned),
-        the sent plan's predicted clearance (px, or mm in 3D: `clearance_space`), the margins it
+        the sent plan's predicted clearance over the horizon (px, or mm in 3D: `clearance_space`;
+        where given, after its first period as judged, `clearance_next`, and the held command's,
+        `clearance_now`: the measured shape's with delta predictions), the margins it
         kept (`margins`: soft, hard, in the same units) and `extra` terms."""
         self.last_terms = {
             **self.last_terms,
@@ -576,7 +605,7 @@ class PredictiveController(HybridController):
         plans = np.concatenate([np.stack([hold, hold]), self._probe.plans(u, self.mpc.horizon)])  # rows HYBRID, HOLD
         scene = self._scene_3d(obs, obstacle)
         ys, _ = self._rollout(obs, plans)
-        s = self._safety(ys, obstacle, scene)
+        s = self._plan_safety(obs, plans, ys, obstacle, scene)
         return bool(s[2:].min() >= self._margins(scene)[0])
 
     def _decide(self, obs: ControllerInput) -> np.ndarray:
@@ -624,8 +653,9 @@ class PredictiveController(HybridController):
         # the hybrid law's plan alone first: far from the obstacle nothing else is needed; while the
         # last period planned, the check is made on the batch's HYBRID row instead (one solve fewer)
         if c.hybrid_when_clear and not planning:
-            ys, _ = self._rollout(obs, np.stack([hybrid_plan, hold]))
-            s = self._safety(ys, obstacle, scene)
+            plans = np.stack([hybrid_plan, hold])
+            ys, _ = self._rollout(obs, plans)
+            s = self._plan_safety(obs, plans, ys, obstacle, scene)
             if s[HYBRID].min() >= self._margins(scene)[0]:
                 return self._hybrid_clear(hybrid_plan, u_hybrid, s, ys, scene)
         structured = self._structured(obs, u, du, js, jp)
@@ -655,7 +685,15 @@ class PredictiveController(HybridController):
         self._best = best_plan
         self._plan = mpc_candidates.feasible(u, mean[None], lim)[0]
         # plan_shape_px (H, 24): the sent plan's predicted shapes (figures draw them)
-        self._note_plan(True, float(s_best.min()), scene, cost=best_cost, plan_shape_px=best_pred)
+        self._note_plan(
+            True,
+            float(s_best.min()),
+            scene,
+            cost=best_cost,
+            plan_shape_px=best_pred,
+            clearance_next=float(s_best[0]),
+            clearance_now=float(s[HOLD, 0]),
+        )
         if c.body_step_cap is None or scene is None or scene.get("kind") == "static":
             return best_plan[0]
         body = tip_null @ (best_plan[0] - u)

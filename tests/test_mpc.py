@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM
+from continuum_bench.control.clearance import CONTACT_COST
 from continuum_bench.control.hold import HoldConfig
 from continuum_bench.control.hybrid import HybridConfig, HybridController
 from continuum_bench.control.mpc import MpcConfig, PredictiveController
@@ -593,3 +594,38 @@ def test_each_planning_period_warm_starts_from_the_last_best_plan_shifted_by_one
             checked += 1
         u = np.asarray(action, dtype=np.float64)
     assert checked >= 5  # the planner planned in a row around the obstacle
+
+
+def test_a_large_first_step_near_a_static_obstacle_is_judged_with_its_step_error():
+    """Around a static obstacle (epipolar clearance, mm) the first step's clearance is lowered by
+    `step_error_mm` per unit of its largest command change: a 0.15 step predicted 10 mm clear is
+    a predicted contact at 80 mm per unit (10 − 12 < 3 mm), the held command and a 0.05 step are
+    not; elsewhere (image or moving-obstacle clearance) nothing changes."""
+    s0, _, t0, _ = _shape_map()
+    obs = {"shape": s0, "tip": t0, "u": np.zeros(N_INPUTS), "shape_ref": s0, "tip_ref": t0}
+    plans = np.zeros((3, 10, N_INPUTS))  # rows HYBRID, HOLD and a small step
+    plans[0, :, 0] = 0.15
+    plans[2, :, 1] = 0.05
+    static = {"kind": "static"}
+
+    def judged(step_error_mm: float, scene) -> tuple[np.ndarray, np.ndarray]:
+        ctl = LinearMpc(
+            _LinearModels(), BASE_PX, HybridConfig(), MpcConfig(step_error_mm=step_error_mm), control_dt_s=DT_S
+        )
+        ctl._safety = lambda ys, obstacle, scene: np.full(ys.shape[1:3], 10.0)  # every plan predicted 10 mm clear
+        ys, _ = ctl._rollout(obs, plans)
+        s = ctl._plan_safety(obs, plans, ys, None, scene)
+        cost, _, _ = ctl._score(obs, plans, None, scene)
+        return s, cost
+
+    s, cost = judged(80.0, static)
+    np.testing.assert_allclose(s[:, 0], [10.0 - 12.0, 10.0, 10.0 - 4.0])
+    np.testing.assert_allclose(s[:, 1:], 10.0)  # the later steps are judged where they are predicted
+    assert cost[0] >= CONTACT_COST > cost[1] and cost[2] < CONTACT_COST
+    s_off, cost_off = judged(0.0, static)
+    np.testing.assert_allclose(s_off, 10.0)
+    assert cost_off.max() < CONTACT_COST
+    for scene in (None, {"kind": "3d"}):  # the image clearance (px); a moving obstacle
+        np.testing.assert_allclose(judged(80.0, scene)[0], 10.0)
+    with pytest.raises(ValueError, match="step_error_mm"):
+        MpcConfig(step_error_mm=-1.0)
