@@ -30,10 +30,11 @@ ensemble member integrating its own trajectory, and scored:
   close at most `approach_rate` of its clearance above the hard margin per period (a discrete-time
   control-barrier condition, penalized with `approach_weight`: `clearance.approach_penalty`).
   Step error: the models under-predict a large step's motion near the obstacle (one period of a
-  0.15 step fell up to 24 mm more than predicted, 13 mm at the 99th percentile; under 0.05, 2 mm),
-  so every plan's first-step clearance is lowered by `step_error_mm` per unit of its largest
-  command change before the barrier, the approach rate and the hard margin judge it: a robust
-  form of the condition, for the one step that is sent before the next measurement.
+  0.15 step fell up to 24 mm more than predicted, 7.7 mm at the 95th percentile; under 0.05,
+  2 mm at the 99th), so every plan's first-step clearance is lowered by `step_error_mm` per unit
+  of its largest command change before the barrier, the approach rate and the hard margin judge
+  it (and before the check that sends the hybrid law as it is): a robust form of the condition,
+  for the one step that is sent before the next measurement.
   Three dead-end remedies: while the planner has held the command (largest change under `stuck_du`)
   with the shape more than `stuck_shape_px` off, the soft margin relaxes linearly to
   `stuck_margin_mm` over `stuck_relax_periods`; from `ramp_stuck_periods` such periods on, the tip
@@ -168,7 +169,7 @@ class MpcConfig:
     static_hard_mm: float = 3.0  # plans predicted closer are refused
     # static obstacle: a plan's first-step clearance is lowered by this many mm per unit of its largest
     # command change (the models' one-period error on large steps; module docstring, "Step error"); 0: off
-    step_error_mm: float = 80.0
+    step_error_mm: float = 40.0
     approach_rate: float | None = 0.3  # γ: share of its clearance above the hard margin a plan may close per period
     approach_weight: float = 100.0  # per (mm or px)² of faster approach (clearance.approach_penalty)
     stuck_relax_periods: int = 20  # stuck (no command motion, shape off): margin relaxes over this many periods
