@@ -19,7 +19,9 @@ Image clearance (`image_clearance`, px)
     from its two image centres (velocity: the least-squares slope of its last triangulated centres;
     radius: its image radius over the image scale there, mean of the views). `clearance_3d` matches the
     predicted curves of both views point to point with that correspondence, triangulates them, and
-    returns s_k = min distance to the extrapolated centre − obstacle radius − the robot's radius.
+    returns s_k = min distance to the extrapolated centre − obstacle radius − the robot's radius;
+    with a sweep of L periods, the distance to the segment from the centre extrapolated to step k
+    to the centre extrapolated to step k + L (`swept_distance`).
     Two overlapping views do not mean contact (docs/decisions.md §10a).
 
 Barrier (`barrier`)
@@ -161,10 +163,16 @@ def centre_velocity(centres_m: np.ndarray) -> np.ndarray:
 
 
 def clearance_3d(
-    shapes: np.ndarray, base_px: np.ndarray, scene: dict, robot_radius_m: float, risk_std: float
+    shapes: np.ndarray,
+    base_px: np.ndarray,
+    scene: dict,
+    robot_radius_m: float,
+    risk_std: float,
+    sweep_periods: int = 0,
 ) -> np.ndarray:
     """s (K, H) mm: pessimistic 3D distance between the triangulated predicted backbone and the
-    obstacle sphere of `scene` (from `scene_3d`), less the robot's radius."""
+    obstacle sphere of `scene` (from `scene_3d`), less the robot's radius. With `sweep_periods` L > 0
+    the obstacle of step k is the capsule its extrapolated centre sweeps from step k to step k + L."""
     cps = bezier.split_shape_vector(shapes)  # (E, K, H, 2, 6, 2)
     h = shapes.shape[2]
     x1 = np.stack(_coords(cps, base_px, scene["w1"], 0), axis=-1)  # (E, K, H, P, 2)
@@ -172,9 +180,20 @@ def clearance_3d(
     pts = triangulate_batch(x1, x2, scene["cameras"])  # (E, K, H, P, 3)
     steps = np.arange(1, h + 1)[:, None]
     centre = scene["centre_m"] + steps * scene["velocity_m"]  # (H, 3)
-    dist = np.linalg.norm(pts - centre[None, None, :, None, :], axis=-1).min(-1)  # (E, K, H)
+    sweep = sweep_periods * np.asarray(scene["velocity_m"], dtype=np.float64)
+    dist = swept_distance(pts - centre[None, None, :, None, :], sweep).min(-1)  # (E, K, H)
     d = (dist - scene["radius_m"] - robot_radius_m) * 1e3
     return _pessimistic(d, risk_std)
+
+
+def swept_distance(rel_m: np.ndarray, sweep_m: np.ndarray) -> np.ndarray:
+    """(...) m: distance of points `rel_m` (..., 3), relative to a centre, to the segment from that
+    centre to centre + `sweep_m` (3,) (the centre alone where the sweep is 0)."""
+    length2 = float(sweep_m @ sweep_m)
+    if length2 == 0.0:
+        return np.linalg.norm(rel_m, axis=-1)
+    t = np.clip((rel_m @ sweep_m) / length2, 0.0, 1.0)
+    return np.linalg.norm(rel_m - t[..., None] * sweep_m, axis=-1)
 
 
 def barrier(s: np.ndarray, weight: float, margin: float, hard: float) -> np.ndarray:

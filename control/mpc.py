@@ -52,7 +52,10 @@ ensemble member integrating its own trajectory, and scored:
     mean contact (docs/decisions.md §10a), and a 20 mm margin starts the body moving early and slowly;
     the obstacle is extrapolated with the least-squares slope of its triangulated centres over the
     last `velocity_periods` periods (a triangulation jump of 1 mm in one period, extrapolated over
-    the horizon, would otherwise move the predicted obstacle by 10 mm);
+    the horizon, would otherwise move the predicted obstacle by 10 mm); and the obstacle of each
+    step is the capsule its extrapolated centre sweeps over the next `sweep_periods` periods, so
+    that a body in the obstacle's path is judged by where the obstacle is going and gives way to
+    the side, not ahead of it along its path until it is cornered (docs/decisions.md §10n);
   * the command sent (`moving_body="descent"`, control/null_space.py) is the tip law's step on a
     tip Jacobian corrected online from the measured response (Broyden), plus a body step in that
     Jacobian's null space down the predicted cost (central differences of ramped plans, with the
@@ -161,6 +164,7 @@ class MpcConfig:
     clearance_margin_mm: float = 20.0  # m of the barrier in 3D, mm between the surfaces
     hard_margin_mm: float = 7.0  # plans predicted closer in 3D are refused (covers the reconstruction error)
     robot_radius_m: float = 0.009  # the spacer disks' radius (assets/robot.xml)
+    sweep_periods: int = 30  # each step's obstacle: the capsule its centre sweeps over this many more periods
     velocity_periods: int = 4  # the 3D velocity: least-squares slope over this many periods (1: the last two centres)
     reconstruction_points: int = 6  # view-1 samples per Bézier segment of the triangulated curves
     # a static obstacle with calibrated cameras (module docstring, "Static obstacle")
@@ -190,9 +194,10 @@ class MpcConfig:
         n = self.rollout_rk4_steps
         if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
             raise ValueError(f"rollout_rk4_steps must be an integer >= 1 or None, got {n!r}")
-        r = self.ramp_stuck_periods
-        if isinstance(r, bool) or not isinstance(r, int) or r < 0:
-            raise ValueError(f"ramp_stuck_periods must be an integer >= 0, got {r!r}")
+        for name in ("ramp_stuck_periods", "sweep_periods"):
+            r = getattr(self, name)
+            if isinstance(r, bool) or not isinstance(r, int) or r < 0:
+                raise ValueError(f"{name} must be an integer >= 0, got {r!r}")
         if self.prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
         if self.static_clearance not in STATIC_CLEARANCES:
@@ -347,7 +352,8 @@ class PredictiveController(HybridController):
     def _clearance_3d(self, shapes: np.ndarray, scene: dict) -> np.ndarray:
         """Safety measure s (K, H) mm: pessimistic 3D distance between the triangulated predicted
         backbone and the obstacle sphere (control/clearance.py)."""
-        return clearance.clearance_3d(shapes, self.base_px, scene, self.mpc.robot_radius_m, self.mpc.risk_std)
+        c = self.mpc
+        return clearance.clearance_3d(shapes, self.base_px, scene, c.robot_radius_m, c.risk_std, c.sweep_periods)
 
     def _scene_3d(self, obs: ControllerInput, obstacle) -> dict | None:
         """What the 3D clearance needs this period (`clearance.scene_3d`), or None (image clearance)

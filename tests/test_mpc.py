@@ -149,6 +149,8 @@ def test_mpc_config_refuses_bad_values():
         MpcConfig(clearance_margin_px=0.0)
     with pytest.raises(ValueError, match="rollout_rk4_steps"):
         MpcConfig(rollout_rk4_steps=0)
+    with pytest.raises(ValueError, match="sweep_periods"):
+        MpcConfig(sweep_periods=-1)
 
 
 def test_simulator_rollout_predicts_the_robot_exactly_and_leaves_it_alone():
@@ -629,3 +631,18 @@ def test_a_large_first_step_near_a_static_obstacle_is_judged_with_its_step_error
         np.testing.assert_allclose(judged(80.0, scene)[0], 10.0)
     with pytest.raises(ValueError, match="step_error_mm"):
         MpcConfig(step_error_mm=-1.0)
+
+
+def test_the_swept_obstacle_is_as_near_as_its_path_over_the_sweep():
+    from continuum_bench.control.clearance import swept_distance
+
+    sweep = np.array([0.02, 0.0, 0.0])  # the centre moves 20 mm along x over the sweep
+    points = np.array(
+        [
+            [0.010, 0.005, 0.0],  # beside the path ahead: 5 mm off it, 11.2 mm from the centre now
+            [0.030, 0.0, 0.0],  # beyond the sweep's end: 10 mm from where it ends
+            [-0.004, 0.003, 0.0],  # behind the centre: its distance to the centre
+        ]
+    )
+    np.testing.assert_allclose(swept_distance(points, sweep), [0.005, 0.010, 0.005], atol=1e-12)
+    np.testing.assert_allclose(swept_distance(points, np.zeros(3)), np.linalg.norm(points, axis=-1), atol=1e-12)
