@@ -29,12 +29,11 @@ ensemble member integrating its own trajectory, and scored:
   The approach is rate-limited (A(s), for the image clearance too): inside the margin a plan may
   close at most `approach_rate` of its clearance above the hard margin per period (a discrete-time
   control-barrier condition, penalized with `approach_weight`: `clearance.approach_penalty`).
-  Step error: the models under-predict a large step's motion near the obstacle (one period of a
-  0.15 step fell up to 24 mm more than predicted, 7.7 mm at the 95th percentile; under 0.05,
-  2 mm at the 99th), so every plan's first-step clearance is lowered by `step_error_mm` per unit
-  of its largest command change before the barrier, the approach rate and the hard margin judge
-  it (and before the check that sends the hybrid law as it is): a robust form of the condition,
-  for the one step that is sent before the next measurement.
+  Step error: the models under-predict a large step's motion near the obstacle (measured in
+  docs/decisions.md §10m), so every plan's first-step clearance is lowered by `step_error_mm` per
+  unit of its largest command change before the barrier, the approach rate and the hard margin
+  judge it (and before the check that sends the hybrid law as it is): a robust form of the
+  condition, for the one step that is sent before the next measurement.
   Three dead-end remedies: while the planner has held the command (largest change under `stuck_du`)
   with the shape more than `stuck_shape_px` off, the soft margin relaxes linearly to
   `stuck_margin_mm` over `stuck_relax_periods`; from `ramp_stuck_periods` such periods on, the tip
