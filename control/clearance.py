@@ -173,17 +173,23 @@ def clearance_3d(
     """s (K, H) mm: pessimistic 3D distance between the triangulated predicted backbone and the
     obstacle sphere of `scene` (from `scene_3d`), less the robot's radius. With `sweep_periods` L > 0
     the obstacle of step k is the capsule its extrapolated centre sweeps from step k to step k + L."""
-    cps = bezier.split_shape_vector(shapes)  # (E, K, H, 2, 6, 2)
     h = shapes.shape[2]
-    x1 = np.stack(_coords(cps, base_px, scene["w1"], 0), axis=-1)  # (E, K, H, P, 2)
-    x2 = np.stack(_coords(cps, base_px, scene["w2"], 1), axis=-1)
-    pts = triangulate_batch(x1, x2, scene["cameras"])  # (E, K, H, P, 3)
+    pts = backbone_points_3d(shapes, base_px, scene)  # (E, K, H, P, 3)
     steps = np.arange(1, h + 1)[:, None]
     centre = scene["centre_m"] + steps * scene["velocity_m"]  # (H, 3)
     sweep = sweep_periods * np.asarray(scene["velocity_m"], dtype=np.float64)
     dist = swept_distance(pts - centre[None, None, :, None, :], sweep).min(-1)  # (E, K, H)
     d = (dist - scene["radius_m"] - robot_radius_m) * 1e3
     return _pessimistic(d, risk_std)
+
+
+def backbone_points_3d(shapes: np.ndarray, base_px: np.ndarray, scene: dict) -> np.ndarray:
+    """(E, K, H, P, 3) m: the triangulated backbone points of predicted shapes (E, K, H, 24) px,
+    the two views' curves matched point to point with the correspondence of `scene` (`scene_3d`)."""
+    cps = bezier.split_shape_vector(shapes)  # (E, K, H, 2, 6, 2)
+    x1 = np.stack(_coords(cps, base_px, scene["w1"], 0), axis=-1)  # (E, K, H, P, 2)
+    x2 = np.stack(_coords(cps, base_px, scene["w2"], 1), axis=-1)
+    return triangulate_batch(x1, x2, scene["cameras"])
 
 
 def swept_distance(rel_m: np.ndarray, sweep_m: np.ndarray) -> np.ndarray:

@@ -655,7 +655,7 @@ class PredictiveController(HybridController):
             if action is not None:
                 return action
         if scene is not None and scene.get("kind") != "static" and c.moving_body == "descent":
-            return null_space.descend(self, obs, u, hold, jp, obstacle, scene)
+            return null_space.descend(self, obs, u, hold, jp, obstacle, scene, js=js)
         # the hybrid law's plan alone first: far from the obstacle nothing else is needed; while the
         # last period planned, the check is made on the batch's HYBRID row instead (one solve fewer)
         if c.hybrid_when_clear and not planning:

@@ -21,6 +21,18 @@ the null space of the tip Jacobian (`descend`):
    g_i = (J(+b_i) − J(−b_i)) / 2 give the descent direction d = −Σ g_i b_i, to which
    `direction_memory` times the last direction (projected onto the current null space) is added,
    so the body keeps moving one way instead of following each period's noise.
+3a. Repel (`repel_target_mm`; `repel_step`): where the measured shape is less than the target
+   clear of the obstacle's sweep (the segment from its centre to where it is `MpcConfig.sweep_periods`
+   on; clearance as node_mpc's 3D one), a step that moves the backbone point nearest the sweep
+   straight away from it by `repel_push_mm` (at most up to the target), to first order on the
+   learned shape Jacobian (the point triangulated from the shape moved along each column), in the
+   corrected tip Jacobian's null space, at most `repel_max_du` per input, shortened by the tip
+   headroom (step 6), is added to the descent's step (the sum capped at `body_step_cap`). It is
+   the self-motion witness's rule (envs/witness.py) on the learned models and the controller's
+   foresight: the descent's cost holds the start shape, so it leaves the obstacle's path only
+   once the barrier outweighs the shape term, too late where the obstacle comes on at its speed.
+   Off by default (None): it trades the descent's rare contacts for more tip drift past the
+   self-motion bar (docs/decisions.md §10o).
 4. Step length (`line_search`): the minimizer over [0, 1] of the parabola through the costs of 0,
    ½ and 1 times the normalized direction (as ramps again), times the cap. Where that is no step
    (under ¼) and `two_sided`, the same along the opposite direction, taken when it gives a step
@@ -56,7 +68,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from continuum_bench.contracts import N_INPUTS, TIP_DIM, ControllerInput
-from continuum_bench.control import mpc_candidates
+from continuum_bench.control import clearance, mpc_candidates
 from continuum_bench.control.hold import measured_errors, tip_in_deadband
 from continuum_bench.control.jacobians import damped_pinv
 from continuum_bench.control.mpc_candidates import HYBRID
@@ -77,6 +89,9 @@ class NullSpaceConfig:
     headroom_periods: int = 3  # the headroom reads the largest measured tip error of the last this many periods
     min_reversal: float = 0.005  # an input reverses its direction of motion only by at least this per period; 0: off
     max_reversal_run: int | None = 3  # at most this many consecutive periods reverse some input; None: off
+    repel_target_mm: float | None = None  # push the body off the obstacle's sweep up to this clearance; None: off
+    repel_push_mm: float = 1.5  # ... by at most this much predicted clearance per period
+    repel_max_du: float = 0.025  # ... and by at most this much command per input and period
 
     def __post_init__(self):
         if not 0.0 <= self.jacobian_gain <= 1.0:
@@ -99,6 +114,12 @@ class NullSpaceConfig:
             raise ValueError(f"max_reversal_run must be an integer >= 1 or None, got {r!r}")
         if not 0.0 <= self.min_reversal < 1.0:
             raise ValueError(f"min_reversal must be in [0, 1), got {self.min_reversal}")
+        t = self.repel_target_mm
+        if (t is not None and not t > 0) or not (self.repel_push_mm > 0 and self.repel_max_du > 0):
+            raise ValueError(
+                "repel_target_mm must be > 0 or None, repel_push_mm and repel_max_du > 0, got "
+                f"{t}, {self.repel_push_mm}, {self.repel_max_du}"
+            )
         if not (self.min_du > 0 and self.direction_memory >= 0):
             raise ValueError(
                 f"min_du must be > 0 and direction_memory >= 0, got {self.min_du}, {self.direction_memory}"
@@ -222,8 +243,47 @@ def _headroom(ns: NullSpaceConfig, tip_error_m: float) -> float:
     return max(1.0 - tip_error_m / ns.tip_headroom_m, ns.min_step_fraction)
 
 
+def repel_step(
+    ctrl, shape: np.ndarray, js: np.ndarray, null: np.ndarray, scene: dict, target_mm: float, push_mm: float
+) -> tuple[np.ndarray, float]:
+    """(body step (6,), clearance mm): the command change in the tip null space `null` (6, 6) that
+    moves the backbone point nearest the obstacle's sweep straight away from it by `push_mm` (at
+    most up to `target_mm`), to first order on the shape Jacobian `js` (24, 6) px per unit (module
+    docstring, step 3a); zero where the measured shape (24,) px is at least `target_mm` clear.
+    The sweep: the segment from the obstacle's centre to where it is `MpcConfig.sweep_periods` on."""
+    c = ctrl.mpc
+    eps = 1e-2  # command units: the triangulation's finite difference
+    shapes = np.concatenate([shape[None], shape[None] + eps * js.T])[None, :, None]  # (1, 7, 1, 24)
+    pts = clearance.backbone_points_3d(shapes, ctrl.base_px, scene)[0, :, 0]  # (7, P, 3) m
+    centre = np.asarray(scene["centre_m"], dtype=np.float64)
+    sweep = c.sweep_periods * np.asarray(scene["velocity_m"], dtype=np.float64)
+    rel = pts[0] - centre
+    length2 = float(sweep @ sweep)
+    t = np.clip(rel @ sweep / length2, 0.0, 1.0) if length2 > 0 else np.zeros(len(rel))
+    off = rel - t[:, None] * sweep  # (P, 3) m from the nearest sweep point
+    dist = np.linalg.norm(off, axis=1)
+    i = int(np.argmin(dist))
+    clear_mm = (float(dist[i]) - scene["radius_m"] - c.robot_radius_m) * 1e3
+    if clear_mm >= target_mm or dist[i] < 1e-9:
+        return np.zeros(N_INPUTS), clear_mm
+    jac = (pts[1:, i] - pts[0, i]).T / eps  # (3, 6) m per unit: the point's one-period response
+    g = null @ (jac.T @ (off[i] / dist[i]))  # clearance gain per unit command, in the null space
+    gain = float(np.linalg.norm(g))
+    if gain < 1e-9:
+        return np.zeros(N_INPUTS), clear_mm
+    push_m = min(push_mm, target_mm - clear_mm) * 1e-3
+    return push_m / gain * g / gain, clear_mm
+
+
 def descend(
-    ctrl, obs: ControllerInput, u: np.ndarray, hold: np.ndarray, jp: np.ndarray, obstacle, scene: dict
+    ctrl,
+    obs: ControllerInput,
+    u: np.ndarray,
+    hold: np.ndarray,
+    jp: np.ndarray,
+    obstacle,
+    scene: dict,
+    js: np.ndarray | None = None,
 ) -> np.ndarray:
     """node_mpc's command around a moving obstacle (module docstring); `ctrl` is the PredictiveController."""
     c, ns = ctrl.mpc, ctrl.null_space
@@ -263,10 +323,26 @@ def descend(
         plan_shape, clear = ys_l[k], s_l[k]
     ctrl._body_direction = d if norm > 0 else None
     ctrl._plan = ctrl._best = tip_plan
-    action = ctrl._reversal(u, mpc_candidates.rate_limited(u, u_tip + alpha * cap * d if norm > 0 else u_tip, lim))
+    body = alpha * cap * d if norm > 0 else np.zeros(N_INPUTS)
+    if ns.repel_target_mm is not None and js is not None and "centre_m" in scene:
+        shape = ctrl._state(obs)[0]
+        push, _ = repel_step(ctrl, shape, js, basis.T @ basis, scene, ns.repel_target_mm, ns.repel_push_mm)
+        n = float(np.abs(push).max())
+        if n > ns.repel_max_du:
+            push *= ns.repel_max_du / n
+        body = body + _headroom(ns, max(ctrl._recent_tip_errors)) * push
+        n = float(np.abs(body).max())
+        if n > cap:
+            body *= cap / n
+    action = ctrl._reversal(u, mpc_candidates.rate_limited(u, u_tip + body, lim))
     ctrl._tip_jacobian.sent(tip, action - u)
     # plan_shape_px (H, 24): the predicted shapes of the probed plan nearest the step sent
     ctrl._note_plan(
-        True, float(clear.min()), scene, cost=float(j[HYBRID]), body_step=alpha * cap, plan_shape_px=plan_shape
+        True,
+        float(clear.min()),
+        scene,
+        cost=float(j[HYBRID]),
+        body_step=float(np.abs(body).max()),
+        plan_shape_px=plan_shape,
     )
     return action

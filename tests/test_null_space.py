@@ -95,6 +95,9 @@ def test_null_space_config_refuses_bad_values():
         {"max_reversal_run": 0},
         {"max_reversal_run": 2.5},
         {"max_reversal_run": True},
+        {"repel_target_mm": 0.0},
+        {"repel_push_mm": 0.0},
+        {"repel_max_du": 0.0},
     ):
         with pytest.raises(ValueError):
             NullSpaceConfig(**bad)
@@ -290,3 +293,56 @@ def test_holding_the_tip_on_a_noisy_tracker_does_not_chatter():
     quiet = _noisy_hold_commands(NullSpaceConfig(jacobian_gain=0.0), HoldConfig())
     assert chatter_periods(quiet) <= 4  # the self-motion bar
     assert np.abs(quiet[-1]).max() < 0.05  # and it has not wandered off
+
+
+def _sweep_clearance_mm(ctrl, shape: np.ndarray, scene: dict) -> float:
+    """The measured shape's clearance to the obstacle's sweep, as repel_step measures it."""
+    from continuum_bench.control.clearance import backbone_points_3d, swept_distance
+
+    pts = backbone_points_3d(shape[None, None, None], ctrl.base_px, scene)[0, 0, 0]
+    sweep = ctrl.mpc.sweep_periods * np.asarray(scene["velocity_m"])
+    dist = swept_distance(pts - scene["centre_m"], sweep).min()
+    return (dist - scene["radius_m"] - ctrl.mpc.robot_radius_m) * 1e3
+
+
+def test_the_repel_step_pushes_the_nearest_point_off_the_sweep_in_the_tips_null_space():
+    """On the simulator's cameras and a measured shape, with the obstacle moving at the body: the
+    step moves no tip (to first order), opens the clearance to the sweep by the push, and is zero
+    once the body is as clear as the target."""
+    from continuum_bench.control.null_space import repel_step
+    from continuum_bench.envs.env import TendonRobotEnv
+    from continuum_bench.harness.runner import controller_observation
+    from tests.test_mpc import _one_step_instance
+
+    u = np.array([0.6, -0.3, 0.2, 0.4, -0.5, 0.1])
+    env = TendonRobotEnv(obs_mode="image")
+    try:
+        _, info = env.reset(seed=0, options={"initial_u": u, "settle_steps": 30})
+        point = info["ground_truth"]["backbone_m"][14]
+        base = env.backend.base_pixels()
+        ctl = PredictiveController(None, np.stack([base[v] for v in env.views]), control_dt_s=0.05)
+        inst = _one_step_instance("self_motion")
+        for offset_m in (0.060, 0.056, 0.052, 0.048):  # the obstacle approaches along x, 4 mm per period
+            env.set_obstacle(point + np.array([offset_m, 0.004, 0.0]))
+            obs, _, _, _, info = env.step(u)
+            cobs = controller_observation(obs, info, inst, 0, env, needs_images=False)
+            scene = ctl._scene_3d(cobs, ctl._obstacle(cobs))
+    finally:
+        env.close()
+    assert scene is not None and "velocity_m" in scene and np.linalg.norm(scene["velocity_m"]) > 2e-3
+    shape = np.asarray(obs["shape"], dtype=np.float64)
+    rng = np.random.default_rng(3)
+    js = rng.normal(0.0, 30.0, (24, 6))  # px per command unit
+    jp = rng.normal(0.0, 0.05, (3, 6))
+    null = np.eye(6) - np.linalg.pinv(jp) @ jp
+    clear = _sweep_clearance_mm(ctl, shape, scene)
+    assert clear < 30.0  # the 30-period sweep reaches the body
+    step, measured = repel_step(ctl, shape, js, null, scene, target_mm=clear + 5.0, push_mm=1.0)
+    assert measured == pytest.approx(clear, abs=1e-9)
+    np.testing.assert_allclose(jp @ step, 0.0, atol=1e-9)  # the tip does not move, to first order
+    after = _sweep_clearance_mm(ctl, shape + js @ step, scene)
+    assert after - clear == pytest.approx(1.0, abs=0.25)
+    near, _ = repel_step(ctl, shape, js, null, scene, target_mm=clear + 0.4, push_mm=1.0)
+    assert _sweep_clearance_mm(ctl, shape + js @ near, scene) - clear == pytest.approx(0.4, abs=0.1)  # up to the target
+    none, _ = repel_step(ctl, shape, js, null, scene, target_mm=clear - 0.1, push_mm=1.0)
+    np.testing.assert_array_equal(none, 0.0)
