@@ -192,14 +192,20 @@ def backbone_points_3d(shapes: np.ndarray, base_px: np.ndarray, scene: dict) -> 
     return triangulate_batch(x1, x2, scene["cameras"])
 
 
-def swept_distance(rel_m: np.ndarray, sweep_m: np.ndarray) -> np.ndarray:
-    """(...) m: distance of points `rel_m` (..., 3), relative to a centre, to the segment from that
-    centre to centre + `sweep_m` (3,) (the centre alone where the sweep is 0)."""
+def swept_offset(rel_m: np.ndarray, sweep_m: np.ndarray) -> np.ndarray:
+    """(..., 3) m: points `rel_m` (..., 3), relative to a centre, less their nearest points on the
+    segment from that centre to centre + `sweep_m` (3,) (the centre alone where the sweep is 0)."""
     length2 = float(sweep_m @ sweep_m)
     if length2 == 0.0:
-        return np.linalg.norm(rel_m, axis=-1)
+        return rel_m
     t = np.clip((rel_m @ sweep_m) / length2, 0.0, 1.0)
-    return np.linalg.norm(rel_m - t[..., None] * sweep_m, axis=-1)
+    return rel_m - t[..., None] * sweep_m
+
+
+def swept_distance(rel_m: np.ndarray, sweep_m: np.ndarray) -> np.ndarray:
+    """(...) m: distance of points `rel_m` (..., 3), relative to a centre, to the segment from that
+    centre to centre + `sweep_m` (3,) (`swept_offset`)."""
+    return np.linalg.norm(swept_offset(rel_m, sweep_m), axis=-1)
 
 
 def barrier(s: np.ndarray, weight: float, margin: float, hard: float) -> np.ndarray:

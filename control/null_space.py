@@ -257,10 +257,7 @@ def repel_step(
     pts = clearance.backbone_points_3d(shapes, ctrl.base_px, scene)[0, :, 0]  # (7, P, 3) m
     centre = np.asarray(scene["centre_m"], dtype=np.float64)
     sweep = c.sweep_periods * np.asarray(scene["velocity_m"], dtype=np.float64)
-    rel = pts[0] - centre
-    length2 = float(sweep @ sweep)
-    t = np.clip(rel @ sweep / length2, 0.0, 1.0) if length2 > 0 else np.zeros(len(rel))
-    off = rel - t[:, None] * sweep  # (P, 3) m from the nearest sweep point
+    off = clearance.swept_offset(pts[0] - centre, sweep)  # (P, 3) m from the nearest sweep point
     dist = np.linalg.norm(off, axis=1)
     i = int(np.argmin(dist))
     clear_mm = (float(dist[i]) - scene["radius_m"] - c.robot_radius_m) * 1e3
