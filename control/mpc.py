@@ -702,8 +702,5 @@ class PredictiveController(HybridController):
         )
         if c.body_step_cap is None or scene is None or scene.get("kind") == "static":
             return best_plan[0]
-        body = tip_null @ (best_plan[0] - u)
-        n = float(np.abs(body).max())
-        if n > c.body_step_cap:
-            body *= c.body_step_cap / n
+        body = mpc_candidates.scaled_to_cap(tip_null @ (best_plan[0] - u), c.body_step_cap)
         return np.clip(u_tip + body, -1.0, 1.0)

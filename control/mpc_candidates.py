@@ -50,6 +50,12 @@ def rate_limited(u0: np.ndarray, command: np.ndarray, max_du: float) -> np.ndarr
     return np.clip(u0 + np.clip(command - u0, -max_du, max_du), -1.0, 1.0)
 
 
+def scaled_to_cap(step: np.ndarray, cap: float) -> np.ndarray:
+    """(6,) `step` scaled down, direction kept, so that its largest component is at most `cap`."""
+    n = float(np.abs(step).max())
+    return step * (cap / n) if n > cap else step
+
+
 def with_random_plans(
     rng: np.random.Generator,
     u0: np.ndarray,

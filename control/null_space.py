@@ -324,13 +324,8 @@ def descend(
     if ns.repel_target_mm is not None and js is not None and "centre_m" in scene:
         shape = ctrl._state(obs)[0]
         push, _ = repel_step(ctrl, shape, js, basis.T @ basis, scene, ns.repel_target_mm, ns.repel_push_mm)
-        n = float(np.abs(push).max())
-        if n > ns.repel_max_du:
-            push *= ns.repel_max_du / n
-        body = body + _headroom(ns, max(ctrl._recent_tip_errors)) * push
-        n = float(np.abs(body).max())
-        if n > cap:
-            body *= cap / n
+        push = mpc_candidates.scaled_to_cap(push, ns.repel_max_du)
+        body = mpc_candidates.scaled_to_cap(body + _headroom(ns, max(ctrl._recent_tip_errors)) * push, cap)
     action = ctrl._reversal(u, mpc_candidates.rate_limited(u, u_tip + body, lim))
     ctrl._tip_jacobian.sent(tip, action - u)
     # plan_shape_px (H, 24): the predicted shapes of the probed plan nearest the step sent

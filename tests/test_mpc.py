@@ -202,18 +202,29 @@ def _one_step_instance(task: str):
     )  # fmt: skip
 
 
-def test_three_d_clearances_match_the_simulators_static_epipolar_then_moving_3d():
+def settled_robot_and_controller(u: np.ndarray):
+    """(env, backbone point 14 (3,) m, node_mpc without models on the env's cameras): an image-mode
+    env settled at the command u (6,). The caller closes the env."""
     from continuum_bench.envs.env import TendonRobotEnv
+
+    env = TendonRobotEnv(obs_mode="image")
+    try:
+        _, info = env.reset(seed=0, options={"initial_u": u, "settle_steps": 30})
+    except BaseException:
+        env.close()
+        raise
+    base = env.backend.base_pixels()
+    ctl = PredictiveController(None, np.stack([base[v] for v in env.views]), control_dt_s=DT_S)
+    return env, info["ground_truth"]["backbone_m"][14], ctl
+
+
+def test_three_d_clearances_match_the_simulators_static_epipolar_then_moving_3d():
     from continuum_bench.harness.runner import controller_observation
 
     inst = _one_step_instance("self_motion")
     u = np.array([0.6, -0.3, 0.2, 0.4, -0.5, 0.1])
-    env = TendonRobotEnv(obs_mode="image")
+    env, point, ctl = settled_robot_and_controller(u)
     try:
-        _, info = env.reset(seed=0, options={"initial_u": u, "settle_steps": 30})
-        point = info["ground_truth"]["backbone_m"][14]
-        base = env.backend.base_pixels()
-        ctl = PredictiveController(None, np.stack([base[v] for v in env.views]), control_dt_s=DT_S)
         kinds = []
         for offset_m in (0.045, 0.040, 0.032):  # the obstacle approaches the body from the side
             env.set_obstacle(point + np.array([offset_m, 0.0, 0.0]))

@@ -310,17 +310,12 @@ def test_the_repel_step_pushes_the_nearest_point_off_the_sweep_in_the_tips_null_
     step moves no tip (to first order), opens the clearance to the sweep by the push, and is zero
     once the body is as clear as the target."""
     from continuum_bench.control.null_space import repel_step
-    from continuum_bench.envs.env import TendonRobotEnv
     from continuum_bench.harness.runner import controller_observation
-    from tests.test_mpc import _one_step_instance
+    from tests.test_mpc import _one_step_instance, settled_robot_and_controller
 
     u = np.array([0.6, -0.3, 0.2, 0.4, -0.5, 0.1])
-    env = TendonRobotEnv(obs_mode="image")
+    env, point, ctl = settled_robot_and_controller(u)
     try:
-        _, info = env.reset(seed=0, options={"initial_u": u, "settle_steps": 30})
-        point = info["ground_truth"]["backbone_m"][14]
-        base = env.backend.base_pixels()
-        ctl = PredictiveController(None, np.stack([base[v] for v in env.views]), control_dt_s=0.05)
         inst = _one_step_instance("self_motion")
         for offset_m in (0.060, 0.056, 0.052, 0.048):  # the obstacle approaches along x, 4 mm per period
             env.set_obstacle(point + np.array([offset_m, 0.004, 0.0]))
