@@ -48,12 +48,16 @@ class DetourConfig:
     hold_periods: int = 6  # the goal held at the end of a candidate
     offset_u: float = 0.6  # size of the bent and random waypoint offsets, command units
     n_random: int = 12
+    no_progress_periods: int | None = None  # ... or planned this many periods without the shape error falling 1 px
 
     def __post_init__(self):
         for name in ("stuck_periods", "retry_periods", "goal_iterations", "leg_periods", "hold_periods"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        n = self.no_progress_periods
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+            raise ValueError(f"no_progress_periods must be an integer >= 1 or None, got {n!r}")
         if not self.offset_u > 0 or self.n_random < 0:
             raise ValueError(f"offset_u must be > 0 and n_random >= 0, got {self.offset_u}, {self.n_random}")
 
@@ -117,7 +121,10 @@ def follow(ctrl, obs: dict, obstacle, scene: dict) -> np.ndarray | None:
     _, _, u = ctrl._state(obs)
     if ctrl._detour is None:
         ctrl._detour_wait = max(0, ctrl._detour_wait - 1)
-        if ctrl._stuck < d.stuck_periods or ctrl._detour_wait > 0:
+        stalled = ctrl._stuck >= d.stuck_periods or (
+            d.no_progress_periods is not None and ctrl._no_progress >= d.no_progress_periods
+        )
+        if not stalled or ctrl._detour_wait > 0:
             return None
         ctrl._detour = search(ctrl, obs, obstacle, scene)
         if ctrl._detour is None:

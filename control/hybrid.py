@@ -25,7 +25,10 @@ reasoning and the measurements. In obstacle-avoidance mode (control/obstacle.py)
 replaced by the escape term, u̇ = u̇_o + u̇_p, whichever `combine` is set.
 
 Discrete time: u_{k+1} = clip(u_k + clip(Δt·u̇, ±`max_du_per_step`), −1, 1), Δt the control period
-(docs/decisions.md §8).
+(docs/decisions.md §8). The clip to [−1, 1] loses what a saturated input was to contribute, and the
+others do not make up for it (`saturation="clip"`, the paper's law); with `saturation="active_set"`
+an input at its bound whose rate points further out is removed from the least-squares solve and
+the law solved again on the others, as IK solvers treat joint limits.
 
 Input of `predict(obs)` (arrays only, `ControllerInput`): `shape` (24,) px, `tip` (3,) m, `u` (6,)
 and the task's `shape_ref` (24,) px, `shape_ref_rate` (24,) px/s, `tip_ref` (3,) m, `tip_ref_rate`
@@ -44,6 +47,7 @@ from continuum_bench.control.jacobians import JACOBIAN_MODES, damped_pinv, selfm
 from continuum_bench.selfmodel.node import SelfModels
 
 COMBINE = ("sum", "stacked")
+SATURATIONS = ("clip", "active_set")  # HybridConfig.saturation: see the module docstring
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -61,6 +65,7 @@ class HybridConfig:
     use_shape: bool = True
     use_tip: bool = True
     require_tip: bool = True
+    saturation: str = "clip"  # "clip": each axis clipped to [-1, 1] | "active_set": saturated axes leave the solve
 
     def __post_init__(self):
         if self.jacobian not in JACOBIAN_MODES:
@@ -71,6 +76,8 @@ class HybridConfig:
             raise ValueError(f"combine must be one of {COMBINE}, got {self.combine!r}")
         if self.tip_weight_px_per_m <= 0:
             raise ValueError("tip_weight_px_per_m must be > 0")
+        if self.saturation not in SATURATIONS:
+            raise ValueError(f"saturation must be one of {SATURATIONS}, got {self.saturation!r}")
 
 
 LAWS = {  # named HybridConfig presets (`continuum-bench eval --law`)
@@ -149,9 +156,36 @@ class HybridController:
         du_s and du_p, the paper's shape and position controllers' rates (each on its own).
         `tip_weight_px_per_m` replaces the config's weight of the tip rows ("stacked") when given;
         `velocities` is `task_velocities(obs)` where the caller has it already; with `with_terms`
-        False the terms are {} unless "sum" needs them (the rate is the same)."""
+        False the terms are {} unless "sum" needs them (the rate is the same). With
+        `saturation="active_set"` an input at its bound whose rate pushes it further out is taken
+        out of the solve (its Jacobian columns zeroed, its rate 0) and the others are solved again,
+        until no such input is left (module docstring, "Discrete time")."""
+        v = self.task_velocities(obs) if velocities is None else velocities
+        du, terms = self._solve(obs, js, jp, tip_weight_px_per_m, v, with_terms)
+        if self.config.saturation != "active_set":
+            return du, terms
+        u = input_array(obs, "u", N_INPUTS)
+        free = np.ones(N_INPUTS)
+        for _ in range(N_INPUTS):
+            out = (free > 0) & (np.abs(u) >= 1.0 - 1e-6) & (np.sign(du) == np.sign(u)) & (du != 0)
+            if not out.any():
+                break
+            free[out] = 0.0
+            du, terms = self._solve(obs, js * free, jp * free, tip_weight_px_per_m, v, with_terms)
+        return du, terms
+
+    def _solve(
+        self,
+        obs: dict,
+        js: np.ndarray,
+        jp: np.ndarray,
+        tip_weight_px_per_m: float | None,
+        velocities: tuple,
+        with_terms: bool,
+    ) -> tuple[np.ndarray, dict]:
+        """One solve of the law (`hybrid_rate`) on the Jacobians as given."""
         c = self.config
-        v_s, v_p = self.task_velocities(obs) if velocities is None else velocities
+        v_s, v_p = velocities
         terms = {}
         if with_terms or c.combine == "sum":
             du_s = np.zeros(N_INPUTS) if v_s is None else damped_pinv(js, c.pinv_damping_shape_px) @ v_s

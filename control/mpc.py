@@ -113,7 +113,7 @@ from continuum_bench.control.hybrid import HybridConfig, HybridController
 from continuum_bench.control.jacobians import damped_pinv
 from continuum_bench.control.mpc_candidates import HOLD, HYBRID, SEGMENT_SUBSETS
 from continuum_bench.control.obstacle import curve_weights
-from continuum_bench.control.obstacle_track import ObstacleTrack
+from continuum_bench.control.obstacle_track import ObstacleTrack, centroid_bias_px
 from continuum_bench.control.probe import ProbeConfig, StallProbe
 from continuum_bench.envs import bezier
 from continuum_bench.envs.reconstruction import image_scale_px_per_m, triangulate
@@ -123,6 +123,7 @@ PREDICTIONS = ("delta", "absolute")  # MpcConfig.prediction: see the module docs
 CLEARANCE_SPACES = ("image", "3d")  # MpcConfig.clearance_space: see the module docstring
 STATIC_CLEARANCES = ("epipolar", "image")  # MpcConfig.static_clearance: see the module docstring
 MOVING_BODIES = ("descent", "plan")  # MpcConfig.moving_body: see the module docstring
+PROGRESS_PX = 1.0  # the shape error's best must fall this much for a planning period to count as progress
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -173,6 +174,7 @@ class MpcConfig:
     # static obstacle: a plan's first-step clearance is lowered by this many mm per unit of its largest
     # command change (the models' one-period error on large steps; module docstring, "Step error"); 0: off
     step_error_mm: float = 40.0
+    partial_sightings: bool = False  # a view that has seen the static obstacle only partly hidden: 3D all the same
     approach_rate: float | None = 0.3  # γ: share of its clearance above the hard margin a plan may close per period
     approach_weight: float = 100.0  # per (mm or px)² of faster approach (clearance.approach_penalty)
     stuck_relax_periods: int = 20  # stuck (no command motion, shape off): margin relaxes over this many periods
@@ -303,6 +305,8 @@ class PredictiveController(HybridController):
         self._detour_wait = 0  # periods before the next detour search
         self._detour_failed = False  # the last detour search found no path (a probe may start)
         self._stuck = 0  # consecutive periods of planning without command motion while the shape is off
+        self._no_progress = 0  # consecutive planning periods without the shape error's best falling 1 px
+        self._best_shape_px = np.inf  # ... that best (largest control-point error, px)
         self._body_direction: np.ndarray | None = None  # (6,) last body direction (control/null_space.py)
         self._recent_tip_errors = deque(maxlen=self.null_space.headroom_periods)  # m (control/null_space.py)
         self._tip_jacobian.reset()
@@ -377,11 +381,23 @@ class PredictiveController(HybridController):
         """The static obstacle in 3D (`clearance.epipolar_clearance`), triangulated from its least
         hidden sightings; None (image clearance) until both views have seen it."""
         centre_px, radius_px = self._track.unoccluded()
+        partial = ~np.isfinite(centre_px).all(axis=1)
+        if partial.any() and self.mpc.partial_sightings:
+            hidden_px, hidden_r = self._track.least_hidden()
+            centre_px[partial] = hidden_px[partial]
         if not (np.isfinite(centre_px).all() and np.isfinite(radius_px).all()):
             return None
         centre = triangulate(centre_px[:1], centre_px[1:], cams)[0]
         scale = np.array([image_scale_px_per_m(cams[v], centre) * 1e-3 for v in range(N_VIEWS)])
-        radius_m = float(np.mean(radius_px / scale)) * 1e-3
+        if not partial.any():
+            radius_m = float(np.mean(radius_px / scale)) * 1e-3
+        else:
+            # the obstacle's size from the unhidden view, and the partly hidden view's centroid error
+            full_px = self._track.size_m * 1e3 * scale
+            if not np.isfinite(full_px).all():
+                return None
+            bias_mm = np.where(partial, centroid_bias_px(hidden_r, full_px), 0.0) / scale
+            radius_m = (self._track.size_m * 1e3 + float(bias_mm.max())) * 1e-3
         return {"kind": "static", "cameras": cams, "centre_m": centre, "radius_m": radius_m, "scale_px_per_mm": scale}
 
     def _safety(self, shapes: np.ndarray, obstacle, scene: dict | None) -> np.ndarray:
@@ -543,6 +559,11 @@ class PredictiveController(HybridController):
         planning = bool(self.last_terms.get("avoid"))
         still = float(np.abs(self._last_du).max()) < c.stuck_du
         self._stuck = self._stuck + 1 if (planning and off and still) else 0
+        err = measured_errors(obs)[0] if obs.get("shape_ref") is not None else 0.0
+        if planning and off and err > self._best_shape_px - PROGRESS_PX:
+            self._no_progress += 1
+        else:
+            self._no_progress, self._best_shape_px = 0, (err if planning and off else np.inf)
 
     def _hybrid_clear(
         self, hybrid_plan: np.ndarray, u_hybrid: np.ndarray, s: np.ndarray, ys: np.ndarray, scene

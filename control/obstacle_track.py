@@ -33,6 +33,16 @@ MOVED_PX = 2.0  # the obstacle counts as moving once its unoccluded image centre
 UNOCCLUDED_FRACTION = 0.9  # an image radius under this fraction of the largest seen: partly hidden
 
 
+def centroid_bias_px(radius_px: np.ndarray, full_radius_px: np.ndarray) -> np.ndarray:
+    """The farthest (px) a partly hidden disk's visible centroid can lie from its centre: R (1 − f) / f,
+    R the full radius, f = (r / R)² the visible share of its area (the encoder's radius r is the
+    visible area's, √(area / π)). Since A·0 = A_v c_v + A_h c_h and the hidden part's centroid c_h
+    lies within R of the centre, |c_v| = (A_h / A_v) |c_h| ≤ R (1 − f) / f. Shapes broadcast."""
+    full = np.asarray(full_radius_px, dtype=np.float64)
+    f = np.clip((np.asarray(radius_px, dtype=np.float64) / full) ** 2, 1e-3, 1.0)
+    return full * (1.0 - f) / f
+
+
 class ObstacleTrack:
     """The obstacle's image centre, velocity, radius and motion latch over one episode (module docstring)."""
 
@@ -49,6 +59,7 @@ class ObstacleTrack:
         self._ref_centre_px = np.full((N_VIEWS, 2), np.nan)
         self._max_radius_px = np.full(N_VIEWS, np.nan)
         self._unoccluded_px = np.full((N_VIEWS, 2), np.nan)  # the last centre seen unoccluded
+        self._least_hidden_px = np.full((N_VIEWS, 2), np.nan)  # the centre of the largest-radius sighting
         self._ref_radius_px = np.full(N_VIEWS, np.nan)  # the radius of the reference sighting
         self._size_m = np.nan  # the largest lower bound on the obstacle's radius (m) a sighting has given
 
@@ -81,6 +92,16 @@ class ObstacleTrack:
         never seen."""
         return self._unoccluded_px.copy(), self._max_radius_px.copy()
 
+    def least_hidden(self) -> tuple[np.ndarray, np.ndarray]:
+        """(centre (2, 2) px, radius (2,) px) per view: the sighting with the largest radius (the least
+        hidden by the robot); NaN where never seen."""
+        return self._least_hidden_px.copy(), self._max_radius_px.copy()
+
+    @property
+    def size_m(self) -> float:
+        """The largest lower bound on the obstacle's radius (m) a two-view sighting has given (NaN: none)."""
+        return self._size_m
+
     def full_radius_px(self, centre: np.ndarray, radius: np.ndarray, cameras: np.ndarray | None) -> np.ndarray:
         """(2,) px: each view's full (unhidden) image radius as known after this sighting (module
         docstring); NaN where a view has no sighting yet. Updates the size bound."""
@@ -108,6 +129,8 @@ class ObstacleTrack:
                 self._ref_centre_px[v], self._ref_radius_px[v] = centre[v], radius[v]
             elif unoccluded and np.abs(centre[v] - self._ref_centre_px[v]).max() > MOVED_PX:
                 self.moved = True
+            if not radius[v] < self._max_radius_px[v]:
+                self._least_hidden_px[v] = centre[v]
             self._max_radius_px[v] = np.fmax(self._max_radius_px[v], radius[v])
             if unoccluded:
                 self._unoccluded_px[v] = centre[v]

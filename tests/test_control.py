@@ -179,3 +179,27 @@ def test_stacked_law_moves_at_the_reference_rate_and_the_paper_sum_twice_as_fast
     np.testing.assert_allclose(shape_only.rate(dict(obs, tip=None)), u_rate, atol=1e-6)
     with pytest.raises(ValueError, match="combine"):
         HybridConfig(combine="average")
+
+
+@pytest.mark.parametrize("combine", ["stacked", "sum"])
+def test_with_the_active_set_a_saturated_input_leaves_the_solve_and_the_others_make_up_for_it(combine):
+    """x_s = A u on two rows, A = 40 [[1, 1], [0, 1]] px, reference (80, 0) px: the unbounded
+    solution u = (2, 0) is out of range. Clipping input 0 at 1 the law settles where its rate on
+    input 1 is zero, u = (1, 0), 40 px off on row 0; the best within the bounds is u = (1, 0.5),
+    20 px off on each row, which the active-set law reaches (control/hybrid.py, "Discrete time")."""
+    a = np.zeros((24, 6))
+    a[0, :2], a[1, 1] = (40.0, 40.0), 40.0
+    ref = np.zeros(24)
+    ref[0] = 80.0
+    finals = {}
+    for saturation in ("clip", "active_set"):
+        law = _LinearJacobians(a, np.zeros((3, 6)), HybridConfig(combine=combine, use_tip=False, saturation=saturation))
+        u = np.zeros(6)
+        for _ in range(400):
+            u = law.predict({"shape": a @ u, "u": u, "shape_ref": ref})[0].astype(np.float64)
+            assert np.all(np.abs(u) <= 1.0)
+        finals[saturation] = np.abs(a @ u - ref)[:2]
+    np.testing.assert_allclose(finals["clip"], [40.0, 0.0], atol=1.0)
+    np.testing.assert_allclose(finals["active_set"], [20.0, 20.0], atol=1.0)
+    with pytest.raises(ValueError, match="saturation"):
+        HybridConfig(saturation="wrap")

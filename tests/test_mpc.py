@@ -285,6 +285,48 @@ def test_a_view_that_has_only_seen_the_obstacle_partly_hidden_gives_no_motion_wi
     assert track.moved  # it moved 3 px in view 2, fully seen
 
 
+def test_a_partly_hidden_disks_centroid_lies_within_the_bias_bound():
+    """Rasterized disks (R = 6 px, 0.05 px grid) cut by random straight bands as wide as the robot's
+    image: the visible part's centroid is never farther from the centre than `centroid_bias_px`."""
+    from continuum_bench.control.obstacle_track import centroid_bias_px
+
+    rng = np.random.default_rng(3)
+    g = np.arange(-7.0, 7.0, 0.05)
+    x, y = np.meshgrid(g, g)
+    disk = x**2 + y**2 <= 36.0
+    ratios = []  # (centroid offset, bound) px
+    for _ in range(200):
+        angle, offset, width = rng.uniform(0, np.pi), rng.uniform(-8, 8), rng.uniform(2, 8)
+        band = np.abs(np.cos(angle) * x + np.sin(angle) * y - offset) < width / 2
+        seen = disk & ~band
+        if seen.sum() < 0.05 * disk.sum():
+            continue
+        r = np.sqrt(seen.sum() / disk.sum()) * 6.0
+        off = np.hypot(x[seen].mean(), y[seen].mean())
+        ratios.append((off, float(centroid_bias_px(r, 6.0))))
+    off, bound = np.array(ratios).T
+    assert len(off) > 100 and (bound > 1.0).sum() > 50  # many cut deep
+    assert np.all(off <= bound + 0.05)  # within the bound, up to the grid's resolution
+
+
+def test_a_static_obstacle_seen_only_partly_hidden_in_one_view_is_placed_in_3d_with_its_bias():
+    """A 10 mm sphere at the origin, 5 px in both views: view 1 sees it whole, view 2 only partly
+    hidden (3.5 px, the centroid 2 px = 4 mm off). With `partial_sightings` the static obstacle is
+    triangulated all the same, its radius grown by the centroid's bound so that it holds the sphere;
+    without, there is no 3D scene (the image clearance alone)."""
+    cams = _two_cameras()
+    for partial in (False, True):
+        ctl = PredictiveController(None, BASE_PX, mpc=MpcConfig(partial_sightings=partial), control_dt_s=DT_S)
+        ctl._track.note_motion(np.array([[128.0, 128.0], [130.0, 128.0]]), np.array([5.0, 3.5]), cams)
+        scene = ctl._scene_static(cams)
+        if not partial:
+            assert scene is None
+            continue
+        assert scene["kind"] == "static"
+        reach_mm = np.linalg.norm(scene["centre_m"]) * 1e3 + 10.0  # the sphere's farthest point from the estimate
+        assert reach_mm <= scene["radius_m"] * 1e3 <= reach_mm + 12.0
+
+
 def test_overlap_in_both_views_is_not_contact_for_the_epipolar_clearance():
     """An obstacle off the body diagonally to both cameras overlaps it in both images while the
     3D gap is 4 mm: the image measure says contact, the epipolar one measures the gap."""
