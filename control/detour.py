@@ -6,6 +6,11 @@ holding is cheapest. The obstacle witnesses (envs/witness.py) show what solves t
 the simulator: a piecewise-linear command path through one waypoint, often moving one segment at a
 time. `DetourPlanner` searches such paths on the learned self-models once the planner is stuck:
 
+0. When: once the planner has held its command `stuck_periods` periods with the shape off its
+   reference (the controller's stuck count); optionally (`no_progress_periods`, off by default:
+   docs/decisions.md §10q) also once it has planned that many periods without its shape error's
+   best falling by 1 px, which catches a planner that holds, steps out and steps back, resetting
+   the stuck count every few periods.
 1. Goal command: the hybrid law (control/hybrid.py) run in closed loop on the models' own
    predictions, without the obstacle, for `goal_iterations` periods from the current state; its
    last command is where the models expect the reference pose (`goal_command`).

@@ -23,7 +23,11 @@ ensemble member integrating its own trajectory, and scored:
 - Static obstacle with calibrated cameras (`static_clearance="epipolar"`): s_k is
   `clearance.epipolar_clearance` (mm): the larger of the image bound and the 3D distance of each
   predicted curve matched to itself by epipolar geometry, with `static_margin_mm` and
-  `static_hard_mm`; the obstacle triangulated from its last unoccluded sightings. Two overlapping
+  `static_hard_mm`; the obstacle triangulated from its last unoccluded sightings. Where a view has
+  seen it only partly hidden by the robot (`partial_sightings`), its least hidden sighting stands
+  in: the obstacle's size is the other view's, and its radius grows by the farthest the visible
+  part's centroid can lie from the centre (`obstacle_track.centroid_bias_px`, over the image
+  scale); without this such an instance had no 3D scene and no detour (docs/decisions.md §10q). Two overlapping
   views do not mean contact, and the obstacle witnesses pass where both views overlap. While a
   view's encoding is held (`shape_held`: the shape is stale there) only the image bound counts.
   The approach is rate-limited (A(s), for the image clearance too): inside the margin a plan may
@@ -174,7 +178,7 @@ class MpcConfig:
     # static obstacle: a plan's first-step clearance is lowered by this many mm per unit of its largest
     # command change (the models' one-period error on large steps; module docstring, "Step error"); 0: off
     step_error_mm: float = 40.0
-    partial_sightings: bool = False  # a view that has seen the static obstacle only partly hidden: 3D all the same
+    partial_sightings: bool = True  # a view that has seen the static obstacle only partly hidden: 3D all the same
     approach_rate: float | None = 0.3  # γ: share of its clearance above the hard margin a plan may close per period
     approach_weight: float = 100.0  # per (mm or px)² of faster approach (clearance.approach_penalty)
     stuck_relax_periods: int = 20  # stuck (no command motion, shape off): margin relaxes over this many periods
@@ -378,13 +382,14 @@ class PredictiveController(HybridController):
         return scene
 
     def _scene_static(self, cams: np.ndarray) -> dict | None:
-        """The static obstacle in 3D (`clearance.epipolar_clearance`), triangulated from its least
-        hidden sightings; None (image clearance) until both views have seen it."""
+        """The static obstacle in 3D (`clearance.epipolar_clearance`), triangulated from its last
+        unoccluded sightings, or, where one view has only seen it partly hidden, from that view's
+        least hidden one with the radius grown by its centroid's bound (`MpcConfig.partial_sightings`);
+        None (image clearance) until both views have seen it (one of them whole)."""
         centre_px, radius_px = self._track.unoccluded()
         partial = ~np.isfinite(centre_px).all(axis=1)
-        if partial.any() and self.mpc.partial_sightings:
-            hidden_px, hidden_r = self._track.least_hidden()
-            centre_px[partial] = hidden_px[partial]
+        if partial.any() and not partial.all() and self.mpc.partial_sightings:  # the size needs one whole view
+            centre_px[partial] = self._track.least_hidden()[0][partial]
         if not (np.isfinite(centre_px).all() and np.isfinite(radius_px).all()):
             return None
         centre = triangulate(centre_px[:1], centre_px[1:], cams)[0]
@@ -396,7 +401,7 @@ class PredictiveController(HybridController):
             full_px = self._track.size_m * 1e3 * scale
             if not np.isfinite(full_px).all():
                 return None
-            bias_mm = np.where(partial, centroid_bias_px(hidden_r, full_px), 0.0) / scale
+            bias_mm = np.where(partial, centroid_bias_px(radius_px, full_px), 0.0) / scale
             radius_m = (self._track.size_m * 1e3 + float(bias_mm.max())) * 1e-3
         return {"kind": "static", "cameras": cams, "centre_m": centre, "radius_m": radius_m, "scale_px_per_mm": scale}
 

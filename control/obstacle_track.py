@@ -15,9 +15,11 @@ not seen):
   implies there: the obstacle is a sphere, each sighting's radius over its image scale at the
   triangulated centre bounds its size from below, and the largest bound times a view's scale is
   its full radius (so a view that has only seen the obstacle partly hidden is recognized as such).
-It also holds `centres_m`, the obstacle's triangulated centres (n, 3) m of the last periods with a
-3D clearance, oldest first (`note_centre_m`), from which the 3D velocity follows (control/clearance.py
-`scene_3d`).
+Per view it also keeps the least hidden sighting (the largest radius; `least_hidden`), which places
+a static obstacle that one view has never seen whole, with `centroid_bias_px` the farthest its
+centroid can be off (control/mpc.py "Static obstacle"). It also holds `centres_m`, the obstacle's
+triangulated centres (n, 3) m of the last periods with a 3D clearance, oldest first
+(`note_centre_m`), from which the 3D velocity follows (control/clearance.py `scene_3d`).
 """
 
 from __future__ import annotations

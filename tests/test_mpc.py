@@ -381,6 +381,38 @@ def test_detour_candidates_are_feasible_and_end_held_at_the_goal():
         detour.DetourConfig(leg_periods=0)
 
 
+def test_a_planner_cycling_out_and_back_without_progress_searches_a_detour(monkeypatch):
+    """The stall of a planner that holds, steps out and steps back resets the stuck count every few
+    periods, so `stuck_periods` never comes; with `no_progress_periods` the search starts once it has
+    planned that long without its shape error's best falling by 1 px, and the count starts again
+    when the error does fall."""
+    from continuum_bench.control import detour
+
+    s0, a, t0, c = _shape_map()
+    searches = []
+    monkeypatch.setattr(detour, "search", lambda ctrl, *args: searches.append(ctrl._no_progress))
+    scene = {"kind": "static"}
+    for n in (None, 12):
+        searches.clear()
+        ctl = LinearMpc(_LinearModels(), BASE_PX, detours=detour.DetourConfig(no_progress_periods=n), control_dt_s=DT_S)
+        for k in range(30):
+            u = np.zeros(N_INPUTS)
+            u[1] = 0.15 if k % 4 == 3 else 0.0  # out and back every fourth period
+            obs = {"shape": s0 + a @ u, "tip": t0, "u": u, "shape_ref": s0 + 0.5 * a[:, 0], "tip_ref": t0}  # 20 px off
+            ctl.last_terms, ctl._last_du = {"avoid": True}, np.full(N_INPUTS, 0.15 if k % 4 in (0, 3) else 0.0)
+            ctl._note_progress(obs)
+            assert ctl._stuck < 3
+            detour.follow(ctl, obs, None, scene)
+        assert searches == ([] if n is None else [12])  # searched once, then waits `retry_periods`
+    ctl._no_progress, ctl._best_shape_px = 5, 20.0
+    obs = {"shape": s0, "tip": t0, "u": np.zeros(N_INPUTS), "shape_ref": s0 + 0.3 * a[:, 0], "tip_ref": t0}
+    ctl.last_terms = {"avoid": True}
+    ctl._note_progress(obs)  # the error (12 px) is 8 px below the best: progress
+    assert ctl._no_progress == 0 and ctl._best_shape_px == pytest.approx(12.0)
+    with pytest.raises(ValueError, match="no_progress_periods"):
+        detour.DetourConfig(no_progress_periods=0)
+
+
 def test_the_ramp_candidate_goes_straight_to_the_goal_at_its_rate_and_stays():
     from continuum_bench.control import mpc_candidates
 
