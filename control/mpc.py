@@ -389,7 +389,7 @@ class PredictiveController(HybridController):
         centre_px, radius_px = self._track.unoccluded()
         partial = ~np.isfinite(centre_px).all(axis=1)
         if partial.any() and not partial.all() and self.mpc.partial_sightings:  # the size needs one whole view
-            centre_px[partial] = self._track.least_hidden()[0][partial]
+            centre_px[partial] = self._track.least_hidden_px()[partial]
         if not (np.isfinite(centre_px).all() and np.isfinite(radius_px).all()):
             return None
         centre = triangulate(centre_px[:1], centre_px[1:], cams)[0]
@@ -558,13 +558,14 @@ class PredictiveController(HybridController):
         return action.astype(np.float32), state
 
     def _note_progress(self, obs: ControllerInput) -> None:
-        """Count the periods the planner has held the command with the shape off its reference."""
+        """Count the periods the planner has held the command with the shape off its reference, and
+        those it has planned without its shape error's best falling by `PROGRESS_PX`."""
         c = self.mpc
-        off = obs.get("shape_ref") is not None and measured_errors(obs)[0] > c.stuck_shape_px
+        err = measured_errors(obs)[0] if obs.get("shape_ref") is not None else 0.0
+        off = obs.get("shape_ref") is not None and err > c.stuck_shape_px
         planning = bool(self.last_terms.get("avoid"))
         still = float(np.abs(self._last_du).max()) < c.stuck_du
         self._stuck = self._stuck + 1 if (planning and off and still) else 0
-        err = measured_errors(obs)[0] if obs.get("shape_ref") is not None else 0.0
         if planning and off and err > self._best_shape_px - PROGRESS_PX:
             self._no_progress += 1
         else:

@@ -15,7 +15,7 @@ not seen):
   implies there: the obstacle is a sphere, each sighting's radius over its image scale at the
   triangulated centre bounds its size from below, and the largest bound times a view's scale is
   its full radius (so a view that has only seen the obstacle partly hidden is recognized as such).
-Per view it also keeps the least hidden sighting (the largest radius; `least_hidden`), which places
+Per view it also keeps the least hidden sighting (the largest radius; `least_hidden_px`), which places
 a static obstacle that one view has never seen whole, with `centroid_bias_px` the farthest its
 centroid can be off (control/mpc.py "Static obstacle"). It also holds `centres_m`, the obstacle's
 triangulated centres (n, 3) m of the last periods with a 3D clearance, oldest first
@@ -94,10 +94,10 @@ class ObstacleTrack:
         never seen."""
         return self._unoccluded_px.copy(), self._max_radius_px.copy()
 
-    def least_hidden(self) -> tuple[np.ndarray, np.ndarray]:
-        """(centre (2, 2) px, radius (2,) px) per view: the sighting with the largest radius (the least
-        hidden by the robot); NaN where never seen."""
-        return self._least_hidden_px.copy(), self._max_radius_px.copy()
+    def least_hidden_px(self) -> np.ndarray:
+        """(2, 2) px per view: the centre of the sighting with the largest radius (the least hidden by
+        the robot; its radius is `unoccluded`'s); NaN where never seen."""
+        return self._least_hidden_px.copy()
 
     @property
     def size_m(self) -> float:
