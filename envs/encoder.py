@@ -26,8 +26,10 @@ are joined (base piece first, its far end not treated as a tip) and fitted as on
 hidden stretch is the chord across the obstacle. `Encoding.bridged` says so. A second piece too
 small to count as a split (under `split_fraction`) is bridged the same way when the obstacle
 touches the robot and the piece has at least `bridge_min_piece_pixels` pixels: near the tip the far
-piece can be that small, and fitting the base piece alone would report a robot cut short at the
-obstacle as a valid encoding. Where such a piece fails the bridge's tests it is ignored as before.
+piece can be that small (a few pixels of the tip's cap beside the disk), and fitting the base piece
+alone would report a robot cut short at the obstacle as a valid encoding. Where such a piece fails
+the bridge's tests it is ignored as before. A tip wholly behind the obstacle leaves nothing to
+bridge: the encoding is the cut-short robot (docs/decisions.md §15 measures how often).
 
 The encoder never raises on bad images. It returns an `Encoding` whose `ok` is False with a
 `reason`: no robot pixels, a largest blob under `min_robot_pixels`, a silhouette split into pieces
@@ -72,7 +74,7 @@ class EncoderConfig:
     bridge_contact_px: int = 2  # both pieces come this close to obstacle pixels
     bridge_slack_px: float = 6.0  # the gap is at most the obstacle's diameter plus this
     bridge_cover_fraction: float = 0.5  # this fraction of the gap's chord lies on (or next to) the obstacle
-    bridge_min_piece_pixels: int = 4  # a second piece under `split_fraction` is bridged from this size on
+    bridge_min_piece_pixels: int = 2  # a second piece under `split_fraction` is bridged from this size on
 
     def __post_init__(self):
         v = self.bridge_min_piece_pixels

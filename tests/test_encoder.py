@@ -72,7 +72,7 @@ def test_a_small_dark_blob_away_from_the_obstacle_is_ignored(encoder):
 
 
 def test_a_small_piece_under_the_threshold_or_off_the_obstacle_is_ignored():
-    # a far piece of a few pixels past the obstacle: bridged at the default 4 px, ignored above its size
+    # a far piece of a few pixels past the obstacle: bridged by default, ignored above its size
     img = white()
     cv2.line(img, (127, 68), (127, 164), (20, 20, 20), 4)
     cv2.circle(img, (127, 155), 7, (215, 20, 20), -1)
@@ -88,6 +88,19 @@ def test_a_small_piece_under_the_threshold_or_off_the_obstacle_is_ignored():
     assert e.ok and not e.bridged and e.control_points[-1, 1] < 145
     with pytest.raises(ValueError, match="bridge_min_piece_pixels"):
         EncoderConfig(bridge_min_piece_pixels=0)
+
+
+@pytest.mark.parametrize("n_px, tip_v", [(1, 148.0), (2, 166.0), (3, 166.0)])
+def test_a_tip_cap_of_two_pixels_beside_the_obstacle_places_the_tip_beyond_it(n_px, tip_v):
+    # The robot ends behind the disk and only n_px of its cap show past it: from two pixels on the
+    # tip is where they are; a single pixel is not joined, and the robot reads cut short at the disk.
+    img = white()
+    cv2.line(img, (127, 68), (127, 160), (20, 20, 20), 4)
+    cv2.circle(img, (127, 158), 7, (215, 20, 20), -1)
+    img[166, 126 : 126 + n_px] = 20
+    e = ShapeEncoder(BASE).encode("view1", img)
+    assert e.ok and e.occluded and e.bridged == (n_px >= 2)
+    assert abs(e.control_points[-1, 1] - tip_v) < 1.0
 
 
 def test_a_gap_the_obstacle_does_not_cover_is_not_bridged(encoder):
