@@ -90,8 +90,9 @@ class ControllerInput(TypedDict, total=False):
     tip_ref_rate:    (3,) m/s.
     obstacle_px:     (2, 2) px, obstacle image centre per view as the encoder found it, NaN where not seen.
     obstacle_radius_px: (2,) px, the obstacle's image radius per view, NaN where not seen.
-    shape_held:      (2,) bool per view: True where this period's encoding failed and `shape` keeps that
-                     view's last trustworthy control points (stale; `info["encoder"][view]["held"]`).
+    shape_held:      (2,) bool per view: True where this period's encoding failed (or read the robot
+                     cut short at the obstacle) and `shape` keeps that view's last trustworthy
+                     control points (stale; `info["encoder"][view]["held"]`).
     camera_matrices: (2, 3, 4) the views' projection matrices ([u, v, 1]ᵀ ~ P [x, y, z, 1]ᵀ, m), where
                      the cameras are calibrated (the simulator); absent otherwise.
     images:          (K, H, W, 3) uint8, current camera images (only if `needs_images`).

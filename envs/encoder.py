@@ -75,11 +75,21 @@ class EncoderConfig:
     bridge_slack_px: float = 6.0  # the gap is at most the obstacle's diameter plus this
     bridge_cover_fraction: float = 0.5  # this fraction of the gap's chord lies on (or next to) the obstacle
     bridge_min_piece_pixels: int = 2  # a second piece under `split_fraction` is bridged from this size on
+    # `CutShortHold`: an occluded, unbridged encoding this fraction of the obstacle's image diameter
+    # shorter than the view's last trusted one is held (None: never), at most this many periods in a row
+    cut_short_fraction: float | None = 0.5
+    cut_short_max_periods: int = 10
 
     def __post_init__(self):
         v = self.bridge_min_piece_pixels
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"bridge_min_piece_pixels must be an integer >= 1, got {v!r}")
+        f = self.cut_short_fraction
+        if f is not None and not (isinstance(f, (int, float)) and not isinstance(f, bool) and f > 0):
+            raise ValueError(f"cut_short_fraction must be a number > 0 or None, got {f!r}")
+        n = self.cut_short_max_periods
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"cut_short_max_periods must be an integer >= 1, got {n!r}")
 
 
 @dataclass(frozen=True)
@@ -103,6 +113,13 @@ class Encoding:
     n_robot_pixels: int = 0
     bridged: bool = False  # the robot was split by the obstacle and its two pieces joined
 
+    @property
+    def skeleton_length_px(self) -> float:
+        """Arc length (px) of the ordered skeleton, base to tip; 0.0 without one."""
+        if self.skeleton is None or len(self.skeleton) < 2:
+            return 0.0
+        return float(bezier.arc_length(self.skeleton)[-1])
+
     def diagnostics(self) -> dict:
         """JSON-friendly summary for env info: ok, reason, occluded, bridged, n_robot_pixels,
         skeleton_length_px (0.0 without a skeleton), obstacle_px ([u, v] or None) and
@@ -113,9 +130,7 @@ class Encoding:
             "occluded": self.occluded,
             "bridged": self.bridged,
             "n_robot_pixels": self.n_robot_pixels,
-            "skeleton_length_px": float(bezier.arc_length(self.skeleton)[-1])
-            if self.skeleton is not None and len(self.skeleton) > 1
-            else 0.0,
+            "skeleton_length_px": self.skeleton_length_px,
             "obstacle_px": None if self.obstacle is None else self.obstacle.center_px.tolist(),
             "obstacle_radius_px": None if self.obstacle is None else self.obstacle.radius_px,
         }
@@ -411,3 +426,50 @@ class ShapeEncoder:
 
     def encode_views(self, images: dict[str, np.ndarray]) -> dict[str, Encoding]:
         return {view: self.encode(view, img) for view, img in images.items()}
+
+
+class CutShortHold:
+    """Which valid encodings read the robot cut short at the obstacle, view by view over an episode.
+
+    One frame cannot tell a tip that runs into the obstacle's disk from one that ends there: where
+    the tip goes behind the obstacle and nothing of it shows past the disk, the encoding is a valid
+    curve that ends at the disk, up to the disk's width short (module docstring). Over frames it
+    can: the robot does not shrink in the image by much in one control period. `hold(view, enc)`
+    is True for an encoding that is occluded, not bridged and shorter (`Encoding.skeleton_length_px`)
+    than the view's last trusted one by more than `cut_short_fraction` × the obstacle's image
+    diameter; the caller then keeps the view's last trusted control points, as for a failed
+    encoding. After `cut_short_max_periods` holds in a row the encoding is trusted again (a robot
+    that really got shorter is not held for ever). Measurements: docs/decisions.md §15.
+    """
+
+    def __init__(self, config: EncoderConfig = EncoderConfig()):
+        self.config = config
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the trusted lengths (a new episode)."""
+        self._trusted_px: dict[str, float] = {}
+        self._run: dict[str, int] = {}
+
+    def hold(self, view: str, enc: Encoding) -> bool:
+        """True: keep `view`'s last trusted encoding instead of `enc`. Otherwise a valid `enc`
+        becomes the trusted one. A failed encoding returns False and changes nothing."""
+        if not enc.ok:
+            return False
+        cfg, length = self.config, enc.skeleton_length_px
+        trusted = self._trusted_px.get(view)
+        short = (
+            cfg.cut_short_fraction is not None
+            and trusted is not None
+            and enc.occluded
+            and not enc.bridged
+            and enc.obstacle is not None
+            and length < trusted - cfg.cut_short_fraction * 2.0 * enc.obstacle.radius_px
+            and self._run.get(view, 0) < cfg.cut_short_max_periods
+        )
+        if short:
+            self._run[view] = self._run.get(view, 0) + 1
+            return True
+        self._run[view] = 0
+        self._trusted_px[view] = length
+        return False

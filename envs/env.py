@@ -21,7 +21,7 @@ from gymnasium import spaces
 from continuum_bench.contracts import N_INPUTS, SHAPE_DIM, TIP_DIM, Observation
 from continuum_bench.envs import bezier
 from continuum_bench.envs.backend import Backend, is_sim_backend
-from continuum_bench.envs.encoder import EncoderConfig, Encoding, ShapeEncoder
+from continuum_bench.envs.encoder import CutShortHold, EncoderConfig, Encoding, ShapeEncoder
 from continuum_bench.envs.projection import projected_control_points
 from continuum_bench.envs.reconstruction import TwoViewGeometry, reconstruct
 
@@ -106,8 +106,9 @@ class TendonRobotEnv(gym.Env):
     - `encoder` (always): per view (`"view1"`, `"view2"`). Image mode: `ok` (bool), `reason`
       (str, "" when ok), `occluded` (bool: obstacle pixels touch the robot), `n_robot_pixels`
       (int), `skeleton_length_px` (float), `obstacle_px` ([u, v] px or None),
-      `obstacle_radius_px` (px or None), `held` (bool: this view's encoding failed and the
-      observation keeps its last good control points). Projected mode: `ok` True, `reason` "",
+      `obstacle_radius_px` (px or None), `cut_short` (bool: a valid encoding that reads the robot
+      cut short at the obstacle, `encoder.CutShortHold`), `held` (bool: this view's encoding failed
+      or is cut short, and the observation keeps its last good control points). Projected mode: `ok` True, `reason` "",
       `held` False, `projected` True. With `reconstruct_3d=True` also `backbone_3d`: the backbone
       triangulated from both views' curves and the camera matrices (envs/reconstruction.py):
       `points_m` (61, 3) m base to tip, world frame; `sin_angle` (61,), the sine of the epipolar
@@ -197,6 +198,7 @@ class TendonRobotEnv(gym.Env):
             raise ValueError("obs_mode='projected' needs a simulator backend (ground truth)")
         self.views = tuple(self.backend.views)
         self.encoder = ShapeEncoder(self.backend.base_pixels(), encoder_config)
+        self._cut_short = CutShortHold(encoder_config)
         self._geometry: TwoViewGeometry | None = None
         if reconstruct_3d:
             if not is_sim_backend(self.backend):
@@ -240,6 +242,7 @@ class TendonRobotEnv(gym.Env):
         self.backend.reset(seed)
         self._u = np.zeros(N_INPUTS)
         self._last_cp = {}
+        self._cut_short.reset()
 
     def _apply_options(self, options: dict) -> None:
         unknown = set(options) - {"obstacle_m", "initial_u", "settle_steps"}
@@ -308,7 +311,8 @@ class TendonRobotEnv(gym.Env):
             for view in self.views:
                 enc = encodings[view]
                 diag = enc.diagnostics()
-                if enc.ok:
+                diag["cut_short"] = self._cut_short.hold(view, enc)
+                if enc.ok and not diag["cut_short"]:
                     self._last_cp[view] = enc.control_points
                     diag["held"] = False
                 elif view in self._last_cp:

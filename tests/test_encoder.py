@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from continuum_bench.envs.encoder import EncoderConfig, Encoding, ShapeEncoder
+from continuum_bench.envs.encoder import CutShortHold, EncoderConfig, Encoding, ShapeEncoder
 from continuum_bench.envs.projection import projected_control_points
 
 BASE = {"view1": np.array([127.5, 67.7]), "view2": np.array([127.5, 67.7])}
@@ -206,3 +206,47 @@ def test_accuracy_against_projected_ground_truth(sim_backend):
         errs = np.concatenate(errs)
         assert errs.mean() <= 0.75, (v, errs.mean())
         assert np.percentile(errs, 99) <= 2.0, (v, np.percentile(errs, 99))
+
+
+def _robot_with_disk(tip_v: int, disk_v: int | None, radius: int = 7):
+    img = white()
+    cv2.line(img, (127, 68), (127, tip_v), (20, 20, 20), 4)
+    if disk_v is not None:
+        cv2.circle(img, (127, disk_v), radius, (215, 20, 20), -1)
+    return img
+
+
+def test_a_robot_read_cut_short_at_the_obstacle_is_held_until_it_has_been_so_for_the_limit():
+    cfg = EncoderConfig(cut_short_max_periods=3)
+    enc, hold = ShapeEncoder(BASE, cfg), CutShortHold(cfg)
+    whole = enc.encode("view1", _robot_with_disk(165, 210))  # the disk far below the tip
+    assert whole.ok and not whole.occluded and not hold.hold("view1", whole)
+    hidden = enc.encode("view1", _robot_with_disk(160, 158))  # the tip wholly behind the disk
+    assert hidden.ok and hidden.occluded and not hidden.bridged  # a valid curve, ending at the disk
+    assert whole.skeleton_length_px - hidden.skeleton_length_px > 7.0  # over half the disk's width
+    assert [hold.hold("view1", hidden) for _ in range(4)] == [True, True, True, False]
+    assert not hold.hold("view1", hidden)  # trusted since the limit: a robot that really got shorter
+    # the other view has its own history; a failed encoding neither holds nor changes it
+    assert not hold.hold("view2", hidden)
+    assert not hold.hold("view1", enc.encode("view1", white()))
+    hold.reset()
+    assert not hold.hold("view1", hidden)
+
+
+def test_a_shorter_reading_is_not_held_where_the_tip_is_bridged_or_clear_of_the_obstacle():
+    enc, hold = ShapeEncoder(BASE), CutShortHold()
+    assert not hold.hold("view1", enc.encode("view1", _robot_with_disk(175, 215)))
+    shorter_clear = enc.encode("view1", _robot_with_disk(150, 215))  # shorter, obstacle not touching
+    assert shorter_clear.ok and not shorter_clear.occluded and not hold.hold("view1", shorter_clear)
+    hold.reset()
+    assert not hold.hold("view1", enc.encode("view1", _robot_with_disk(175, 215)))
+    img = _robot_with_disk(160, 158)
+    img[166, 126:129] = 20  # three pixels of the cap show past the disk: bridged, the tip beyond it
+    bridged = enc.encode("view1", img)
+    assert bridged.bridged and not hold.hold("view1", bridged)
+    off = CutShortHold(EncoderConfig(cut_short_fraction=None))
+    off.hold("view1", enc.encode("view1", _robot_with_disk(175, 215)))
+    assert not off.hold("view1", enc.encode("view1", _robot_with_disk(160, 158)))
+    for bad in ({"cut_short_fraction": 0.0}, {"cut_short_max_periods": 0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            EncoderConfig(**bad)

@@ -209,3 +209,32 @@ def test_no_gl_backend_gives_an_error_that_names_the_fix(monkeypatch):
     with pytest.raises(gl.RenderingUnavailableError, match="MUJOCO_GL") as exc:
         gl.make_renderer(None, 256, 256)
     assert "projected" in str(exc.value)
+
+
+def test_a_view_read_cut_short_at_the_obstacle_keeps_its_last_good_encoding(image_env, monkeypatch):
+    from dataclasses import replace
+
+    from continuum_bench.envs.encoder import ObstacleDetection
+
+    obs0, _ = image_env.reset(seed=8)
+    encode = image_env.encoder.encode
+
+    def cut_view1(view, image):  # view 1 reads the robot 20 px short, ending at an obstacle's disk
+        e = encode(view, image)
+        if view != "view1":
+            return e
+        disk = ObstacleDetection(center_px=e.skeleton[-21] + [0.0, 7.0], radius_px=7.0, n_pixels=154)
+        return replace(
+            e, skeleton=e.skeleton[:-20], obstacle=disk, occluded=True, control_points=e.control_points + 9.0
+        )
+
+    monkeypatch.setattr(image_env.encoder, "encode", cut_view1)
+    obs, _, _, _, info = image_env.step(np.zeros(6))
+    assert info["encoder"]["view1"]["ok"] is True and info["encoder"]["view1"]["cut_short"] is True
+    assert info["encoder"]["view1"]["held"] is True and info["encoder"]["view2"]["held"] is False
+    view1_u = slice(0, 6)
+    assert np.array_equal(obs["shape"][view1_u], obs0["shape"][view1_u])
+    # after a reset there is nothing to compare with: the first reading is taken as it is
+    obs, info = image_env.reset(seed=8)
+    assert info["encoder"]["view1"]["cut_short"] is False and info["encoder"]["view1"]["held"] is False
+    assert np.abs(obs["shape"][view1_u] - obs0["shape"][view1_u]).max() > 8.0
