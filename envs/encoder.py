@@ -29,7 +29,9 @@ touches the robot and the piece has at least `bridge_min_piece_pixels` pixels: n
 piece can be that small (a few pixels of the tip's cap beside the disk), and fitting the base piece
 alone would report a robot cut short at the obstacle as a valid encoding. Where such a piece fails
 the bridge's tests it is ignored as before. A tip wholly behind the obstacle leaves nothing to
-bridge: the encoding is the cut-short robot (docs/decisions.md §15 measures how often).
+bridge: the encoding is a valid curve that ends at the disk. One frame cannot tell that from a tip
+that ends there; `CutShortHold` tells it over frames (a view that suddenly reads half a disk
+shorter at the obstacle), and the env then keeps the view's last trusted encoding (docs/decisions.md §15).
 
 The encoder never raises on bad images. It returns an `Encoding` whose `ok` is False with a
 `reason`: no robot pixels, a largest blob under `min_robot_pixels`, a silhouette split into pieces

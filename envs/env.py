@@ -262,6 +262,7 @@ class TendonRobotEnv(gym.Env):
             for _ in range(int(settle)):
                 self.backend.apply(u0)
             self._u = u0
+            self._cut_short.reset()  # it moved unobserved: no earlier length to compare with
         if "obstacle_m" in options:
             self.backend.set_obstacle(options["obstacle_m"])
             clearance = self.backend.ground_truth().get("min_clearance_m") if is_sim_backend(self.backend) else None

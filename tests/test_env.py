@@ -238,3 +238,27 @@ def test_a_view_read_cut_short_at_the_obstacle_keeps_its_last_good_encoding(imag
     obs, info = image_env.reset(seed=8)
     assert info["encoder"]["view1"]["cut_short"] is False and info["encoder"]["view1"]["held"] is False
     assert np.abs(obs["shape"][view1_u] - obs0["shape"][view1_u]).max() > 8.0
+
+
+def test_a_reset_that_settles_at_a_command_compares_no_length_with_the_pose_before(image_env, monkeypatch):
+    # reset with an obstacle encodes the straight pose first; the settled pose is another one, so a
+    # shorter reading there is not a robot cut short (it would be held at the straight pose's values)
+    from dataclasses import replace
+
+    from continuum_bench.envs.encoder import ObstacleDetection
+
+    encode, calls = image_env.encoder.encode, []
+
+    def shorter_after_the_first(view, image):
+        e = encode(view, image)
+        calls.append(view)
+        if view != "view1" or calls.count("view1") == 1:
+            return e
+        disk = ObstacleDetection(center_px=e.skeleton[-21] + [0.0, 7.0], radius_px=7.0, n_pixels=154)
+        return replace(e, skeleton=e.skeleton[:-20], obstacle=disk, occluded=True)
+
+    monkeypatch.setattr(image_env.encoder, "encode", shorter_after_the_first)
+    options = {"initial_u": np.full(6, 0.2), "settle_steps": 5, "obstacle_m": [0.0, -0.08, 0.3]}
+    _, info = image_env.reset(seed=8, options=options)
+    assert calls.count("view1") == 2  # the straight pose, then the settled one
+    assert info["encoder"]["view1"]["cut_short"] is False and info["encoder"]["view1"]["held"] is False
