@@ -31,7 +31,8 @@ alone would report a robot cut short at the obstacle as a valid encoding. Where 
 the bridge's tests it is ignored as before. A tip wholly behind the obstacle leaves nothing to
 bridge: the encoding is a valid curve that ends at the disk. One frame cannot tell that from a tip
 that ends there; `CutShortHold` tells it over frames (a view that suddenly reads half a disk
-shorter at the obstacle), and the env then keeps the view's last trusted encoding (docs/decisions.md §15).
+shorter at the obstacle with the command hardly changed), and the env then keeps the view's last
+trusted encoding; off by default (`cut_short_fraction`; docs/decisions.md §15).
 
 The encoder never raises on bad images. It returns an `Encoding` whose `ok` is False with a
 `reason`: no robot pixels, a largest blob under `min_robot_pixels`, a silhouette split into pieces
@@ -77,9 +78,11 @@ class EncoderConfig:
     bridge_slack_px: float = 6.0  # the gap is at most the obstacle's diameter plus this
     bridge_cover_fraction: float = 0.5  # this fraction of the gap's chord lies on (or next to) the obstacle
     bridge_min_piece_pixels: int = 2  # a second piece under `split_fraction` is bridged from this size on
-    # `CutShortHold`: an occluded, unbridged encoding this fraction of the obstacle's image diameter
-    # shorter than the view's last trusted one is held (None: never), at most this many periods in a row
-    cut_short_fraction: float | None = 0.5
+    # `CutShortHold` (off by default: docs/decisions.md §15): an occluded, unbridged encoding this
+    # fraction of the obstacle's image diameter shorter than the view's last trusted one, with the
+    # command within `cut_short_max_du` of the trusted frame's, is held, at most this many periods in a row
+    cut_short_fraction: float | None = None
+    cut_short_max_du: float = 0.05
     cut_short_max_periods: int = 10
 
     def __post_init__(self):
@@ -89,6 +92,8 @@ class EncoderConfig:
         f = self.cut_short_fraction
         if f is not None and not (isinstance(f, (int, float)) and not isinstance(f, bool) and f > 0):
             raise ValueError(f"cut_short_fraction must be a number > 0 or None, got {f!r}")
+        if not self.cut_short_max_du > 0:
+            raise ValueError(f"cut_short_max_du must be > 0, got {self.cut_short_max_du!r}")
         n = self.cut_short_max_periods
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ValueError(f"cut_short_max_periods must be an integer >= 1, got {n!r}")
@@ -436,12 +441,15 @@ class CutShortHold:
     One frame cannot tell a tip that runs into the obstacle's disk from one that ends there: where
     the tip goes behind the obstacle and nothing of it shows past the disk, the encoding is a valid
     curve that ends at the disk, up to the disk's width short (module docstring). Over frames it
-    can: the robot does not shrink in the image by much in one control period. `hold(view, enc)`
-    is True for an encoding that is occluded, not bridged and shorter (`Encoding.skeleton_length_px`)
-    than the view's last trusted one by more than `cut_short_fraction` × the obstacle's image
-    diameter; the caller then keeps the view's last trusted control points, as for a failed
-    encoding. After `cut_short_max_periods` holds in a row the encoding is trusted again (a robot
-    that really got shorter is not held for ever). Measurements: docs/decisions.md §15.
+    can: a robot whose command has hardly changed does not get shorter in the image by half the
+    obstacle's width. `hold(view, enc, u)` is True for an encoding that is occluded, not bridged and
+    shorter (`Encoding.skeleton_length_px`) than the view's last trusted one by more than
+    `cut_short_fraction` × the obstacle's image diameter, with the command u within
+    `cut_short_max_du` (largest input) of the command at that trusted frame; the caller then keeps
+    the view's last trusted control points, as for a failed encoding. After
+    `cut_short_max_periods` holds in a row the encoding is trusted again (a robot that really got
+    shorter is not held for ever). `cut_short_fraction=None` (the default) never holds.
+    Measurements: docs/decisions.md §15.
     """
 
     def __init__(self, config: EncoderConfig = EncoderConfig()):
@@ -451,18 +459,21 @@ class CutShortHold:
     def reset(self) -> None:
         """Forget the trusted lengths (a new episode)."""
         self._trusted_px: dict[str, float] = {}
+        self._trusted_u: dict[str, np.ndarray] = {}
         self._run: dict[str, int] = {}
 
-    def hold(self, view: str, enc: Encoding) -> bool:
-        """True: keep `view`'s last trusted encoding instead of `enc`. Otherwise a valid `enc`
-        becomes the trusted one. A failed encoding returns False and changes nothing."""
+    def hold(self, view: str, enc: Encoding, u: np.ndarray) -> bool:
+        """True: keep `view`'s last trusted encoding instead of `enc`, seen with command u (6,).
+        Otherwise a valid `enc` becomes the trusted one. A failed encoding returns False and
+        changes nothing."""
         if not enc.ok:
             return False
-        cfg, length = self.config, enc.skeleton_length_px
+        cfg, length, u = self.config, enc.skeleton_length_px, np.asarray(u, dtype=np.float64)
         trusted = self._trusted_px.get(view)
         short = (
             cfg.cut_short_fraction is not None
             and trusted is not None
+            and float(np.abs(u - self._trusted_u[view]).max()) <= cfg.cut_short_max_du
             and enc.occluded
             and not enc.bridged
             and enc.obstacle is not None
@@ -473,5 +484,5 @@ class CutShortHold:
             self._run[view] = self._run.get(view, 0) + 1
             return True
         self._run[view] = 0
-        self._trusted_px[view] = length
+        self._trusted_px[view], self._trusted_u[view] = length, u
         return False

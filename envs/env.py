@@ -107,9 +107,10 @@ class TendonRobotEnv(gym.Env):
       (str, "" when ok), `occluded` (bool: obstacle pixels touch the robot), `n_robot_pixels`
       (int), `skeleton_length_px` (float), `obstacle_px` ([u, v] px or None),
       `obstacle_radius_px` (px or None), `cut_short` (bool: a valid encoding that reads the robot
-      cut short at the obstacle, `encoder.CutShortHold`), `held` (bool: this view's encoding failed
-      or is cut short, and the observation keeps its last good control points). Projected mode: `ok` True, `reason` "",
-      `held` False, `projected` True. With `reconstruct_3d=True` also `backbone_3d`: the backbone
+      cut short at the obstacle, `encoder.CutShortHold`; never with the default `EncoderConfig`),
+      `held` (bool: this view's encoding failed or is cut short, and the observation keeps its
+      last good control points). Projected mode: `ok` True, `reason` "", `held` False,
+      `projected` True. With `reconstruct_3d=True` also `backbone_3d`: the backbone
       triangulated from both views' curves and the camera matrices (envs/reconstruction.py):
       `points_m` (61, 3) m base to tip, world frame; `sin_angle` (61,), the sine of the epipolar
       crossing angle of each point (below ~0.15 the point is ill-conditioned: the curve runs along
@@ -312,7 +313,7 @@ class TendonRobotEnv(gym.Env):
             for view in self.views:
                 enc = encodings[view]
                 diag = enc.diagnostics()
-                diag["cut_short"] = self._cut_short.hold(view, enc)
+                diag["cut_short"] = self._cut_short.hold(view, enc, self._u)
                 if enc.ok and not diag["cut_short"]:
                     self._last_cp[view] = enc.control_points
                     diag["held"] = False

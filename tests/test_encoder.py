@@ -216,37 +216,45 @@ def _robot_with_disk(tip_v: int, disk_v: int | None, radius: int = 7):
     return img
 
 
+ON = EncoderConfig(cut_short_fraction=0.5)  # CutShortHold is off by default
+U0 = np.zeros(6)
+
+
 def test_a_robot_read_cut_short_at_the_obstacle_is_held_until_it_has_been_so_for_the_limit():
-    cfg = EncoderConfig(cut_short_max_periods=3)
+    cfg = EncoderConfig(cut_short_fraction=0.5, cut_short_max_periods=3)
     enc, hold = ShapeEncoder(BASE, cfg), CutShortHold(cfg)
     whole = enc.encode("view1", _robot_with_disk(165, 210))  # the disk far below the tip
-    assert whole.ok and not whole.occluded and not hold.hold("view1", whole)
+    assert whole.ok and not whole.occluded and not hold.hold("view1", whole, U0)
     hidden = enc.encode("view1", _robot_with_disk(160, 158))  # the tip wholly behind the disk
     assert hidden.ok and hidden.occluded and not hidden.bridged  # a valid curve, ending at the disk
     assert whole.skeleton_length_px - hidden.skeleton_length_px > 7.0  # over half the disk's width
-    assert [hold.hold("view1", hidden) for _ in range(4)] == [True, True, True, False]
-    assert not hold.hold("view1", hidden)  # trusted since the limit: a robot that really got shorter
+    assert [hold.hold("view1", hidden, U0 + 0.01) for _ in range(4)] == [True, True, True, False]
+    assert not hold.hold("view1", hidden, U0)  # trusted since the limit: a robot that really got shorter
     # the other view has its own history; a failed encoding neither holds nor changes it
-    assert not hold.hold("view2", hidden)
-    assert not hold.hold("view1", enc.encode("view1", white()))
+    assert not hold.hold("view2", hidden, U0)
+    assert not hold.hold("view1", enc.encode("view1", white()), U0)
     hold.reset()
-    assert not hold.hold("view1", hidden)
+    assert not hold.hold("view1", hidden, U0)
 
 
-def test_a_shorter_reading_is_not_held_where_the_tip_is_bridged_or_clear_of_the_obstacle():
-    enc, hold = ShapeEncoder(BASE), CutShortHold()
-    assert not hold.hold("view1", enc.encode("view1", _robot_with_disk(175, 215)))
+def test_a_shorter_reading_is_not_held_where_the_robot_moved_or_is_bridged_or_clear_or_the_hold_is_off():
+    enc, hold = ShapeEncoder(BASE), CutShortHold(ON)
+    whole, hidden = (enc.encode("view1", _robot_with_disk(*a)) for a in ((175, 215), (160, 158)))
+    assert not hold.hold("view1", whole, U0)
+    assert not hold.hold("view1", hidden, U0 + 0.06)  # the command moved: the robot may have moved
+    hold.reset()
+    assert not hold.hold("view1", whole, U0)
     shorter_clear = enc.encode("view1", _robot_with_disk(150, 215))  # shorter, obstacle not touching
-    assert shorter_clear.ok and not shorter_clear.occluded and not hold.hold("view1", shorter_clear)
+    assert shorter_clear.ok and not shorter_clear.occluded and not hold.hold("view1", shorter_clear, U0)
     hold.reset()
-    assert not hold.hold("view1", enc.encode("view1", _robot_with_disk(175, 215)))
+    assert not hold.hold("view1", whole, U0)
     img = _robot_with_disk(160, 158)
     img[166, 126:129] = 20  # three pixels of the cap show past the disk: bridged, the tip beyond it
     bridged = enc.encode("view1", img)
-    assert bridged.bridged and not hold.hold("view1", bridged)
-    off = CutShortHold(EncoderConfig(cut_short_fraction=None))
-    off.hold("view1", enc.encode("view1", _robot_with_disk(175, 215)))
-    assert not off.hold("view1", enc.encode("view1", _robot_with_disk(160, 158)))
-    for bad in ({"cut_short_fraction": 0.0}, {"cut_short_max_periods": 0}):
+    assert bridged.bridged and not hold.hold("view1", bridged, U0)
+    off = CutShortHold()  # the default config
+    off.hold("view1", whole, U0)
+    assert not off.hold("view1", hidden, U0)
+    for bad in ({"cut_short_fraction": 0.0}, {"cut_short_max_periods": 0}, {"cut_short_max_du": 0.0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             EncoderConfig(**bad)

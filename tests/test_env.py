@@ -211,10 +211,21 @@ def test_no_gl_backend_gives_an_error_that_names_the_fix(monkeypatch):
     assert "projected" in str(exc.value)
 
 
-def test_a_view_read_cut_short_at_the_obstacle_keeps_its_last_good_encoding(image_env, monkeypatch):
+@pytest.fixture(scope="module")
+def cut_short_env():
+    from continuum_bench.envs.encoder import EncoderConfig
+
+    env = TendonRobotEnv(obs_mode="image", encoder_config=EncoderConfig(cut_short_fraction=0.5))
+    yield env
+    env.close()
+
+
+def test_a_view_read_cut_short_at_the_obstacle_keeps_its_last_good_encoding(cut_short_env, monkeypatch):
     from dataclasses import replace
 
     from continuum_bench.envs.encoder import ObstacleDetection
+
+    image_env = cut_short_env
 
     obs0, _ = image_env.reset(seed=8)
     encode = image_env.encoder.encode
@@ -240,12 +251,14 @@ def test_a_view_read_cut_short_at_the_obstacle_keeps_its_last_good_encoding(imag
     assert np.abs(obs["shape"][view1_u] - obs0["shape"][view1_u]).max() > 8.0
 
 
-def test_a_reset_that_settles_at_a_command_compares_no_length_with_the_pose_before(image_env, monkeypatch):
+def test_a_reset_that_settles_at_a_command_compares_no_length_with_the_pose_before(cut_short_env, monkeypatch):
     # reset with an obstacle encodes the straight pose first; the settled pose is another one, so a
     # shorter reading there is not a robot cut short (it would be held at the straight pose's values)
     from dataclasses import replace
 
     from continuum_bench.envs.encoder import ObstacleDetection
+
+    image_env = cut_short_env
 
     encode, calls = image_env.encoder.encode, []
 
@@ -255,10 +268,10 @@ def test_a_reset_that_settles_at_a_command_compares_no_length_with_the_pose_befo
         if view != "view1" or calls.count("view1") == 1:
             return e
         disk = ObstacleDetection(center_px=e.skeleton[-21] + [0.0, 7.0], radius_px=7.0, n_pixels=154)
-        return replace(e, skeleton=e.skeleton[:-20], obstacle=disk, occluded=True)
+        return replace(e, skeleton=e.skeleton[:-20], obstacle=disk, occluded=True, bridged=False)
 
     monkeypatch.setattr(image_env.encoder, "encode", shorter_after_the_first)
-    options = {"initial_u": np.full(6, 0.2), "settle_steps": 5, "obstacle_m": [0.0, -0.08, 0.3]}
+    options = {"initial_u": np.full(6, 0.02), "settle_steps": 5, "obstacle_m": [0.0, -0.08, 0.3]}  # within max_du
     _, info = image_env.reset(seed=8, options=options)
     assert calls.count("view1") == 2  # the straight pose, then the settled one
     assert info["encoder"]["view1"]["cut_short"] is False and info["encoder"]["view1"]["held"] is False
