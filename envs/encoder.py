@@ -464,15 +464,15 @@ class CutShortHold:
 
     def hold(self, view: str, enc: Encoding, u: np.ndarray) -> bool:
         """True: keep `view`'s last trusted encoding instead of `enc`, seen with command u (6,).
-        Otherwise a valid `enc` becomes the trusted one. A failed encoding returns False and
-        changes nothing."""
-        if not enc.ok:
+        Otherwise a valid `enc` becomes the trusted one. A failed encoding, or the hold off
+        (`cut_short_fraction=None`), returns False and changes nothing."""
+        cfg = self.config
+        if not enc.ok or cfg.cut_short_fraction is None:
             return False
-        cfg, length, u = self.config, enc.skeleton_length_px, np.asarray(u, dtype=np.float64)
+        length, u = enc.skeleton_length_px, np.asarray(u, dtype=np.float64)
         trusted = self._trusted_px.get(view)
         short = (
-            cfg.cut_short_fraction is not None
-            and trusted is not None
+            trusted is not None
             and float(np.abs(u - self._trusted_u[view]).max()) <= cfg.cut_short_max_du
             and enc.occluded
             and not enc.bridged

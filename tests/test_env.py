@@ -211,6 +211,16 @@ def test_no_gl_backend_gives_an_error_that_names_the_fix(monkeypatch):
     assert "projected" in str(exc.value)
 
 
+def _read_20_px_short(e):
+    """`e` (view 1's encoding) as if the robot ended 20 px earlier, at an obstacle's disk."""
+    from dataclasses import replace
+
+    from continuum_bench.envs.encoder import ObstacleDetection
+
+    disk = ObstacleDetection(center_px=e.skeleton[-21] + [0.0, 7.0], radius_px=7.0, n_pixels=154)
+    return replace(e, skeleton=e.skeleton[:-20], obstacle=disk, occluded=True, bridged=False)
+
+
 @pytest.fixture(scope="module")
 def cut_short_env():
     from continuum_bench.envs.encoder import EncoderConfig
@@ -223,10 +233,7 @@ def cut_short_env():
 def test_a_view_read_cut_short_at_the_obstacle_keeps_its_last_good_encoding(cut_short_env, monkeypatch):
     from dataclasses import replace
 
-    from continuum_bench.envs.encoder import ObstacleDetection
-
     image_env = cut_short_env
-
     obs0, _ = image_env.reset(seed=8)
     encode = image_env.encoder.encode
 
@@ -234,10 +241,7 @@ def test_a_view_read_cut_short_at_the_obstacle_keeps_its_last_good_encoding(cut_
         e = encode(view, image)
         if view != "view1":
             return e
-        disk = ObstacleDetection(center_px=e.skeleton[-21] + [0.0, 7.0], radius_px=7.0, n_pixels=154)
-        return replace(
-            e, skeleton=e.skeleton[:-20], obstacle=disk, occluded=True, control_points=e.control_points + 9.0
-        )
+        return replace(_read_20_px_short(e), control_points=e.control_points + 9.0)
 
     monkeypatch.setattr(image_env.encoder, "encode", cut_view1)
     obs, _, _, _, info = image_env.step(np.zeros(6))
@@ -254,21 +258,13 @@ def test_a_view_read_cut_short_at_the_obstacle_keeps_its_last_good_encoding(cut_
 def test_a_reset_that_settles_at_a_command_compares_no_length_with_the_pose_before(cut_short_env, monkeypatch):
     # reset with an obstacle encodes the straight pose first; the settled pose is another one, so a
     # shorter reading there is not a robot cut short (it would be held at the straight pose's values)
-    from dataclasses import replace
-
-    from continuum_bench.envs.encoder import ObstacleDetection
-
     image_env = cut_short_env
-
     encode, calls = image_env.encoder.encode, []
 
     def shorter_after_the_first(view, image):
         e = encode(view, image)
         calls.append(view)
-        if view != "view1" or calls.count("view1") == 1:
-            return e
-        disk = ObstacleDetection(center_px=e.skeleton[-21] + [0.0, 7.0], radius_px=7.0, n_pixels=154)
-        return replace(e, skeleton=e.skeleton[:-20], obstacle=disk, occluded=True, bridged=False)
+        return e if view != "view1" or calls.count("view1") == 1 else _read_20_px_short(e)
 
     monkeypatch.setattr(image_env.encoder, "encode", shorter_after_the_first)
     options = {"initial_u": np.full(6, 0.02), "settle_steps": 5, "obstacle_m": [0.0, -0.08, 0.3]}  # within max_du
