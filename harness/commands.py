@@ -184,6 +184,7 @@ def cmd_train_rl(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     from continuum_bench.envs.tasks import TASK_NAMES
     from continuum_bench.harness.evaluate import EvalConfig, run_eval
+    from continuum_bench.harness.metrics import run_bars_text
 
     tasks = TASK_NAMES if args.tasks == "all" else tuple(t.strip() for t in args.tasks.split(","))
     bad = set(tasks) - set(TASK_NAMES)
@@ -219,6 +220,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             f"(95 % Wilson interval {100 * r['ci95_low']:.0f}-{100 * r['ci95_high']:.0f} %), "
             f"{v['contacts']} with contact"
         )
+    print(f"the benchmark's bars of a run (harness/metrics.py RUN_BARS): {run_bars_text(res['run_bars'])}")
     print(f"wrote {cfg.out_dir}/metrics.json, report.md, figures/ and videos/ in {res['wall_s']:.0f} s")
     return 0
 

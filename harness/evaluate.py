@@ -14,11 +14,13 @@ from continuum_bench.envs.tasks import DEFAULT_EPISODES, TASK_NAMES, TaskConfig,
 from continuum_bench.envs.witness import WITNESS_BARS
 from continuum_bench.harness.cache import ensure_selfmodels
 from continuum_bench.harness.contenders import CONTROLLERS, make_controller
-from continuum_bench.harness.metrics import BARS, episode_metrics, predict_ms_summary
+from continuum_bench.harness.metrics import BARS, RUN_BARS, episode_metrics, judge_run, predict_ms_summary
 from continuum_bench.harness.runner import run_episode, unsupported_reason
 from continuum_bench.harness.stats import success_rate
 
-RESULTS_SCHEMA_VERSION = 3  # 2: per-episode "witness" and "instance", per-task "witness"; 3: "predict_ms"
+RESULTS_SCHEMA_VERSION = (
+    4  # 2: per-episode "witness" and "instance", per-task "witness"; 3: "predict_ms"; 4: "run_bars"
+)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -271,6 +273,7 @@ def run_eval(cfg: EvalConfig, log=print) -> dict:
     finally:
         env.close()
         planner.close()
+    summary = summarize(metrics)
     results = {
         "schema_version": RESULTS_SCHEMA_VERSION,
         "controller": cfg.controller,
@@ -288,7 +291,8 @@ def run_eval(cfg: EvalConfig, log=print) -> dict:
         "checkpoint": controller.checkpoint,  # a contender's own weights (DVIK, RL): as loaded
         "bars": BARS,
         "episodes": metrics,
-        "summary": summarize(metrics),
+        "summary": summary,
+        "run_bars": {"bars": RUN_BARS, **judge_run(summary)},  # the benchmark's bars of a whole run
         "wall_s": time.perf_counter() - t_start,
     }
     write_report(out, results, records)

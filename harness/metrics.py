@@ -26,6 +26,12 @@ both views at every step, mean tip error ≤ 2 mm and max ≤ 4 mm; self-motion,
 no chattering (`chatter_periods` ≤ 4).
 Obstacle and self-motion also need "no contact", which fails where contact is unknown (real robot).
 How the bars relate to the paper's reported numbers: docs/decisions.md §18.
+
+A run (one seed's `eval --tasks all`) meets the benchmark's bars (`RUN_BARS`, `judge_run`) when,
+per task, at least `min_within_share` of its episodes succeed (rounded up: 9 of 10), no episode
+has more than `max_contacts` contacts in all, and no episode chatters longer than
+`max_chatter_periods`: every regulation and tracking episode; obstacle 9 of 10 and no contact;
+self-motion 9 of 10, no contact and no chattering in any episode.
 """
 
 from __future__ import annotations
@@ -44,6 +50,15 @@ BARS = {
     "tracking": {"max_shape_px": 2.5, "mean_tip_m": 2.0e-3, "max_tip_m": 4.0e-3},
     "obstacle": {"final_shape_px": 2.0, "final_tip_m": 1.5e-3},
     "self_motion": {"tip_drift_m": 3.0e-3, "chatter_periods": 4},
+}
+
+# The bars of a run (one seed, every task): per task, the least share of its episodes within `BARS`,
+# the most episodes with contact, the longest chatter run allowed in any episode.
+RUN_BARS = {
+    "regulation": {"min_within_share": 1.0},
+    "tracking": {"min_within_share": 1.0},
+    "obstacle": {"min_within_share": 0.9, "max_contacts": 0},
+    "self_motion": {"min_within_share": 0.9, "max_contacts": 0, "max_chatter_periods": 4},
 }
 
 
@@ -170,3 +185,68 @@ def _judge(task: str, m: dict) -> tuple[bool, dict]:
         checks["tip_drift_m"] = m["tip_drift_max_m"] <= b["tip_drift_m"]
         checks["chatter_periods"] = m["chatter_periods"] <= b["chatter_periods"]
     return all(checks.values()), checks
+
+
+def judge_run(summary: dict) -> dict:
+    """Whether a run meets `RUN_BARS`, per task of `summary` (harness/evaluate.py's `summarize`).
+
+    Args:
+        summary: task -> {"episodes", "passed", "contacts", "worst_chatter_periods", ...}.
+
+    Returns:
+        {"met": bool (every task present met its bars), "tasks": {task: {"met": bool, "checks":
+        {"within": bool, "needed": int (episodes that must succeed), "contacts": bool, "chatter":
+        bool} (only the checks the task has)}}}. A task without episodes, or one `RUN_BARS` does not
+        name, is left out.
+    """
+    tasks = {}
+    for task, bars in RUN_BARS.items():
+        s = summary.get(task)
+        if not s or not s.get("episodes"):
+            continue
+        needed = int(np.ceil(bars["min_within_share"] * s["episodes"] - 1e-9))
+        checks = {"within": s["passed"] >= needed, "needed": needed}
+        if "max_contacts" in bars:
+            checks["contacts"] = s["contacts"] <= bars["max_contacts"]
+        if "max_chatter_periods" in bars:
+            checks["chatter"] = s["worst_chatter_periods"] <= bars["max_chatter_periods"]
+        met = all(v for k, v in checks.items() if k != "needed")
+        tasks[task] = {"met": bool(met), "checks": checks}
+    return {"met": bool(tasks) and all(t["met"] for t in tasks.values()), "tasks": tasks}
+
+
+def run_bars_text(verdict: dict) -> str:
+    """One line for `judge_run`'s verdict: "met", or "NOT met (obstacle: 8 of 10 within, 9 needed; ...)"."""
+    if verdict["met"]:
+        return "met"
+    misses = []
+    for task, t in verdict["tasks"].items():
+        c = t["checks"]
+        why = []
+        if not c["within"]:
+            why.append(f"fewer than {c['needed']} within the bars")
+        if c.get("contacts") is False:
+            why.append("contact")
+        if c.get("chatter") is False:
+            why.append(f"chatter over {RUN_BARS[task]['max_chatter_periods']} periods")
+        if why:
+            misses.append(f"{task}: {', '.join(why)}")
+    return f"NOT met ({'; '.join(misses) or 'no task with episodes'})"
+
+
+def run_bars_description() -> str:
+    """`RUN_BARS` in words: "regulation: every episode within its bars; ...; obstacle: 90 % ..."."""
+    parts = []
+    for task, b in RUN_BARS.items():
+        share = b["min_within_share"]
+        text = (
+            "every episode within its bars"
+            if share >= 1.0
+            else f"at least {100 * share:.0f} % of the episodes within their bars"
+        )
+        if "max_contacts" in b:
+            text += ", no contact" if b["max_contacts"] == 0 else f", at most {b['max_contacts']} with contact"
+        if "max_chatter_periods" in b:
+            text += f", no episode chattering over {b['max_chatter_periods']} periods"
+        parts.append(f"{task}: {text}")
+    return "; ".join(parts)

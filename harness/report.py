@@ -300,6 +300,11 @@ def _markdown(
     if "schema_version" in results:
         lines.append(f"- schema version: {results['schema_version']}")
     lines.append(f"- episodes: {len(episodes)}, passed: {n_pass} / {len(episodes)}")
+    if results.get("run_bars"):
+        lines.append(
+            f"- the benchmark's bars of a run ({metrics.run_bars_description()}; harness/metrics.py "
+            f"`RUN_BARS`): **{metrics.run_bars_text(results['run_bars'])}**"
+        )
     lines += ["", "## Summary", ""]
     lines += _summary_table(episodes)
     lines.append("")

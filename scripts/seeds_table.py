@@ -5,6 +5,8 @@ usage: python scripts/seeds_table.py [RUN_DIR ...]   (default: results/eval and 
 Each RUN_DIR holds one eval run's metrics.json (`continuum-bench eval --controller node_mpc --tasks
 all --seed S --out RUN_DIR`). One row per run, sorted by seed, then a row with the totals and their
 95 % Wilson intervals. Obstacle and self-motion cells name every episode that missed its bars.
+Last, how many seeds meet the benchmark's bars of a run (harness/metrics.py `RUN_BARS`, judged
+from each run's summary) and what each seed that does not missed.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import json
 import sys
 from pathlib import Path
 
+from continuum_bench.harness.metrics import judge_run, run_bars_text
 from continuum_bench.harness.stats import wilson_interval
 
 
@@ -123,6 +126,12 @@ def main(argv: list[str]) -> int:
         f"{'every' if tot['witness_ok'] else 'NOT every'} witness within its bars |"
     )
     print(f"\ncontacts in obstacle and self-motion episodes: {tot['contacts']}")
+    verdicts = {seed: judge_run(runs[seed]["summary"]) for seed in sorted(runs)}
+    met = sum(v["met"] for v in verdicts.values())
+    print(f"seeds meeting the bars of a run (RUN_BARS): {_rate(met, len(verdicts))}")
+    for seed, v in verdicts.items():
+        if not v["met"]:
+            print(f"  seed {seed}: {run_bars_text(v)}")
     return 0
 
 

@@ -9,6 +9,7 @@ import pytest
 from continuum_bench.control.mpc import MpcConfig
 from continuum_bench.envs.tasks import TASKS
 from continuum_bench.harness.evaluate import EvalConfig, run_eval
+from continuum_bench.harness.metrics import judge_run, run_bars_text
 from continuum_bench.harness.records import EpisodeRecord
 from continuum_bench.harness.stats import wilson_interval
 
@@ -30,7 +31,7 @@ def test_eval_smoke_all_tasks(tmp_path, tiny_tasks):
         loaded["node_config"]["epochs"] == cfg.node_epochs
         and len(loaded["sha256"]) == len(loaded["dataset_sha256"]) == 64
     )
-    assert metrics["schema_version"] == 3 and metrics["controller"] == "node" and metrics["seed"] == 0
+    assert metrics["schema_version"] == 4 and metrics["controller"] == "node" and metrics["seed"] == 0
     tasks = [e["task"] for e in metrics["episodes"]]
     assert sorted(set(tasks)) == sorted(TASKS) and tasks.count("tracking") == 2
     for e in metrics["episodes"]:
@@ -150,6 +151,11 @@ def test_eval_smoke_node_mpc_reports_rates(tmp_path, tiny_tasks):
     for task in ("obstacle", "self_motion"):
         assert res["summary"][task]["witness"]["within_bars"] == 1
     assert "draws rejected for want of a witness" in report
+    # the run's verdict on the benchmark's bars is the one its own summary gives, in both files
+    verdict = metrics["run_bars"]
+    assert {k: verdict[k] for k in ("met", "tasks")} == judge_run(metrics["summary"])
+    assert set(verdict["tasks"]) == {"obstacle", "self_motion"}
+    assert f"**{run_bars_text(verdict)}**" in report
 
     rec = EpisodeRecord.load(tmp_path / "out" / "episodes" / "obstacle_00.npz")
     t_closest = rec.t_s[int(np.nanargmin(rec.min_clearance_m))]

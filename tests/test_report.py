@@ -322,3 +322,35 @@ def test_planned_curves_survive_save_load_and_are_drawn(tmp_path, records):
     np.testing.assert_array_equal(back.snapshots[0].planned_points, plan)
     assert all(s.planned_points is None for s in back.snapshots[1:])
     assert figures.plot_views(back, tmp_path / "views.png").stat().st_size > 0
+
+
+def _task_summary(episodes: int, passed: int, contacts: int = 0, chatter: int = 0) -> dict:
+    return {"episodes": episodes, "passed": passed, "contacts": contacts, "worst_chatter_periods": chatter}
+
+
+@pytest.mark.parametrize(
+    ("obstacle", "self_motion", "tracking", "met", "failed"),
+    [
+        ((10, 9), (10, 9, 0, 4), (2, 2), True, set()),  # 9 of 10 is enough; chatter 4 is allowed
+        ((10, 8), (10, 10), (2, 2), False, {"obstacle"}),  # 8 of 10 is not
+        ((10, 10, 1), (10, 10), (2, 2), False, {"obstacle"}),  # one contact fails the seed
+        ((10, 10), (10, 9, 0, 5), (2, 2), False, {"self_motion"}),  # a run of 5 reversals fails it
+        ((10, 10), (10, 10), (2, 1), False, {"tracking"}),  # tracking needs every episode
+        ((20, 18), (3, 3), (2, 2), True, set()),  # 90 % of 20 is 18; of 3, all 3
+        ((20, 17), (3, 2), (2, 2), False, {"obstacle", "self_motion"}),
+    ],
+)
+def test_a_run_is_judged_by_the_share_of_its_episodes_within_the_bars(obstacle, self_motion, tracking, met, failed):
+    summary = {"obstacle": _task_summary(*obstacle), "self_motion": _task_summary(*self_motion)}
+    summary["tracking"] = _task_summary(*tracking)
+    v = metrics.judge_run(summary)
+    assert v["met"] is met
+    assert {t for t, r in v["tasks"].items() if not r["met"]} == failed
+    assert set(v["tasks"]) == {"obstacle", "self_motion", "tracking"}  # regulation absent: not judged
+    text = metrics.run_bars_text(v)
+    assert text == "met" if met else all(t in text for t in failed)
+
+
+def test_a_run_without_episodes_does_not_meet_the_bars():
+    assert metrics.judge_run({})["met"] is False
+    assert metrics.judge_run({"obstacle": _task_summary(0, 0)})["met"] is False
