@@ -18,9 +18,8 @@ from continuum_bench.harness.metrics import BARS, RUN_BARS, episode_metrics, jud
 from continuum_bench.harness.runner import run_episode, unsupported_reason
 from continuum_bench.harness.stats import success_rate
 
-RESULTS_SCHEMA_VERSION = (
-    4  # 2: per-episode "witness" and "instance", per-task "witness"; 3: "predict_ms"; 4: "run_bars"
-)
+# 2: per-episode "witness" and "instance", per-task "witness"; 3: "predict_ms"; 4: "run_bars"
+RESULTS_SCHEMA_VERSION = 4
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -28,9 +28,9 @@ Obstacle and self-motion also need "no contact", which fails where contact is un
 How the bars relate to the paper's reported numbers: docs/decisions.md §18.
 
 A run (one seed's `eval --tasks all`) meets the benchmark's bars (`RUN_BARS`, `judge_run`) when,
-per task, at least `min_within_share` of its episodes succeed (rounded up: 9 of 10), no episode
-has more than `max_contacts` contacts in all, and no episode chatters longer than
-`max_chatter_periods`: every regulation and tracking episode; obstacle 9 of 10 and no contact;
+per task, at least `min_within_share` of its episodes succeed (rounded up: 9 of 10), at most
+`max_contacts` of them have a contact, and none chatters longer than `max_chatter_periods`:
+every regulation and tracking episode; obstacle 9 of 10 and no contact;
 self-motion 9 of 10, no contact and no chattering in any episode.
 """
 
@@ -194,8 +194,8 @@ def judge_run(summary: dict) -> dict:
         summary: task -> {"episodes", "passed", "contacts", "worst_chatter_periods", ...}.
 
     Returns:
-        {"met": bool (every task present met its bars), "tasks": {task: {"met": bool, "checks":
-        {"within": bool, "needed": int (episodes that must succeed), "contacts": bool, "chatter":
+        {"met": bool (every task present met its bars), "tasks": {task: {"met": bool, "needed":
+        int (episodes that must succeed), "checks": {"within": bool, "contacts": bool, "chatter":
         bool} (only the checks the task has)}}}. A task without episodes, or one `RUN_BARS` does not
         name, is left out.
     """
@@ -205,18 +205,17 @@ def judge_run(summary: dict) -> dict:
         if not s or not s.get("episodes"):
             continue
         needed = int(np.ceil(bars["min_within_share"] * s["episodes"] - 1e-9))
-        checks = {"within": s["passed"] >= needed, "needed": needed}
+        checks = {"within": s["passed"] >= needed}
         if "max_contacts" in bars:
             checks["contacts"] = s["contacts"] <= bars["max_contacts"]
         if "max_chatter_periods" in bars:
             checks["chatter"] = s["worst_chatter_periods"] <= bars["max_chatter_periods"]
-        met = all(v for k, v in checks.items() if k != "needed")
-        tasks[task] = {"met": bool(met), "checks": checks}
+        tasks[task] = {"met": all(checks.values()), "needed": needed, "checks": checks}
     return {"met": bool(tasks) and all(t["met"] for t in tasks.values()), "tasks": tasks}
 
 
 def run_bars_text(verdict: dict) -> str:
-    """One line for `judge_run`'s verdict: "met", or "NOT met (obstacle: 8 of 10 within, 9 needed; ...)"."""
+    """One line for `judge_run`'s verdict: "met", or "NOT met (obstacle: fewer than 9 within the bars; ...)"."""
     if verdict["met"]:
         return "met"
     misses = []
@@ -224,7 +223,7 @@ def run_bars_text(verdict: dict) -> str:
         c = t["checks"]
         why = []
         if not c["within"]:
-            why.append(f"fewer than {c['needed']} within the bars")
+            why.append(f"fewer than {t['needed']} within the bars")
         if c.get("contacts") is False:
             why.append("contact")
         if c.get("chatter") is False:
