@@ -21,7 +21,7 @@ Image clearance (`image_clearance`, px)
     predicted curves of both views point to point with that correspondence, triangulates them, and
     returns s_k = min distance to the extrapolated centre − obstacle radius − the robot's radius;
     with a sweep of L periods, the distance to the segment from the centre extrapolated to step k
-    to the centre extrapolated to step k + L (`swept_distance`).
+    to the centre extrapolated to step k + L (`geometry.segment_distances`).
     Two overlapping views do not mean contact (docs/decisions.md §10a).
 
 Barrier (`barrier`)
@@ -42,7 +42,7 @@ from __future__ import annotations
 import numpy as np
 
 from continuum_bench.contracts import N_VIEWS
-from continuum_bench.envs import bezier
+from continuum_bench.envs import bezier, geometry
 from continuum_bench.envs.reconstruction import (
     TwoViewGeometry,
     image_scale_px_per_m,
@@ -178,7 +178,7 @@ def clearance_3d(
     steps = np.arange(1, h + 1)[:, None]
     centre = scene["centre_m"] + steps * scene["velocity_m"]  # (H, 3)
     sweep = sweep_periods * np.asarray(scene["velocity_m"], dtype=np.float64)
-    dist = swept_distance(pts - centre[None, None, :, None, :], sweep).min(-1)  # (E, K, H)
+    dist = geometry.segment_distances(pts - centre[None, None, :, None, :], np.zeros(3), sweep).min(-1)  # (E, K, H)
     d = (dist - scene["radius_m"] - robot_radius_m) * 1e3
     return _pessimistic(d, risk_std)
 
@@ -190,22 +190,6 @@ def backbone_points_3d(shapes: np.ndarray, base_px: np.ndarray, scene: dict) -> 
     x1 = np.stack(_coords(cps, base_px, scene["w1"], 0), axis=-1)  # (E, K, H, P, 2)
     x2 = np.stack(_coords(cps, base_px, scene["w2"], 1), axis=-1)
     return triangulate_batch(x1, x2, scene["cameras"])
-
-
-def swept_offset(rel_m: np.ndarray, sweep_m: np.ndarray) -> np.ndarray:
-    """(..., 3) m: points `rel_m` (..., 3), relative to a centre, less their nearest points on the
-    segment from that centre to centre + `sweep_m` (3,) (the centre alone where the sweep is 0)."""
-    length2 = float(sweep_m @ sweep_m)
-    if length2 == 0.0:
-        return rel_m
-    t = np.clip((rel_m @ sweep_m) / length2, 0.0, 1.0)
-    return rel_m - t[..., None] * sweep_m
-
-
-def swept_distance(rel_m: np.ndarray, sweep_m: np.ndarray) -> np.ndarray:
-    """(...) m: distance of points `rel_m` (..., 3), relative to a centre, to the segment from that
-    centre to centre + `sweep_m` (3,) (`swept_offset`)."""
-    return np.linalg.norm(swept_offset(rel_m, sweep_m), axis=-1)
 
 
 def barrier(s: np.ndarray, weight: float, margin: float, hard: float) -> np.ndarray:

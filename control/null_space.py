@@ -72,6 +72,7 @@ from continuum_bench.control import clearance, mpc_candidates
 from continuum_bench.control.hold import measured_errors, tip_in_deadband
 from continuum_bench.control.jacobians import damped_pinv
 from continuum_bench.control.mpc_candidates import HYBRID
+from continuum_bench.envs import geometry
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -257,7 +258,7 @@ def repel_step(
     pts = clearance.backbone_points_3d(shapes, ctrl.base_px, scene)[0, :, 0]  # (7, P, 3) m
     centre = np.asarray(scene["centre_m"], dtype=np.float64)
     sweep = c.sweep_periods * np.asarray(scene["velocity_m"], dtype=np.float64)
-    off = clearance.swept_offset(pts[0] - centre, sweep)  # (P, 3) m from the nearest sweep point
+    off = geometry.segment_offsets(pts[0] - centre, np.zeros(3), sweep)  # (P, 3) m from the nearest sweep point
     dist = np.linalg.norm(off, axis=1)
     i = int(np.argmin(dist))
     clear_mm = (float(dist[i]) - scene["radius_m"] - c.robot_radius_m) * 1e3

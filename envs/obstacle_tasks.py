@@ -35,6 +35,7 @@ from tqdm import tqdm
 from continuum_bench.contracts import N_INPUTS
 from continuum_bench.envs.backend import is_sim_backend
 from continuum_bench.envs.camera import project
+from continuum_bench.envs.geometry import polyline_distances
 from continuum_bench.envs.task_instance import TaskConfig, TaskInstance, constant_reference, static_reference
 from continuum_bench.envs.witness import obstacle_witness, self_motion_witness
 
@@ -50,20 +51,13 @@ def _require_simulator(env: TendonRobotEnv, task: str) -> None:
         )
 
 
-def _point_polyline_distance(p: np.ndarray, line: np.ndarray) -> float:
-    a, b = line[:-1], line[1:]
-    ab = b - a
-    t = np.clip(((p - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-12), 0.0, 1.0)
-    return float(np.linalg.norm(a + t[:, None] * ab - p, axis=1).min())
-
-
 def image_distances(backbone: np.ndarray, point: np.ndarray, cams: dict, views) -> list[float]:
     """Per view: smallest image distance between the projected backbone polyline and the point."""
     out = []
     for v in views:
         line = project(cams[v], backbone)
         pt = project(cams[v], point[None])[0]
-        out.append(_point_polyline_distance(pt, line))
+        out.append(float(polyline_distances(pt[None], line)[0]))
     return out
 
 
@@ -110,8 +104,8 @@ def obstacle_tasks(
             j = int(rng.integers(int(0.45 * len(mid)), int(0.85 * len(mid))))
             p = mid[j]
             ok = (
-                _point_polyline_distance(p, start_bb) >= cfg.obstacle_clear_m + r_obs
-                and _point_polyline_distance(p, end_bb) >= cfg.obstacle_clear_m + r_obs
+                float(polyline_distances(p[None], start_bb)[0]) >= cfg.obstacle_clear_m + r_obs
+                and float(polyline_distances(p[None], end_bb)[0]) >= cfg.obstacle_clear_m + r_obs
                 and max(image_distances(start_bb, p, cams, env.views)) > margin
                 and max(image_distances(end_bb, p, cams, env.views)) > margin
             )

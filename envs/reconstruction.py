@@ -27,6 +27,7 @@ import numpy as np
 
 from continuum_bench.contracts import N_VIEWS
 from continuum_bench.envs import bezier
+from continuum_bench.envs.geometry import polyline_distances
 
 
 @dataclass(frozen=True)
@@ -204,12 +205,4 @@ def _match(c1: np.ndarray, c2: np.ndarray, geometry: TwoViewGeometry) -> tuple[n
 def backbone_errors_m(reconstructed: np.ndarray, true_backbone: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(per true backbone point (M,), per reconstructed point (N,)): the distance (m) to the other
     polyline. The first says how well the true shape is covered, the second catches excursions."""
-    return _to_polyline(true_backbone, reconstructed), _to_polyline(reconstructed, true_backbone)
-
-
-def _to_polyline(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
-    a, b = polyline[:-1], polyline[1:]
-    ab = b - a
-    t = np.einsum("mkd,kd->mk", points[:, None] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-18)
-    q = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
-    return np.linalg.norm(points[:, None] - q, axis=2).min(axis=1)
+    return polyline_distances(true_backbone, reconstructed), polyline_distances(reconstructed, true_backbone)

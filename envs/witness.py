@@ -43,7 +43,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from continuum_bench.contracts import N_INPUTS, N_SEGMENTS
-from continuum_bench.envs import bezier
+from continuum_bench.envs import bezier, geometry
 from continuum_bench.envs.oracle import central_differences, measure
 
 if TYPE_CHECKING:
@@ -235,14 +235,6 @@ def obstacle_witness(
     return None
 
 
-def _segment_points_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distances (N,) of points (N, 3) to the segment a-b, and the closest segment points (N, 3)."""
-    ab = b - a
-    t = np.clip(((points - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
-    q = a + t[:, None] * ab
-    return np.linalg.norm(points - q, axis=1), q
-
-
 def _null_space(j_tip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     pinv = np.linalg.pinv(j_tip, rcond=1e-3)
     return pinv, np.eye(N_INPUTS) - pinv @ j_tip
@@ -278,7 +270,8 @@ def self_motion_witness(
         if k > 0:
             b.set_obstacle(obstacle_path_m[k])
         bb = b.backbone_m()
-        dist, q = _segment_points_distance(bb, obstacle_path_m[k], obstacle_path_m[-1])
+        q = geometry.closest_on_segment(bb, obstacle_path_m[k], obstacle_path_m[-1])
+        dist = np.linalg.norm(bb - q, axis=1)
         clear = float(dist.min()) - r_obs - body_radius_m
         tip_err = tip_goal - b.true_tip_m()
         if clear < cfg.target_clearance_m or np.linalg.norm(tip_err) > 0.3 * cfg.drift_tol_m:

@@ -205,21 +205,8 @@ def _add_eval(sub) -> None:
         default=n["regulation"],
         help=f"regulation episodes (default {n['regulation']}, the paper's count)",
     )
-    p.add_argument(
-        "--obstacle-episodes",
-        type=COUNT,
-        default=n["obstacle"],
-        help=f"obstacle-aware regulation episodes (default {n['obstacle']}: a rate)",
-    )
-    p.add_argument(
-        "--self-motion-episodes",
-        type=COUNT,
-        default=n["self_motion"],
-        help=f"self-motion episodes (default {n['self_motion']}: a rate)",
-    )
-    p.add_argument(
-        "--samples", type=COUNT, default=1000, help="exploration samples if no dataset is cached (default 1000)"
-    )
+    _add_rate_episodes(p, allow_none=False)
+    _add_samples(p)
     p.add_argument("--epochs", type=COUNT, default=None, help="self-model training iterations if none is cached")
     p.add_argument("--jacobian", choices=JACOBIAN_MODES, default="fd", help="Jacobian of the self-models (default fd)")
     p.add_argument(
@@ -231,7 +218,7 @@ def _add_eval(sub) -> None:
     )
     p.add_argument("--out", default="results/eval", help="results folder (default results/eval)")
     _add_torch_threads(p)
-    p.add_argument("--cache", default="results/cache", help="where datasets and checkpoints are cached")
+    _add_cache(p)
     p.add_argument("--no-video", action="store_true", help="skip the per-episode videos")
     p.set_defaults(func=commands.cmd_eval)
 
@@ -258,19 +245,7 @@ def _add_compare(sub) -> None:
         "--seed", type=NON_NEGATIVE, default=0, help="seed of references, noise and cached models (default 0)"
     )
     p.add_argument("--references", type=COUNT, default=12, help="random reference shapes (default 12, the paper's)")
-    n = DEFAULT_EPISODES
-    p.add_argument(
-        "--obstacle-episodes",
-        type=NON_NEGATIVE,
-        default=n["obstacle"],
-        help=f"obstacle instances (default {n['obstacle']}: a rate; 0: none)",
-    )
-    p.add_argument(
-        "--self-motion-episodes",
-        type=NON_NEGATIVE,
-        default=n["self_motion"],
-        help=f"self-motion instances (default {n['self_motion']}; none with --no-tasks)",
-    )
+    _add_rate_episodes(p, allow_none=True)
     p.add_argument("--no-tasks", action="store_true", help="skip the tracking and self-motion tasks")
     p.add_argument(
         "--checkpoint",
@@ -279,12 +254,10 @@ def _add_compare(sub) -> None:
         metavar="NAME=PATH",
         help="use this checkpoint for a contender (repeatable), e.g. dvik=my_dvik.pt",
     )
-    p.add_argument(
-        "--samples", type=COUNT, default=1000, help="exploration samples if no dataset is cached (default 1000)"
-    )
+    _add_samples(p)
     p.add_argument("--out", default="results/compare", help="results folder (default results/compare)")
     _add_torch_threads(p)
-    p.add_argument("--cache", default="results/cache", help="where datasets and checkpoints are cached")
+    _add_cache(p)
     p.set_defaults(func=commands.cmd_compare)
 
 
@@ -327,6 +300,32 @@ def _add_bench(sub) -> None:
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=commands.cmd_bench_control)
     add_bench_sweep_parser(bsub)
+
+
+def _add_rate_episodes(p, allow_none: bool) -> None:
+    """--obstacle-episodes and --self-motion-episodes: the tasks judged by a rate (0 allowed with `allow_none`)."""
+    n = DEFAULT_EPISODES
+    none = "; 0: none" if allow_none else ""
+    for task, flag, what in (
+        ("obstacle", "--obstacle-episodes", "obstacle-aware regulation episodes (certified instances)"),
+        ("self_motion", "--self-motion-episodes", "self-motion episodes (certified instances)"),
+    ):
+        p.add_argument(
+            flag,
+            type=NON_NEGATIVE if allow_none else COUNT,
+            default=n[task],
+            help=f"{what} (default {n[task]}: a rate with its 95 %% Wilson interval{none})",
+        )
+
+
+def _add_samples(p) -> None:
+    p.add_argument(
+        "--samples", type=COUNT, default=1000, help="exploration samples if no dataset is cached (default 1000)"
+    )
+
+
+def _add_cache(p) -> None:
+    p.add_argument("--cache", default="results/cache", help="where datasets and checkpoints are cached")
 
 
 def _add_torch_threads(p) -> None:

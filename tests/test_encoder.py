@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from continuum_bench.envs.encoder import CutShortHold, EncoderConfig, Encoding, ShapeEncoder
+from continuum_bench.envs.geometry import polyline_distances
 from continuum_bench.envs.projection import projected_control_points
 
 BASE = {"view1": np.array([127.5, 67.7]), "view2": np.array([127.5, 67.7])}
@@ -155,11 +156,8 @@ def _tube_image(line: np.ndarray, radius: float) -> np.ndarray:
     anti-aliasing, like the renderer): pixel (row i, col j) is robot when (u=j, v=i) is within
     `radius` of the polyline."""
     vv, uu = np.mgrid[0:256, 0:256]
-    p = np.stack([uu, vv], -1).reshape(-1, 1, 2).astype(float)
-    a, b = line[:-1][None], line[1:][None]
-    ab = b - a
-    t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab**2).sum(-1), 1e-12), 0, 1)
-    dist = np.linalg.norm(p - (a + t[..., None] * ab), axis=-1).min(1).reshape(256, 256)
+    p = np.stack([uu, vv], -1).reshape(-1, 2).astype(float)
+    dist = polyline_distances(p, line).reshape(256, 256)
     img = np.full((256, 256, 3), 230, np.uint8)
     img[dist <= radius] = 25
     return img

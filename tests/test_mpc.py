@@ -719,7 +719,7 @@ def test_a_large_first_step_near_a_static_obstacle_is_judged_with_its_step_error
 
 
 def test_the_swept_obstacle_is_as_near_as_its_path_over_the_sweep():
-    from continuum_bench.control.clearance import swept_distance
+    from continuum_bench.envs.geometry import segment_distances
 
     sweep = np.array([0.02, 0.0, 0.0])  # the centre moves 20 mm along x over the sweep
     points = np.array(
@@ -729,5 +729,7 @@ def test_the_swept_obstacle_is_as_near_as_its_path_over_the_sweep():
             [-0.004, 0.003, 0.0],  # behind the centre: its distance to the centre
         ]
     )
-    np.testing.assert_allclose(swept_distance(points, sweep), [0.005, 0.010, 0.005], atol=1e-12)
-    np.testing.assert_allclose(swept_distance(points, np.zeros(3)), np.linalg.norm(points, axis=-1), atol=1e-12)
+    np.testing.assert_allclose(segment_distances(points, np.zeros(3), sweep), [0.005, 0.010, 0.005], atol=1e-12)
+    np.testing.assert_allclose(
+        segment_distances(points, np.zeros(3), np.zeros(3)), np.linalg.norm(points, axis=-1), atol=1e-12
+    )

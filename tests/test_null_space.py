@@ -297,11 +297,12 @@ def test_holding_the_tip_on_a_noisy_tracker_does_not_chatter():
 
 def _sweep_clearance_mm(ctrl, shape: np.ndarray, scene: dict) -> float:
     """The measured shape's clearance to the obstacle's sweep, as repel_step measures it."""
-    from continuum_bench.control.clearance import backbone_points_3d, swept_distance
+    from continuum_bench.control.clearance import backbone_points_3d
+    from continuum_bench.envs.geometry import segment_distances
 
     pts = backbone_points_3d(shape[None, None, None], ctrl.base_px, scene)[0, 0, 0]
     sweep = ctrl.mpc.sweep_periods * np.asarray(scene["velocity_m"])
-    dist = swept_distance(pts - scene["centre_m"], sweep).min()
+    dist = segment_distances(pts - scene["centre_m"], np.zeros(3), sweep).min()
     return (dist - scene["radius_m"] - ctrl.mpc.robot_radius_m) * 1e3
 
 
