@@ -51,13 +51,18 @@ def _require_simulator(env: TendonRobotEnv, task: str) -> None:
         )
 
 
+def _point_polyline_distance(point: np.ndarray, line: np.ndarray) -> float:
+    """Distance of one point (D,) to the polyline `line` (M, D) (`geometry.polyline_distances`)."""
+    return float(polyline_distances(point[None], line)[0])
+
+
 def image_distances(backbone: np.ndarray, point: np.ndarray, cams: dict, views) -> list[float]:
     """Per view: smallest image distance between the projected backbone polyline and the point."""
     out = []
     for v in views:
         line = project(cams[v], backbone)
         pt = project(cams[v], point[None])[0]
-        out.append(float(polyline_distances(pt[None], line)[0]))
+        out.append(_point_polyline_distance(pt, line))
     return out
 
 
@@ -104,8 +109,8 @@ def obstacle_tasks(
             j = int(rng.integers(int(0.45 * len(mid)), int(0.85 * len(mid))))
             p = mid[j]
             ok = (
-                float(polyline_distances(p[None], start_bb)[0]) >= cfg.obstacle_clear_m + r_obs
-                and float(polyline_distances(p[None], end_bb)[0]) >= cfg.obstacle_clear_m + r_obs
+                _point_polyline_distance(p, start_bb) >= cfg.obstacle_clear_m + r_obs
+                and _point_polyline_distance(p, end_bb) >= cfg.obstacle_clear_m + r_obs
                 and max(image_distances(start_bb, p, cams, env.views)) > margin
                 and max(image_distances(end_bb, p, cams, env.views)) > margin
             )
